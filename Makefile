@@ -1,0 +1,24 @@
+# cast-sim: `make demo` and `make test` each bootstrap .venv first.
+VENV := .venv
+PY := $(VENV)/bin/python
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: demo test bench venv clean
+
+$(VENV)/.installed: pyproject.toml scripts/bootstrap.sh
+	bash scripts/bootstrap.sh
+
+venv: $(VENV)/.installed
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/cast-sim demo --out demo_out
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q -p no:cacheprovider tests
+
+bench: $(VENV)/.installed
+	$(PY) -m benchmarks.run $(if $(QUICK),--quick,)
+
+clean:
+	rm -rf demo_out .pytest_cache
