@@ -1,0 +1,196 @@
+"""Reconstruction: photo (+ depth, + masks) -> a Scene of watertight meshes with poses.
+
+The stage is ``reconstruct(inputs, options) -> Scene``. With a depth map it fits
+the support plane, fixes the world frame (z up, plane at z = 0), segments what
+stands on the plane when no masks are given, and completes each object's shape.
+Without depth, the photo-only estimator produces intrinsics, masks and a
+synthetic depth map first, and the same RGB-D path runs on them.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from cast_sim.errors import ReconstructError
+from cast_sim.reconstruct.inputs import Inputs, load_inputs
+from cast_sim.reconstruct.plane import (
+    PlaneOptions,
+    backproject,
+    fit_support_plane,
+    world_from_camera_for_plane,
+)
+from cast_sim.reconstruct.segment import SegmentOptions, segment_rgbd
+from cast_sim.reconstruct.shape import CompletionOptions, complete_object
+from cast_sim.scene import Camera, Scene, SceneObject, slugify
+
+__all__ = ["Inputs", "ReconstructOptions", "load_inputs", "reconstruct"]
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class ReconstructOptions:
+    """Options of the reconstruction stage."""
+
+    plane: PlaneOptions = field(default_factory=PlaneOptions)
+    """RANSAC fit of the support plane."""
+    segment: SegmentOptions = field(default_factory=SegmentOptions)
+    """Segmentation of the depth points when no masks are given."""
+    completion: CompletionOptions = field(default_factory=CompletionOptions)
+    """Shape completion of each object from its partial view."""
+    photo_only: object | None = None
+    """Single-view estimation (a ``PhotoOnlyOptions``; None = its defaults) used when no
+    depth is given. Typed loosely so the RGB-D path never imports the photo-only code."""
+    min_object_points: int = 60
+    """Objects whose mask holds fewer valid depth points are dropped with a warning."""
+
+
+def _unique_names(labels: list[str]) -> list[str]:
+    counts: dict[str, int] = {}
+    names = []
+    for label in labels:
+        base = slugify(label)
+        k = counts.get(base, 0)
+        counts[base] = k + 1
+        names.append(f"{base}_{k}")
+    return names
+
+
+def _mean_colour(photo: np.ndarray, mask: np.ndarray) -> tuple[float, float, float, float]:
+    rgb = photo[mask].astype(float).mean(axis=0) / 255.0 if mask.any() else np.full(3, 0.7)
+    return (float(rgb[0]), float(rgb[1]), float(rgb[2]), 1.0)
+
+
+def reconstruct(
+    inputs: Inputs,
+    options: ReconstructOptions = ReconstructOptions(),
+    progress: Progress | None = None,
+) -> Scene:
+    """Reconstruct a scene from loaded inputs.
+
+    Args:
+        inputs: Photo, optional depth, masks, labels and intrinsics (:func:`load_inputs`).
+        options: Reconstruction options.
+        progress: Called with a short message at each step.
+
+    Returns:
+        A Scene whose objects have watertight meshes in their object frames and
+        ``world_from_object == initial_world_from_object`` (correction comes later).
+
+    Raises:
+        ReconstructError: No support plane, or no object could be reconstructed.
+    """
+    say = progress or (lambda _msg: None)
+    t0 = time.perf_counter()
+    warnings = list(inputs.warnings)
+    fx, fy, cx, cy = inputs.fx, inputs.fy, inputs.cx, inputs.cy
+    intrinsics_source = inputs.intrinsics_source
+    depth, masks = inputs.depth, inputs.masks
+    # Paths in scene.json are relative to the scene folder (photo.png, depth.npy, masks.png
+    # are copies written by save); the user's original files are recorded as sources.
+    input_record: dict = {"photo_source": str(inputs.photo_path), "intrinsics_source": intrinsics_source}
+    if inputs.depth_path is not None:
+        input_record["depth_source_file"] = str(inputs.depth_path)
+    if inputs.masks_path is not None:
+        input_record["masks_source_file"] = str(inputs.masks_path)
+
+    if depth is None:
+        from cast_sim.reconstruct.photo_only import PhotoOnlyOptions, estimate_from_photo
+
+        say("estimating depth from the photo alone")
+        known = None if intrinsics_source == "default" else (fx, fy, cx, cy)
+        est = estimate_from_photo(
+            inputs.photo, known_intrinsics=known, intrinsics_source=intrinsics_source,
+            options=options.photo_only or PhotoOnlyOptions(),  # type: ignore[arg-type]
+        )
+        fx, fy, cx, cy, intrinsics_source = est.fx, est.fy, est.cx, est.cy, est.intrinsics_source
+        depth = est.depth
+        if masks is None:
+            masks = est.masks
+        warnings.extend(est.warnings)
+        input_record.update(
+            {"depth_source": "estimated", "intrinsics_source": intrinsics_source,
+             "depth_estimate": est.assumptions}
+        )
+    else:
+        input_record["depth_source"] = "file"
+
+    say("fitting the support plane")
+    points_cam = backproject(depth, fx, fy, cx, cy)
+    exclude = masks > 0 if masks is not None else None
+    plane = fit_support_plane(points_cam, exclude=exclude, options=options.plane)
+    obj_pts = points_cam[exclude] if exclude is not None else points_cam[~plane.inliers]
+    obj_pts = obj_pts[np.isfinite(obj_pts).all(axis=1)]
+    world_from_camera = world_from_camera_for_plane(plane, obj_pts if len(obj_pts) else None)
+    camera = Camera(
+        width=int(inputs.photo.shape[1]), height=int(inputs.photo.shape[0]),
+        fx=fx, fy=fy, cx=cx, cy=cy, world_from_camera=world_from_camera,
+        intrinsics_source=intrinsics_source,
+    )
+    points_world = points_cam @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
+
+    if masks is None:
+        say("segmenting the objects on the support plane")
+        seg = segment_rgbd(points_world, inputs.photo, options=options.segment)
+        masks = seg.masks
+        warnings.extend(seg.warnings)
+        input_record["masks_source"] = "segmented"
+    else:
+        input_record.setdefault("masks_source", "file")
+
+    ids = [int(i) for i in np.unique(masks) if i != 0]
+    if not ids:
+        raise ReconstructError(
+            "no object found on the support plane (give --masks, or check the depth map)"
+        )
+    valid = np.isfinite(depth)
+    kept: list[tuple[int, np.ndarray]] = []
+    for mask_id in ids:
+        m = masks == mask_id
+        n = int((m & valid).sum())
+        if n < options.min_object_points:
+            msg = f"object {mask_id}: only {n} depth points under its mask; dropped"
+            log.warning(msg)
+            warnings.append(msg)
+            continue
+        kept.append((mask_id, m))
+    if not kept:
+        raise ReconstructError("no object has enough depth points to be reconstructed")
+
+    labels = [inputs.labels.get(mid, "object") for mid, _ in kept]
+    names = _unique_names(labels)
+    objects = []
+    for i, ((mask_id, m), label, name) in enumerate(zip(kept, labels, names)):
+        say(f"completing {name} ({i + 1}/{len(kept)})")
+        comp = complete_object(mask_id, masks, depth, camera.K, world_from_camera, options.completion)
+        mesh_world: trimesh.Trimesh = comp.mesh_world
+        lo, hi = mesh_world.bounds
+        # Object frame: bottom centre of the bounding box, axes parallel to the world's.
+        world_from_object = np.eye(4)
+        world_from_object[:3, 3] = [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]]
+        mesh = mesh_world.copy()
+        mesh.apply_translation(-world_from_object[:3, 3])
+        objects.append(
+            SceneObject(
+                name=name, label=label, mask_id=mask_id, mesh=mesh,
+                world_from_object=world_from_object,
+                initial_world_from_object=world_from_object.copy(),
+                color=_mean_colour(inputs.photo, m),
+                completion=comp.method, visible_points=comp.visible_points,
+            )
+        )
+
+    scene = Scene(
+        camera=camera, objects=tuple(objects), photo=inputs.photo,
+        masks=masks.astype(np.uint16), depth=depth.astype(np.float32),
+        inputs=input_record, warnings=tuple(warnings),
+    )
+    return scene.with_timing("reconstruct", time.perf_counter() - t0)

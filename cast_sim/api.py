@@ -1,0 +1,145 @@
+"""The Python API: the whole pipeline in one call, and each stage on a scene folder.
+
+    from cast_sim.api import export_photo
+    scene = export_photo("photo.png", "out/", depth="depth.png", intrinsics="K.json")
+
+Each stage is also a plain function (``reconstruct``, ``correct``, ``export``,
+``validate``); this module only chains them, times them and writes the output
+folder atomically (a failure leaves nothing half-written).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+
+from cast_sim.outdir import atomic_dir
+from cast_sim.scene import Scene
+
+Progress = Callable[[str], None]
+
+
+def _noop(_msg: str) -> None:
+    pass
+
+
+def reconstruct_photo(
+    photo: str | Path,
+    *,
+    depth: str | Path | None = None,
+    depth_scale: float = 0.001,
+    intrinsics: str | Path | None = None,
+    fov: float | None = None,
+    masks: str | Path | None = None,
+    labels: str | Path | None = None,
+    options=None,
+    progress: Progress | None = None,
+) -> Scene:
+    """Load the inputs and reconstruct the scene (no correction, nothing written).
+
+    Args:
+        photo: PNG or JPEG photo.
+        depth: Optional depth map (16-bit PNG in units of ``depth_scale`` m, .npy/.npz metres).
+        depth_scale: Metres per unit of a PNG depth map.
+        intrinsics: Optional JSON ``{fx, fy, cx, cy}``.
+        fov: Horizontal field of view in degrees (when no intrinsics file).
+        masks: Optional instance masks (label PNG, folder of binary PNGs, .npz).
+        labels: Optional JSON ``{mask id: label}``.
+        options: ``ReconstructOptions``.
+        progress: Called with a short message at each step.
+    """
+    from cast_sim.reconstruct import ReconstructOptions, load_inputs, reconstruct
+
+    inputs = load_inputs(
+        photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov,
+        masks=masks, labels=labels,
+    )
+    return reconstruct(inputs, options or ReconstructOptions(), progress=progress)
+
+
+def export_scene(
+    scene: Scene,
+    out_dir: str | Path,
+    *,
+    formats: Sequence[str] | None = None,
+    correct: bool = True,
+    validate: bool = True,
+    correct_options=None,
+    export_options=None,
+    validate_options=None,
+    progress: Progress | None = None,
+) -> Scene:
+    """Decompose, correct, export and (optionally) validate a reconstructed scene.
+
+    The folder is built beside ``out_dir`` and renamed into place at the end.
+
+    Returns:
+        The exported scene (with ``validation`` filled when ``validate``).
+    """
+    from cast_sim.correct import CorrectOptions
+    from cast_sim.correct import correct as correct_stage
+    from cast_sim.export import FORMATS, ExportOptions, compute_collision, export
+
+    say = progress or _noop
+    export_options = export_options or ExportOptions()
+    formats = tuple(formats or FORMATS)
+    with atomic_dir(out_dir) as tmp:
+        t0 = time.perf_counter()
+        say("convex decomposition")
+        scene = compute_collision(scene, export_options, progress=say)
+        t_collision = time.perf_counter() - t0
+        if correct:
+            say("correcting poses")
+            scene = correct_stage(scene, correct_options or CorrectOptions(), progress=say)
+        t1 = time.perf_counter()
+        say("writing " + ", ".join(formats))
+        result = export(scene, tmp, formats=formats, options=export_options, progress=say)
+        scene = result.scene.with_timing("export", time.perf_counter() - t1 + t_collision)
+        from cast_sim.scene import save
+
+        save(scene, tmp, meshes=False)
+        if validate:
+            from cast_sim.scene import load
+            from cast_sim.validate import ValidateOptions
+            from cast_sim.validate import validate as validate_stage
+
+            say("settling in the simulators")
+            report = validate_stage(tmp, validate_options or ValidateOptions(), progress=say)
+            scene = replace(load(tmp), validation=report.to_json())
+    return scene
+
+
+def export_photo(
+    photo: str | Path,
+    out_dir: str | Path,
+    *,
+    depth: str | Path | None = None,
+    depth_scale: float = 0.001,
+    intrinsics: str | Path | None = None,
+    fov: float | None = None,
+    masks: str | Path | None = None,
+    labels: str | Path | None = None,
+    formats: Sequence[str] | None = None,
+    correct: bool = True,
+    validate: bool = True,
+    reconstruct_options=None,
+    correct_options=None,
+    export_options=None,
+    validate_options=None,
+    progress: Progress | None = None,
+) -> Scene:
+    """Photo (+ depth, + masks) to an exported, validated scene folder at ``out_dir``.
+
+    See :func:`reconstruct_photo` for the inputs and :func:`export_scene` for the rest.
+    """
+    scene = reconstruct_photo(
+        photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov,
+        masks=masks, labels=labels, options=reconstruct_options, progress=progress,
+    )
+    return export_scene(
+        scene, out_dir, formats=formats, correct=correct, validate=validate,
+        correct_options=correct_options, export_options=export_options,
+        validate_options=validate_options, progress=progress,
+    )

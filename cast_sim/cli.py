@@ -1,0 +1,473 @@
+"""The ``cast-sim`` command line: parses options, calls the stages, prints.
+
+Every :class:`~cast_sim.errors.CastSimError` becomes one red line and exit code 2;
+``--strict`` makes an unstable validation exit 1.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from cast_sim import __version__
+from cast_sim.errors import CastSimError, InputError
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+console = Console(stderr=True, highlight=False)
+out_console = Console(highlight=False)
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    help="Turn one photo of a real scene into a simulation-ready scene (MJCF, URDF, USD).",
+    pretty_exceptions_enable=False,
+)
+
+FORMAT_CHOICES = ("mjcf", "urdf", "usd", "all")
+
+
+def command(name: str | None = None):
+    """``app.command`` whose cast-sim errors become one red line and exit code 2."""
+
+    def decorate(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            try:
+                return fn(*args, **kwargs)
+            except CastSimError as e:
+                console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+                raise typer.Exit(2) from None
+
+        return app.command(name)(wrapper)
+
+    return decorate
+
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+
+
+class StageProgress:
+    """Prints each step as it starts, with the time since the run began."""
+
+    def __init__(self, quiet: bool = False) -> None:
+        self.t0 = time.perf_counter()
+        self.quiet = quiet
+
+    def __call__(self, message: str) -> None:
+        if not self.quiet:
+            console.print(f"[dim]{time.perf_counter() - self.t0:6.1f}s[/dim]  {message}")
+
+
+def _version(value: bool) -> None:
+    if value:
+        out_console.print(f"cast-sim {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
+    ] = False,
+) -> None:
+    """cast-sim: real-to-sim scenes from one photo."""
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    from rich.logging import RichHandler
+
+    logging.basicConfig(
+        level=level, format="%(message)s", handlers=[RichHandler(console=console, show_path=False)],
+        force=True,
+    )
+
+
+def _formats(value: str) -> tuple[str, ...]:
+    parts = [p.strip().lower() for p in value.split(",") if p.strip()]
+    bad = [p for p in parts if p not in FORMAT_CHOICES]
+    if bad or not parts:
+        raise InputError(None, f"--format {value!r}: expected one of {', '.join(FORMAT_CHOICES)}")
+    if "all" in parts:
+        return ("mjcf", "urdf", "usd")
+    return tuple(dict.fromkeys(parts))
+
+
+def _engines(value: str) -> tuple[str, ...]:
+    from cast_sim.validate import ENGINES
+
+    parts = [p.strip().lower() for p in value.split(",") if p.strip()]
+    bad = [p for p in parts if p not in ENGINES]
+    if bad or not parts:
+        raise InputError(None, f"--engine {value!r}: expected a comma list of {', '.join(ENGINES)}")
+    return tuple(dict.fromkeys(parts))
+
+
+def _object_sizes(values: list[str] | None) -> dict[str, float]:
+    sizes: dict[str, float] = {}
+    for item in values or []:
+        name, sep, metres = item.partition("=")
+        try:
+            size = float(metres)
+        except ValueError:
+            size = -1.0
+        if not sep or not name or size <= 0:
+            raise InputError(None, f"--object-size {item!r}: expected NAME=METRES, e.g. mug=0.095")
+        sizes[name.strip()] = size
+    return sizes
+
+
+def _summary(scene, out: Path) -> None:
+    table = Table(title=f"cast-sim: {len(scene.objects)} objects -> {out}", title_justify="left")
+    table.add_column("object")
+    table.add_column("label")
+    table.add_column("completion")
+    table.add_column("parts", justify="right")
+    table.add_column("mass kg", justify="right")
+    table.add_column("moved mm", justify="right")
+    engines = list(scene.validation.keys()) if scene.validation else []
+    for e in engines:
+        table.add_column(f"{e}", justify="center")
+    moved = {o["name"]: o for o in scene.correction.get("objects", [])} if scene.correction else {}
+    for o in scene.objects:
+        row = [
+            o.name, o.label, o.completion or "-", str(len(o.collision) or "-"),
+            f"{o.mass:.3f}" if o.mass else "-",
+            f"{moved[o.name].get('translation_mm', 0.0):.1f}" if o.name in moved else "-",
+        ]
+        for e in engines:
+            objs = {x["name"]: x for x in scene.validation[e].get("objects", [])}
+            st = objs.get(o.name, {}).get("stable")
+            row.append("[green]stable[/green]" if st else "[red]moves[/red]" if st is not None else "-")
+        table.add_row(*row)
+    out_console.print(table)
+    if scene.timings:
+        out_console.print(
+            "time: " + ", ".join(f"{k} {v:.1f}s" for k, v in scene.timings.items())
+            + f", total {sum(scene.timings.values()):.1f}s"
+        )
+    for w in scene.warnings:
+        console.print(f"[yellow]warning:[/yellow] {w}")
+
+
+def _print_depth_honesty(scene) -> None:
+    est = scene.inputs.get("depth_estimate")
+    if est:
+        bits = ", ".join(f"{k}={v}" for k, v in est.items() if not isinstance(v, dict))
+        console.print(f"[yellow]note:[/yellow] no depth given: depth was estimated from the photo ({bits})")
+
+
+def _strict_exit(scene_validation: dict, strict: bool) -> None:
+    if not strict:
+        return
+    unstable = [
+        f"{o['name']} ({engine})"
+        for engine, rep in scene_validation.items()
+        for o in rep.get("objects", [])
+        if not o.get("stable")
+    ]
+    if unstable or not scene_validation:
+        console.print(
+            "[red]strict: unstable objects: " + (", ".join(unstable) or "validation did not run") + "[/red]"
+        )
+        raise typer.Exit(1)
+
+
+PhotoArg = Annotated[Path, typer.Argument(help="Photo (PNG or JPEG).")]
+DepthOpt = Annotated[Optional[Path], typer.Option("--depth", help="Depth map: 16-bit PNG, .npy/.npz metres, .exr.")]
+DepthScaleOpt = Annotated[float, typer.Option("--depth-scale", help="Metres per unit of a PNG depth map.")]
+IntrOpt = Annotated[Optional[Path], typer.Option("--intrinsics", help="JSON {fx, fy, cx, cy[, width, height]}.")]
+FovOpt = Annotated[Optional[float], typer.Option("--fov", help="Horizontal field of view, degrees.")]
+MasksOpt = Annotated[Optional[Path], typer.Option("--masks", help="Label PNG, folder of binary PNGs, or .npz.")]
+LabelsOpt = Annotated[Optional[Path], typer.Option("--labels", help='JSON {"1": "mug", ...}.')]
+VerboseOpt = Annotated[int, typer.Option("-v", "--verbose", count=True, help="More log output (-vv debug).")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for every randomised step.")]
+CamHeightOpt = Annotated[Optional[float], typer.Option("--camera-height", help="Photo only: camera height above the support, m.")]
+ObjSizeOpt = Annotated[Optional[list[str]], typer.Option("--object-size", help="Photo only: NAME=METRES, a known object height.")]
+
+
+def _reconstruct_options(seed: int, camera_height: float | None, object_size: list[str] | None):
+    from cast_sim.reconstruct import ReconstructOptions
+
+    opts = ReconstructOptions()
+    opts = replace(
+        opts,
+        plane=replace(opts.plane, seed=seed),
+        segment=replace(opts.segment, seed=seed),
+        completion=replace(opts.completion, seed=seed),
+    )
+    sizes = _object_sizes(object_size)
+    if camera_height is not None or sizes:
+        if camera_height is not None and not (0.05 <= camera_height <= 20.0):
+            raise InputError(None, f"--camera-height {camera_height}: expected metres in [0.05, 20]")
+        from cast_sim.reconstruct.photo_only import PhotoOnlyOptions
+
+        po = PhotoOnlyOptions(object_sizes=sizes, seed=seed)
+        if camera_height is not None:
+            po = replace(po, camera_height=camera_height)
+        opts = replace(opts, photo_only=po)
+    return opts
+
+
+@command()
+def export(
+    photo: PhotoArg,
+    depth: DepthOpt = None,
+    depth_scale: DepthScaleOpt = 0.001,
+    intrinsics: IntrOpt = None,
+    fov: FovOpt = None,
+    masks: MasksOpt = None,
+    labels: LabelsOpt = None,
+    relations: Annotated[Optional[Path], typer.Option("--relations", help="JSON list of {parent, child, kind} overriding the inferred relations.")] = None,
+    format: Annotated[str, typer.Option("--format", help="mjcf, urdf, usd or all (comma list allowed).")] = "all",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default: <photo stem>_sim).")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="CoACD worker processes (0 = all cores).")] = 0,
+    seed: SeedOpt = 0,
+    coacd_threshold: Annotated[float, typer.Option("--coacd-threshold", help="CoACD concavity threshold.")] = 0.05,
+    max_hulls: Annotated[int, typer.Option("--max-hulls", help="At most this many convex parts per object.")] = 16,
+    density: Annotated[Optional[float], typer.Option("--density", help="Density for every object, kg/m^3 (default: by label, else 500).")] = None,
+    friction: Annotated[float, typer.Option("--friction", help="Sliding friction coefficient.")] = 0.8,
+    no_correct: Annotated[bool, typer.Option("--no-correct", help="Skip the physics-aware pose correction.")] = False,
+    no_validate: Annotated[bool, typer.Option("--no-validate", help="Skip settling in the simulators.")] = False,
+    engine: Annotated[str, typer.Option("--engine", help="Validation engines: mujoco,pybullet.")] = "mujoco,pybullet",
+    seconds: Annotated[float, typer.Option("--seconds", help="Validation settle time, s.")] = 2.0,
+    rerun: Annotated[Optional[Path], typer.Option("--rerun", help="Write the settle runs as a Rerun .rrd (bare name: inside the output folder).")] = None,
+    strict: Annotated[bool, typer.Option("--strict", help="Exit 1 when any object is unstable.")] = False,
+    camera_height: CamHeightOpt = None,
+    object_size: ObjSizeOpt = None,
+    verbose: VerboseOpt = 0,
+) -> None:
+    """Photo (+ depth, + masks) -> scene folder with MJCF, URDF, USD, validated."""
+    from cast_sim.api import export_scene, reconstruct_photo
+    from cast_sim.correct import CorrectOptions
+    from cast_sim.export import CoacdOptions, ExportOptions
+
+    _setup_logging(verbose)
+    formats = _formats(format)
+    engines = _engines(engine)
+    if jobs < 0:
+        raise InputError(None, f"--jobs {jobs}: expected 0 (all cores) or a positive count")
+    if not 0.0 < coacd_threshold <= 1.0:
+        raise InputError(None, f"--coacd-threshold {coacd_threshold}: expected a value in (0, 1]")
+    if max_hulls < 1:
+        raise InputError(None, f"--max-hulls {max_hulls}: expected at least 1")
+    if density is not None and density <= 0:
+        raise InputError(None, f"--density {density}: expected kg/m^3 > 0")
+    if friction <= 0:
+        raise InputError(None, f"--friction {friction}: expected > 0")
+    if seconds <= 0:
+        raise InputError(None, f"--seconds {seconds}: expected > 0")
+    if relations is not None and not relations.is_file():
+        raise InputError(relations, "relations file not found")
+    out = out or Path(f"{photo.stem}_sim")
+    progress = StageProgress()
+    rec_opts = _reconstruct_options(seed, camera_height, object_size)
+    scene = reconstruct_photo(
+        photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov,
+        masks=masks, labels=labels, options=rec_opts, progress=progress,
+    )
+    _print_depth_honesty(scene)
+    validate_options = None
+    if not no_validate:
+        from cast_sim.validate import ValidateOptions
+
+        usable = tuple(
+            e for e in engines if (e == "mujoco" and "mjcf" in formats) or (e == "pybullet" and "urdf" in formats)
+        )
+        if not usable:
+            console.print("[yellow]note:[/yellow] validation skipped: the chosen formats hold no file the engines load")
+        validate_options = ValidateOptions(engines=usable, seconds=seconds, rerun=rerun)
+    scene = export_scene(
+        scene, out, formats=formats, correct=not no_correct,
+        validate=validate_options is not None and bool(validate_options.engines),
+        correct_options=CorrectOptions(seed=seed, relations_file=relations),
+        export_options=ExportOptions(
+            coacd=CoacdOptions(threshold=coacd_threshold, max_hulls=max_hulls, seed=seed),
+            jobs=jobs, density=density, friction=friction,
+        ),
+        validate_options=validate_options, progress=progress,
+    )
+    _summary(scene, out)
+    out_console.print(f"scene written to [bold]{out}[/bold] (open {out / 'scene.xml'} in MuJoCo)")
+    _strict_exit(scene.validation, strict)
+
+
+@command("reconstruct")
+def reconstruct_cmd(
+    photo: PhotoArg,
+    depth: DepthOpt = None,
+    depth_scale: DepthScaleOpt = 0.001,
+    intrinsics: IntrOpt = None,
+    fov: FovOpt = None,
+    masks: MasksOpt = None,
+    labels: LabelsOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default: <photo stem>_sim).")] = None,
+    seed: SeedOpt = 0,
+    camera_height: CamHeightOpt = None,
+    object_size: ObjSizeOpt = None,
+    verbose: VerboseOpt = 0,
+) -> None:
+    """Stop after reconstruction: write scene.json and the meshes."""
+    from cast_sim.api import reconstruct_photo
+    from cast_sim.outdir import atomic_dir
+    from cast_sim.scene import save
+
+    _setup_logging(verbose)
+    out = out or Path(f"{photo.stem}_sim")
+    progress = StageProgress()
+    scene = reconstruct_photo(
+        photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov, masks=masks,
+        labels=labels, options=_reconstruct_options(seed, camera_height, object_size), progress=progress,
+    )
+    _print_depth_honesty(scene)
+    with atomic_dir(out) as tmp:
+        save(scene, tmp)
+    _summary(scene, out)
+
+
+def _scene_dir(path: Path) -> Path:
+    if not (path / "scene.json").is_file():
+        raise InputError(path, "not a cast-sim scene folder (no scene.json)")
+    return path
+
+
+@command("correct")
+def correct_cmd(
+    scene_dir: Annotated[Path, typer.Argument(help="A scene folder written by cast-sim.")],
+    relations: Annotated[Optional[Path], typer.Option("--relations", help="JSON list of {parent, child, kind}.")] = None,
+    seed: SeedOpt = 0,
+    verbose: VerboseOpt = 0,
+) -> None:
+    """Re-run the pose correction on an existing scene folder (re-exports its formats)."""
+    from cast_sim.correct import CorrectOptions, correct
+    from cast_sim.export import ExportOptions, export
+    from cast_sim.outdir import atomic_dir
+    from cast_sim.scene import load
+
+    _setup_logging(verbose)
+    _scene_dir(scene_dir)
+    if relations is not None and not relations.is_file():
+        raise InputError(relations, "relations file not found")
+    progress = StageProgress()
+    scene = load(scene_dir)
+    # Correct from the reconstructed (pre-correction) poses, not from the last result.
+    scene = scene.with_objects(
+        [replace(o, world_from_object=o.initial_world_from_object.copy()) for o in scene.objects]
+    )
+    scene = replace(scene, relations=tuple(r for r in scene.relations if r.source == "user"))
+    scene = correct(scene, CorrectOptions(seed=seed, relations_file=relations), progress=progress)
+    formats = tuple(f for f, key in (("mjcf", "mjcf"), ("urdf", "urdf"), ("usd", "usd")) if key in scene.files) or None
+    with atomic_dir(scene_dir, seed_from=scene_dir) as tmp:
+        result = export(replace(scene, validation={}), tmp, formats=formats or ("mjcf", "urdf", "usd"),
+                        options=ExportOptions())
+    _summary(result.scene, scene_dir)
+    rows = Table(title="correction", title_justify="left")
+    for col in ("parent", "child", "kind", "penetration before mm", "after mm", "gap before mm", "after mm"):
+        rows.add_column(col)
+    for r in result.scene.correction.get("relations", []):
+        rows.add_row(r.get("parent", ""), r.get("child", ""), r.get("kind", ""),
+                     *(f"{r.get(k, 0.0):.2f}" for k in ("penetration_before_mm", "penetration_after_mm",
+                                                        "gap_before_mm", "gap_after_mm")))
+    out_console.print(rows)
+
+
+@command("validate")
+def validate_cmd(
+    scene_dir: Annotated[Path, typer.Argument(help="A scene folder written by cast-sim export.")],
+    engine: Annotated[str, typer.Option("--engine", help="Comma list: mujoco,pybullet.")] = "mujoco,pybullet",
+    seconds: Annotated[float, typer.Option("--seconds", help="Settle time, s.")] = 2.0,
+    translation_tol: Annotated[float, typer.Option("--translation-tol", help="Stable when drift is under this, m.")] = 0.01,
+    rotation_tol: Annotated[float, typer.Option("--rotation-tol", help="Stable when rotation is under this, deg.")] = 5.0,
+    rerun: Annotated[Optional[Path], typer.Option("--rerun", help="Write a Rerun .rrd (bare name: inside the folder).")] = None,
+    strict: Annotated[bool, typer.Option("--strict", help="Exit 1 when any object is unstable.")] = False,
+    verbose: VerboseOpt = 0,
+) -> None:
+    """Settle an exported scene in MuJoCo and PyBullet and score its stability."""
+    from cast_sim.validate import ValidateOptions, render_table, validate
+
+    _setup_logging(verbose)
+    _scene_dir(scene_dir)
+    if seconds <= 0 or translation_tol <= 0 or rotation_tol <= 0:
+        raise InputError(None, "--seconds, --translation-tol and --rotation-tol must be > 0")
+    report = validate(
+        scene_dir,
+        ValidateOptions(engines=_engines(engine), seconds=seconds, translation_tol=translation_tol,
+                        rotation_tol_deg=rotation_tol, rerun=rerun),
+        progress=StageProgress(),
+    )
+    out_console.print(render_table(report))
+    _strict_exit(report.to_json().get("engines", report.to_json()), strict)
+
+
+@command()
+def view(scene_dir: Annotated[Path, typer.Argument(help="A scene folder with a .rrd recording.")]) -> None:
+    """Open the scene's Rerun recording in the Rerun viewer."""
+    from cast_sim.validate import view as view_scene
+
+    _scene_dir(scene_dir)
+    view_scene(scene_dir)
+
+
+@command()
+def decompose(
+    meshes: Annotated[list[Path], typer.Argument(help="Mesh files (OBJ, STL, PLY, GLB...).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("decomposed"),
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Worker processes (0 = all cores).")] = 0,
+    coacd_threshold: Annotated[float, typer.Option("--coacd-threshold", help="CoACD concavity threshold.")] = 0.05,
+    max_hulls: Annotated[int, typer.Option("--max-hulls", help="At most this many convex parts per mesh.")] = 16,
+    seed: SeedOpt = 0,
+    verbose: VerboseOpt = 0,
+) -> None:
+    """Convex-decompose any meshes: DIR/<stem>/collision_<k>.obj and an MJCF body each."""
+    from cast_sim.export import CoacdOptions, ExportOptions, decompose_files
+
+    _setup_logging(verbose)
+    if not 0.0 < coacd_threshold <= 1.0:
+        raise InputError(None, f"--coacd-threshold {coacd_threshold}: expected a value in (0, 1]")
+    if max_hulls < 1:
+        raise InputError(None, f"--max-hulls {max_hulls}: expected at least 1")
+    written = decompose_files(
+        meshes, out,
+        ExportOptions(coacd=CoacdOptions(threshold=coacd_threshold, max_hulls=max_hulls, seed=seed), jobs=jobs),
+        progress=StageProgress(),
+    )
+    for p in written:
+        out_console.print(str(p))
+
+
+@command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("demo_out"),
+    no_validate: Annotated[bool, typer.Option("--no-validate", help="Skip settling in the simulators.")] = False,
+) -> None:
+    """Export the bundled example (an RGB-D tabletop with masks) and say where it went."""
+    example = ASSETS / "example"
+    if not (example / "rgb.png").is_file():
+        raise InputError(example, "the bundled example is missing (reinstall cast-sim from a source checkout)")
+    export.__wrapped__(
+        photo=example / "rgb.png", depth=example / "depth.png", depth_scale=0.001,
+        intrinsics=example / "intrinsics.json", fov=None, masks=example / "masks.png",
+        labels=example / "labels.json", relations=None, format="all", out=out, jobs=0, seed=0,
+        coacd_threshold=0.05, max_hulls=16, density=None, friction=0.8, no_correct=False,
+        no_validate=no_validate, engine="mujoco,pybullet", seconds=2.0, rerun=Path("settle.rrd"),
+        strict=False, camera_height=None, object_size=None, verbose=0,
+    )
+
+
+def main() -> None:
+    """Console entry point (``cast-sim``)."""
+    app()
+
+
+if __name__ == "__main__":
+    main()
