@@ -1,0 +1,59 @@
+"""One CoACD worker process: ``python _coacd_worker.py`` < pickled job > pickled result.
+
+Run as a plain script (not ``-m``, not multiprocessing) so that the worker imports numpy
+and coacd only: neither the cast_sim package nor the parent's ``__main__`` (which may import
+open3d, and open3d fails after coacd with ``ImportError: std::bad_cast``). A crash or a hang
+here costs one object, which the parent replaces with its convex hull.
+
+stdin: pickle of ``(vertices, faces, params)``; stdout: pickle of ``("ok", [(v, f), ...])`` or
+``("error", message)``.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import sys
+from typing import Any
+
+import numpy as np
+
+
+def decompose(vertices: np.ndarray, faces: np.ndarray, params: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Run CoACD with the cast-sim parameters; returns the raw parts."""
+    import coacd
+
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(
+        coacd.Mesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int32)),
+        threshold=params["threshold"],
+        max_convex_hull=params["max_hulls"],
+        preprocess_mode=params["preprocess_mode"],
+        preprocess_resolution=params["preprocess_resolution"],
+        resolution=params["resolution"],
+        mcts_nodes=params["mcts_nodes"],
+        mcts_iterations=params["mcts_iterations"],
+        mcts_max_depth=params["mcts_max_depth"],
+        merge=True,
+        decimate=True,
+        max_ch_vertex=params["max_hull_vertices"],
+        seed=params["seed"],
+    )
+    return [(np.asarray(v, np.float64), np.asarray(f, np.int64)) for v, f in parts]
+
+
+def main() -> None:
+    # CoACD's C++ logger writes to fd 1: keep fd 1 for it (sent to stderr) and the result apart.
+    result_fd = os.dup(1)
+    os.dup2(2, 1)
+    vertices, faces, params = pickle.load(sys.stdin.buffer)
+    try:
+        result: tuple[str, Any] = ("ok", decompose(vertices, faces, params))
+    except Exception as e:  # noqa: BLE001 - any failure is reported to the parent, which falls back
+        result = ("error", f"{type(e).__name__}: {e}")
+    with os.fdopen(result_fd, "wb") as out:
+        pickle.dump(result, out, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,314 @@
+"""Collision geometry: CoACD convex decomposition in worker processes, cached, capped.
+
+Each mesh is decomposed in its own short-lived worker process (a plain Python
+script that imports only numpy and coacd, see ``_coacd_worker.py``): CoACD has
+known crashes in long loops, and a worker that crashes or exceeds the timeout is
+killed without taking the others down. Results are cached on disk keyed by the mesh geometry and the parameters.
+Nearly convex meshes skip CoACD. Every part is capped to ``max_hull_vertices``
+vertices (PhysX's limit is 64) and each object to ``max_hulls`` parts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import pickle
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from cast_sim.errors import ExportError
+from cast_sim.export.options import CoacdOptions, ExportOptions
+from cast_sim.scene import Scene
+
+log = logging.getLogger(__name__)
+
+_CACHE_VERSION = "coacd-v1"
+_MIN_PART_VOLUME = 1e-10  # m^3: slivers below this are dropped (MuJoCo rejects them)
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Decomposition:
+    """The collision parts of one mesh and how they were obtained.
+
+    Attributes:
+        parts: Convex parts in the mesh's frame.
+        method: ``coacd``, ``convex`` (nearly convex, CoACD skipped) or ``hull-fallback``.
+        cached: True when the parts came from the cache (CoACD did not run).
+        seconds: Wall time spent on this mesh (0 for a cache hit).
+        warning: Why CoACD was abandoned, for ``hull-fallback``.
+    """
+
+    parts: tuple[trimesh.Trimesh, ...]
+    method: str
+    cached: bool = False
+    seconds: float = 0.0
+    warning: str | None = None
+
+
+def geometry_only(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh's geometry with vertices merged (texture seams split vertices)."""
+    return trimesh.Trimesh(np.asarray(mesh.vertices, float), np.asarray(mesh.faces), process=True)
+
+
+def _hull(points: np.ndarray) -> trimesh.Trimesh | None:
+    try:
+        h = trimesh.convex.convex_hull(np.asarray(points, float))
+    except Exception:  # noqa: BLE001 - qhull fails on flat/degenerate point sets
+        return None
+    if len(h.faces) < 4 or not h.is_volume or h.volume < _MIN_PART_VOLUME:
+        return None
+    return h
+
+
+def _farthest_points(points: np.ndarray, k: int) -> np.ndarray:
+    centre = points.mean(axis=0)
+    chosen = [int(np.argmax(np.linalg.norm(points - centre, axis=1)))]
+    d = np.linalg.norm(points - points[chosen[0]], axis=1)
+    for _ in range(k - 1):
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
+    return points[chosen]
+
+
+def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None:
+    """Convex hull of ``points`` with at most ``max_vertices`` vertices (None if degenerate).
+
+    Above the cap the hull is rebuilt from a farthest-point subset of its vertices, which
+    keeps the extremities (the subset's hull lies inside the original one).
+    """
+    h = _hull(points)
+    if h is None or len(h.vertices) <= max_vertices:
+        return h
+    return _hull(_farthest_points(np.asarray(h.vertices), max_vertices))
+
+
+def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions) -> list[trimesh.Trimesh]:
+    """Apply both caps: re-hull each part to the vertex cap, then merge down to ``max_hulls``.
+
+    Merging repeatedly joins the smallest part with the neighbour whose joint hull adds the
+    least volume, so thin or tiny pieces disappear first.
+    """
+    capped = [h for p in parts if (h := capped_hull(p.vertices, coacd.max_hull_vertices)) is not None]
+    while len(capped) > coacd.max_hulls:
+        i = int(np.argmin([p.volume for p in capped]))
+        best: tuple[float, int, trimesh.Trimesh] | None = None
+        for j, other in enumerate(capped):
+            if j == i:
+                continue
+            merged = capped_hull(np.vstack([capped[i].vertices, other.vertices]), coacd.max_hull_vertices)
+            if merged is None:
+                continue
+            cost = merged.volume - capped[i].volume - other.volume
+            if best is None or cost < best[0]:
+                best = (cost, j, merged)
+        if best is None:
+            capped.pop(i)
+            continue
+        _, j, merged = best
+        capped = [p for k, p in enumerate(capped) if k not in (i, j)] + [merged]
+    return capped
+
+
+def _cache_key(mesh: trimesh.Trimesh, coacd: CoacdOptions) -> str:
+    h = hashlib.sha256()
+    h.update(_CACHE_VERSION.encode())
+    h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    h.update(json.dumps(coacd.key(), sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _cache_read(path: Path) -> Decomposition | None:
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            n = int(z["n"])
+            method = str(z["method"])
+            parts = tuple(
+                trimesh.Trimesh(z[f"v{k}"], z[f"f{k}"], process=False) for k in range(n)
+            )
+    except Exception as e:  # noqa: BLE001 - a corrupt entry is recomputed
+        log.warning("ignoring unreadable CoACD cache entry %s (%s)", path, e)
+        return None
+    return Decomposition(parts=parts, method=method, cached=True)
+
+
+def _cache_write(path: Path, d: Decomposition) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, Any] = {"n": np.array(len(d.parts)), "method": np.array(d.method)}
+    for k, p in enumerate(d.parts):
+        arrays[f"v{k}"] = np.asarray(p.vertices, np.float64)
+        arrays[f"f{k}"] = np.asarray(p.faces, np.int64)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+_WORKER = Path(__file__).with_name("_coacd_worker.py")
+
+
+def _worker_params(mesh: trimesh.Trimesh, coacd: CoacdOptions) -> dict[str, Any]:
+    params = coacd.key()
+    if params["preprocess_mode"] == "auto":
+        # CoACD's manifold remeshing is the slow part and useless on watertight meshes.
+        params["preprocess_mode"] = "off" if mesh.is_watertight and mesh.is_winding_consistent else "on"
+    return params
+
+
+def _run_one(mesh: trimesh.Trimesh, params: dict[str, Any], timeout_s: float) -> tuple[str, Any, float]:
+    """CoACD on one mesh in a fresh worker process: (status, parts or message, seconds).
+
+    Status is ``ok``, ``error`` (CoACD raised), ``timeout`` (worker killed) or ``crash``.
+    """
+    job = pickle.dumps((np.asarray(mesh.vertices), np.asarray(mesh.faces), params))
+    t0 = time.monotonic()
+    try:
+        proc = subprocess.run(
+            [sys.executable, str(_WORKER)], input=job, capture_output=True, timeout=timeout_s
+        )
+    except subprocess.TimeoutExpired:
+        return "timeout", f"no result after {timeout_s:g} s", time.monotonic() - t0
+    seconds = time.monotonic() - t0
+    if proc.returncode != 0 or not proc.stdout:
+        tail = proc.stderr.decode(errors="replace").strip().splitlines()[-1:] or [""]
+        return "crash", f"worker exit code {proc.returncode} {tail[0]}".strip(), seconds
+    status, payload = pickle.loads(proc.stdout)
+    return status, payload, seconds
+
+
+def decompose_meshes(
+    meshes: Sequence[trimesh.Trimesh],
+    coacd: CoacdOptions = CoacdOptions(),
+    *,
+    jobs: int = 0,
+    cache_dir: Path | None = None,
+    use_cache: bool = True,
+    names: Sequence[str] | None = None,
+    progress: Progress | None = None,
+) -> list[Decomposition]:
+    """Convex parts of every mesh: cache, else convex skip, else CoACD in workers, else hull.
+
+    Args:
+        meshes: Meshes to decompose (any frame; parts come back in the same frame).
+        coacd: Decomposition parameters and caps.
+        jobs: Worker processes (0 = one per core).
+        cache_dir: Cache folder (None = ``$CAST_SIM_CACHE`` or ``~/.cache/cast-sim``).
+        use_cache: Read and write the cache.
+        names: Names used in progress and warning messages (default ``mesh_<i>``).
+        progress: Called with one line per finished mesh.
+
+    Returns:
+        One :class:`Decomposition` per mesh, in order. Failures become ``hull-fallback``
+        with ``warning`` set (and logged); nothing raises for a mesh CoACD cannot handle.
+    """
+    names = list(names) if names is not None else [f"mesh_{i}" for i in range(len(meshes))]
+    cache_root = (Path(cache_dir) if cache_dir is not None else ExportOptions().resolved_cache_dir()) / "coacd"
+    n_workers = jobs if jobs > 0 else max(1, os.cpu_count() or 1)
+    say = progress or (lambda _msg: None)
+
+    results: list[Decomposition | None] = [None] * len(meshes)
+    geoms = [geometry_only(m) for m in meshes]
+    keys = [_cache_key(g, coacd) for g in geoms]
+    todo: list[tuple[int, trimesh.Trimesh, dict[str, Any]]] = []
+    for i, g in enumerate(geoms):
+        t0 = time.monotonic()
+        if use_cache and (hit := _cache_read(cache_root / f"{keys[i]}.npz")) is not None:
+            results[i] = hit
+            say(f"{names[i]}: {len(hit.parts)} part(s) from cache")
+            continue
+        hull = capped_hull(g.vertices, coacd.max_hull_vertices)
+        if hull is None:
+            raise ExportError(
+                f"{names[i]}: mesh is flat or degenerate (expected a solid with a convex hull "
+                "of non-zero volume)"
+            )
+        volume_ratio = g.volume / g.convex_hull.volume if g.is_volume else 0.0
+        if volume_ratio > coacd.convex_volume_ratio:
+            d = Decomposition(parts=(hull,), method="convex", seconds=time.monotonic() - t0)
+            results[i] = d
+            if use_cache:
+                _cache_write(cache_root / f"{keys[i]}.npz", d)
+            say(f"{names[i]}: nearly convex (volume ratio {volume_ratio:.3f}), 1 part")
+            continue
+        todo.append((i, g, _worker_params(g, coacd)))
+
+    def on_done(idx: int, status: str, payload: Any, seconds: float) -> None:
+        parts: list[trimesh.Trimesh] = []
+        if status == "ok":
+            parts = cap_parts([trimesh.Trimesh(v, f, process=True) for v, f in payload], coacd)
+            if not parts:
+                status, payload = "error", "CoACD returned no part with volume"
+        if status == "ok":
+            d = Decomposition(parts=tuple(parts), method="coacd", seconds=seconds)
+            if use_cache:
+                _cache_write(cache_root / f"{keys[idx]}.npz", d)
+            say(f"{names[idx]}: CoACD {len(parts)} part(s) in {seconds:.1f} s")
+        else:
+            hull = capped_hull(geoms[idx].vertices, coacd.max_hull_vertices)
+            assert hull is not None  # checked before queueing
+            msg = f"{names[idx]}: CoACD {status} ({payload}); using the convex hull as collision"
+            log.warning(msg)
+            d = Decomposition(parts=(hull,), method="hull-fallback", seconds=seconds, warning=msg)
+            say(msg)
+        results[idx] = d
+
+    if todo:
+        # Threads only wait on the worker processes; CoACD runs in the processes.
+        with ThreadPoolExecutor(max_workers=min(n_workers, len(todo))) as pool:
+            futures = {pool.submit(_run_one, g, params, coacd.timeout_s): idx for idx, g, params in todo}
+            for fut in as_completed(futures):
+                on_done(futures[fut], *fut.result())
+    return [r for r in results if r is not None]
+
+
+def compute_collision(
+    scene: Scene, options: ExportOptions = ExportOptions(), progress: Progress | None = None
+) -> Scene:
+    """Fill ``collision`` and ``collision_method`` of every object whose ``collision`` is empty.
+
+    Args:
+        scene: The scene (meshes in the object frame).
+        options: Export options (``coacd``, ``jobs``, ``cache_dir``, ``cache``).
+        progress: Called with one line per object.
+
+    Returns:
+        The scene with collision parts; CoACD failures are recorded with
+        ``collision_method="hull-fallback"`` and a scene warning.
+    """
+    todo = [o for o in scene.objects if not o.collision]
+    if not todo:
+        return scene
+    decs = decompose_meshes(
+        [o.mesh for o in todo],
+        options.coacd,
+        jobs=options.resolved_jobs(),
+        cache_dir=options.resolved_cache_dir(),
+        use_cache=options.cache,
+        names=[o.name for o in todo],
+        progress=progress,
+    )
+    by_name = {o.name: d for o, d in zip(todo, decs, strict=True)}
+    objects = []
+    for o in scene.objects:
+        d = by_name.get(o.name)
+        objects.append(o if d is None else replace(o, collision=d.parts, collision_method=d.method))
+    out = scene.with_objects(objects)
+    for d in decs:
+        if d.warning:
+            out = out.with_warning(d.warning)
+    return out

@@ -1,0 +1,118 @@
+"""Options of the export stage (built by the CLI, passed to :func:`cast_sim.export.export`)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cast_sim.errors import InputError
+
+PREPROCESS_MODES = ("auto", "on", "off")
+
+
+@dataclass(frozen=True)
+class CoacdOptions:
+    """Parameters of the CoACD convex decomposition and of the caps applied after it."""
+
+    threshold: float = 0.05
+    """CoACD concavity threshold (smaller = tighter hulls, more parts, slower)."""
+    max_hulls: int = 16
+    """At most this many convex parts per object (CoACD merges down to it; extra parts are merged
+    greedily by least added hull volume)."""
+    max_hull_vertices: int = 64
+    """At most this many vertices per convex part (PhysX refuses hulls above 64 vertices)."""
+    preprocess_mode: str = "auto"
+    """CoACD manifold preprocessing: ``on``, ``off`` (much faster, for meshes that are already
+    manifold) or ``auto`` (``off`` when trimesh finds the mesh watertight, else ``on``)."""
+    preprocess_resolution: int = 50
+    """Voxel resolution of CoACD's manifold preprocessing (only used when preprocessing runs)."""
+    resolution: int = 1000
+    """CoACD sampling resolution for the concavity metric (CoACD's own default is 2000)."""
+    mcts_nodes: int = 10
+    """Children explored per node of CoACD's Monte-Carlo tree search (CoACD default 20)."""
+    mcts_iterations: int = 60
+    """Search iterations of CoACD's Monte-Carlo tree search (CoACD default 150)."""
+    mcts_max_depth: int = 3
+    """Maximum depth of CoACD's Monte-Carlo tree search."""
+    seed: int = 0
+    """Random seed; a fixed seed gives identical parts (and makes the cache meaningful)."""
+    timeout_s: float = 60.0
+    """Seconds one object's decomposition may take before its worker is killed and the convex
+    hull is used instead (with a warning)."""
+    convex_volume_ratio: float = 0.95
+    """Skip CoACD when mesh volume / convex hull volume is above this: the object is nearly
+    convex and its (capped) hull is the collision shape."""
+
+    def __post_init__(self) -> None:
+        if self.preprocess_mode not in PREPROCESS_MODES:
+            raise InputError(
+                None,
+                f"coacd preprocess_mode {self.preprocess_mode!r} is not one of "
+                f"{', '.join(PREPROCESS_MODES)}",
+            )
+        if not 0.0 < self.threshold <= 1.0:
+            raise InputError(None, f"coacd threshold must be in (0, 1], got {self.threshold}")
+        if self.max_hulls < 1:
+            raise InputError(None, f"max_hulls must be at least 1, got {self.max_hulls}")
+        if self.max_hull_vertices < 4:
+            # MuJoCo 4.0.1 crashes on maxhullvert=3 and a 3-D hull needs 4 points anyway.
+            raise InputError(
+                None, f"max_hull_vertices must be at least 4, got {self.max_hull_vertices}"
+            )
+        if self.timeout_s <= 0:
+            raise InputError(None, f"coacd timeout_s must be positive, got {self.timeout_s}")
+
+    def key(self) -> dict[str, Any]:
+        """The parameters that change the parts (what the cache key is built from)."""
+        d = asdict(self)
+        d.pop("timeout_s")
+        return d
+
+
+def default_cache_dir() -> Path:
+    """``$CAST_SIM_CACHE`` when set, else ``~/.cache/cast-sim``."""
+    env = os.environ.get("CAST_SIM_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "cast-sim"
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """Options of the export stage."""
+
+    coacd: CoacdOptions = field(default_factory=CoacdOptions)
+    """Convex decomposition parameters and caps."""
+    jobs: int = 0
+    """Worker processes for CoACD (0 = one per CPU core)."""
+    density: float | None = None
+    """Density in kg/m^3 for every object, overriding the per-label table (None = table)."""
+    friction: float = 0.8
+    """Sliding friction coefficient of every object (and of the floor)."""
+    cache_dir: Path | None = None
+    """Folder of the persistent CoACD cache (None = ``$CAST_SIM_CACHE`` or ``~/.cache/cast-sim``)."""
+    cache: bool = True
+    """Read and write the CoACD cache (False recomputes every decomposition)."""
+    preview: bool = True
+    """Render ``preview.png`` (photo | reconstruction from the ``input`` camera)."""
+    texture_size: int = 512
+    """Side in pixels of each object's baked texture (0 = no texture, per-object colour only)."""
+    floor_size: float = 5.0
+    """Half-extent in metres of the floor in MJCF (visual only: MuJoCo planes are infinite) and
+    of the USD ground collider."""
+
+    def __post_init__(self) -> None:
+        if self.jobs < 0:
+            raise InputError(None, f"jobs must be 0 (all cores) or positive, got {self.jobs}")
+        if self.density is not None and self.density <= 0:
+            raise InputError(None, f"density must be positive (kg/m^3), got {self.density}")
+        if self.friction < 0:
+            raise InputError(None, f"friction must be non-negative, got {self.friction}")
+        if self.texture_size < 0:
+            raise InputError(None, f"texture_size must be >= 0, got {self.texture_size}")
+
+    def resolved_cache_dir(self) -> Path:
+        return Path(self.cache_dir) if self.cache_dir is not None else default_cache_dir()
+
+    def resolved_jobs(self) -> int:
+        return self.jobs if self.jobs > 0 else max(1, os.cpu_count() or 1)
