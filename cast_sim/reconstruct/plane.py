@@ -1,0 +1,316 @@
+"""The support plane (table top or floor) from depth, and the world frame it defines.
+
+The world frame of DESIGN.md: z up along the plane normal, the plane at z = 0, the
+origin on the plane below the centre of the objects, x the camera's viewing
+direction projected on the plane. Camera frame is OpenCV (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from cast_sim.errors import ReconstructError
+
+log = logging.getLogger(__name__)
+
+PIXEL_CENTER = 0.5
+"""Pixel (i, j) is sampled at continuous image coordinates (j + 0.5, i + 0.5), the
+convention of MuJoCo's renderer and of tests/synth.py (principal point W/2, H/2)."""
+
+
+def backproject(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """Camera-frame points of every pixel of a depth map.
+
+    Args:
+        depth: H x W metres along the camera z axis; NaN (or non-positive) = missing.
+        fx: Focal length along x, pixels.
+        fy: Focal length along y, pixels.
+        cx: Principal point x, pixels.
+        cy: Principal point y, pixels.
+
+    Returns:
+        H x W x 3 float64 points in the OpenCV camera frame (x right, y down, z
+        forward), NaN where the depth is missing. Pixel centres are at
+        ``index + PIXEL_CENTER``.
+    """
+    z = np.asarray(depth, dtype=np.float64)
+    if z.ndim != 2:
+        raise ValueError(f"depth must be H x W, got shape {z.shape}")
+    z = np.where(np.isfinite(z) & (z > 0), z, np.nan)
+    h, w = z.shape
+    u = np.arange(w, dtype=np.float64) + PIXEL_CENTER
+    v = np.arange(h, dtype=np.float64) + PIXEL_CENTER
+    x = (u[None, :] - cx) / fx * z
+    y = (v[:, None] - cy) / fy * z
+    return np.stack([x, y, z], axis=-1)
+
+
+@dataclass(frozen=True)
+class PlaneOptions:
+    """Options of :func:`fit_support_plane`."""
+
+    distance_threshold: float = 0.006
+    """RANSAC inlier distance, metres. The final inlier band widens to 3 sigma of the
+    measured residual noise of the fitted plane (at most ``max_threshold_factor`` times
+    this value), so noisy far-away depth still counts as plane."""
+    ransac_n: int = 3
+    """Points per RANSAC hypothesis."""
+    iterations: int = 1000
+    """RANSAC iterations per candidate plane."""
+    min_inlier_fraction: float = 0.15
+    """A plane must explain at least this fraction of the valid points considered
+    (valid depth outside ``exclude``)."""
+    seed: int = 0
+    """Seed of the subsampling and of open3d's RANSAC."""
+    max_points: int = 60000
+    """Points subsampled for RANSAC (inliers are recomputed on the full image)."""
+    max_planes: int = 4
+    """Candidate planes extracted one after another (table, wall, floor, ...)."""
+    max_threshold_factor: float = 4.0
+    """Cap of the noise-adaptive inlier band, as a multiple of ``distance_threshold``."""
+    parallel_deg: float = 15.0
+    """Candidates within this angle of the most upward-facing one count as parallel
+    (table top vs floor); among those the one right below the objects wins."""
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """A plane fitted in the camera frame: points x with ``normal_camera . x = offset_camera``.
+
+    Attributes:
+        normal_camera: Unit normal, oriented towards the camera side (so ``offset_camera < 0``
+            and the camera is at height ``-offset_camera`` above the plane).
+        offset_camera: Plane offset, metres.
+        inliers: H x W bool, pixels whose point lies on the plane.
+        rms: RMS distance of the inliers to the plane, metres.
+        threshold: Inlier band actually used, metres.
+    """
+
+    normal_camera: np.ndarray
+    offset_camera: float
+    inliers: np.ndarray
+    rms: float
+    threshold: float = 0.0
+
+    def signed_distance(self, points_camera: np.ndarray) -> np.ndarray:
+        """Height of camera-frame points above the plane (positive on the camera side)."""
+        return np.asarray(points_camera) @ self.normal_camera - self.offset_camera
+
+
+def fit_support_plane(
+    points_camera: np.ndarray,
+    exclude: np.ndarray | None = None,
+    options: PlaneOptions = PlaneOptions(),
+) -> PlaneFit:
+    """Find the dominant support plane below the objects.
+
+    Candidates are extracted by open3d RANSAC (``segment_plane``) one after another
+    from the valid points outside ``exclude``. The support is chosen among them by
+    gravity: the camera is assumed roughly upright, so the support's normal is the one
+    most opposed to the image-down direction (camera +y); walls and ceilings lose.
+    Among candidates parallel to that one (table top vs floor), the plane the object
+    points (``exclude``) lie right above wins; without object points the one nearest
+    the camera (a table top rather than the floor around it). The winner is refined by least squares
+    (SVD) and its inliers recomputed on the full image.
+
+    Args:
+        points_camera: H x W x 3 camera-frame points (NaN = missing), e.g. from
+            :func:`backproject`.
+        exclude: Optional H x W bool of pixels that are not support (object masks);
+            they are also the object points the support must lie below.
+        options: See :class:`PlaneOptions`.
+
+    Returns:
+        The fitted :class:`PlaneFit`.
+
+    Raises:
+        ReconstructError: Too few valid points, or no plane explains
+            ``min_inlier_fraction`` of them.
+    """
+    pts = np.asarray(points_camera, dtype=np.float64)
+    if pts.ndim != 3 or pts.shape[2] != 3:
+        raise ValueError(f"points_camera must be H x W x 3, got shape {pts.shape}")
+    valid = np.all(np.isfinite(pts), axis=-1)
+    objects = np.zeros(valid.shape, bool)
+    if exclude is not None:
+        exclude = np.asarray(exclude, bool)
+        if exclude.shape != valid.shape:
+            raise ValueError(f"exclude must be {valid.shape}, got {exclude.shape}")
+        objects = exclude & valid
+        valid &= ~exclude
+    idx = np.flatnonzero(valid)
+    n_valid = idx.size
+    if n_valid < max(options.ransac_n, 10):
+        raise ReconstructError(
+            f"support plane: only {n_valid} valid depth points outside the object masks; "
+            "expected a visible table or floor"
+        )
+    rng = np.random.default_rng(options.seed)
+    sample = idx if n_valid <= options.max_points else rng.choice(idx, options.max_points, replace=False)
+    flat = pts.reshape(-1, 3)
+    sample_pts = flat[sample]
+    object_pts = flat[objects.ravel()]
+    if len(object_pts) > 20000:
+        object_pts = object_pts[rng.choice(len(object_pts), 20000, replace=False)]
+
+    candidates = _candidates(sample_pts, options)
+    need = options.min_inlier_fraction * len(sample_pts)
+    big = [c for c in candidates if c[2] >= need]
+    if not big:
+        best = max((c[2] for c in candidates), default=0) / max(len(sample_pts), 1)
+        raise ReconstructError(
+            f"support plane: no plane explains {options.min_inlier_fraction:.0%} of the "
+            f"{n_valid} valid depth points (best {best:.1%} within {options.distance_threshold * 1000:.1f} mm); "
+            "expected a visible table or floor (raise distance_threshold for noisy depth)"
+        )
+    normal, offset = _choose(big, object_pts, options)
+
+    # Refine on the full image: SVD on the inliers, then a noise-adaptive band.
+    thr = options.distance_threshold
+    all_pts = flat[idx]
+    for _ in range(3):
+        dist = all_pts @ normal - offset
+        near = np.abs(dist) <= thr
+        if near.sum() < 3:
+            break
+        normal, offset = _svd_plane(all_pts[near], normal)
+        dist = all_pts @ normal - offset
+        band = np.abs(dist) <= 2.0 * thr
+        sigma = 1.4826 * float(np.median(np.abs(dist[band]))) if band.any() else 0.0
+        thr = float(np.clip(3.0 * sigma, options.distance_threshold,
+                            options.max_threshold_factor * options.distance_threshold))
+    dist = all_pts @ normal - offset
+    on = np.abs(dist) <= thr
+    if on.sum() < options.min_inlier_fraction * n_valid:
+        raise ReconstructError(
+            f"support plane: the refined plane explains only {on.mean():.1%} of the valid depth "
+            f"points; expected at least {options.min_inlier_fraction:.0%}"
+        )
+    inliers = np.zeros(valid.size, bool)
+    inliers[idx[on]] = True
+    rms = float(np.sqrt(np.mean(dist[on] ** 2)))
+    log.debug("support plane n=%s d=%.4f inliers=%d rms=%.4f thr=%.4f", normal, offset, on.sum(), rms, thr)
+    return PlaneFit(
+        normal_camera=normal,
+        offset_camera=float(offset),
+        inliers=inliers.reshape(valid.shape),
+        rms=rms,
+        threshold=thr,
+    )
+
+
+def _candidates(points: np.ndarray, options: PlaneOptions) -> list[tuple[np.ndarray, float, int]]:
+    """Sequential RANSAC: (unit normal towards the camera, offset, inlier count) per plane."""
+    o3d.utility.random.seed(int(options.seed))
+    remaining = points
+    out: list[tuple[np.ndarray, float, int]] = []
+    need = options.min_inlier_fraction * len(points)
+    for _ in range(options.max_planes):
+        if len(remaining) < max(options.ransac_n, need, 10):
+            break
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
+        (a, b, c, d), inl = pcd.segment_plane(
+            distance_threshold=float(options.distance_threshold),
+            ransac_n=int(options.ransac_n),
+            num_iterations=int(options.iterations),
+        )
+        inl = np.asarray(inl, dtype=np.int64)
+        n = np.array([a, b, c], float)
+        norm = np.linalg.norm(n)
+        if norm == 0 or inl.size < options.ransac_n:
+            break
+        n, offset = n / norm, -d / norm  # open3d: a x + b y + c z + d = 0
+        if inl.size >= 3:
+            n, offset = _svd_plane(remaining[inl], n)
+        out.append((n, offset, int(inl.size)))
+        keep = np.ones(len(remaining), bool)
+        keep[inl] = False
+        remaining = remaining[keep]
+    return out
+
+
+def _svd_plane(points: np.ndarray, hint: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane through ``points``, normal oriented like ``hint`` then to the camera."""
+    c = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - c, full_matrices=False)
+    n = vt[-1]
+    if n @ hint < 0:
+        n = -n
+    offset = float(n @ c)
+    if offset > 0:  # camera (the origin) must be on the positive side: -offset > 0
+        n, offset = -n, -offset
+    return n, offset
+
+
+def _choose(
+    candidates: list[tuple[np.ndarray, float, int]], object_pts: np.ndarray, options: PlaneOptions
+) -> tuple[np.ndarray, float]:
+    image_down = np.array([0.0, 1.0, 0.0])
+    upness = [-(n @ image_down) for n, _, _ in candidates]
+    top = candidates[int(np.argmax(upness))][0]
+    cos_par = np.cos(np.radians(options.parallel_deg))
+    group = [c for c in candidates if c[0] @ top >= cos_par]
+    if len(object_pts):
+        below: list[tuple[float, tuple[np.ndarray, float, int]]] = []
+        for c in group:
+            h = object_pts @ c[0] - c[1]
+            if np.mean(h >= -options.distance_threshold) >= 0.9:  # objects rest on or above it
+                below.append((float(np.median(h)), c))
+        if below:
+            return min(below, key=lambda t: t[0])[1][:2]
+    # No object points: a table top seen with the floor around it is the support, so the
+    # plane nearest the camera wins (the objects of interest stand on the highest surface).
+    n, d, _ = max(group, key=lambda c: c[1])
+    return n, d
+
+
+def world_from_camera_for_plane(plane: PlaneFit, object_points_camera: np.ndarray | None) -> np.ndarray:
+    """The world frame defined by the support plane, as a rigid ``world_from_camera``.
+
+    z is the plane normal (up, the camera's side), the plane is z = 0, the origin is
+    the projection on the plane of the centroid of ``object_points_camera`` (or, with
+    no object points, of the point where the optical axis meets the plane, or the
+    camera's foot point when it does not meet it in front), x is the camera's
+    viewing direction projected on the plane (image-up when looking straight down),
+    y = z x x.
+
+    Args:
+        plane: The support plane in the camera frame.
+        object_points_camera: ... x 3 camera-frame object points (NaN rows ignored), or None.
+
+    Returns:
+        4 x 4 rigid transform from the OpenCV camera frame to the world frame.
+    """
+    n = np.asarray(plane.normal_camera, float)
+    n = n / np.linalg.norm(n)
+    d = float(plane.offset_camera)
+    if d > 0:  # keep z on the camera's side whatever the caller passed
+        n, d = -n, -d
+    centre = None
+    if object_points_camera is not None:
+        p = np.asarray(object_points_camera, float).reshape(-1, 3)
+        p = p[np.all(np.isfinite(p), axis=1)]
+        if len(p):
+            centre = p.mean(axis=0)
+    if centre is None:
+        axis = np.array([0.0, 0.0, 1.0])
+        t = d / n[2] if abs(n[2]) > 1e-9 else -1.0
+        centre = t * axis if t > 0 else np.zeros(3)
+    origin = centre - (centre @ n - d) * n
+
+    x = np.array([0.0, 0.0, 1.0]) - n[2] * n
+    if np.linalg.norm(x) < 1e-6:  # looking straight down: forward is the top of the image
+        x = np.array([0.0, -1.0, 0.0]) - (-n[1]) * n
+    x /= np.linalg.norm(x)
+    y = np.cross(n, x)
+    camera_from_world = np.eye(4)
+    camera_from_world[:3, :3] = np.stack([x, y, n], axis=1)
+    camera_from_world[:3, 3] = origin
+    world_from_camera = np.eye(4)
+    world_from_camera[:3, :3] = camera_from_world[:3, :3].T
+    world_from_camera[:3, 3] = -camera_from_world[:3, :3].T @ origin
+    return world_from_camera
