@@ -1,0 +1,541 @@
+"""Procedural tabletop scenes with exact ground truth, settled and rendered in MuJoCo.
+
+A scene is 3 to 7 household objects (:mod:`benchmarks.shapes`, each a set of convex
+pieces) placed without overlap on a textured table, settled in MuJoCo until at rest
+(that resting state is the ground truth), then rendered from a random camera with
+MuJoCo's offscreen renderer: RGB, metric depth, instance masks. Everything is
+deterministic from the seed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+import cv2  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+
+from benchmarks import shapes  # noqa: E402
+from cast_sim.errors import CastSimError  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+# MuJoCo's camera looks along its -z axis with y up; OpenCV looks along +z with y down.
+# Right-multiplying a MuJoCo camera pose by this gives the OpenCV pose (same centre).
+MUJOCO_FROM_OPENCV_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+class SceneGenerationError(CastSimError):
+    """No valid scene could be generated for a seed within the allowed attempts."""
+
+
+@dataclass(frozen=True)
+class SceneOptions:
+    """How to generate a benchmark scene."""
+
+    width: int = 640
+    """Image width in pixels."""
+    height: int = 480
+    """Image height in pixels."""
+    fovy_deg: float = 45.0
+    """Vertical field of view of the camera, degrees."""
+    min_objects: int = 3
+    """Fewest objects in a scene (a stack counts as two)."""
+    max_objects: int = 7
+    """Most objects in a scene (a stack counts as two)."""
+    stack_probability: float = 0.5
+    """Chance that each placement unit is a stack rather than a single object."""
+    elevation_deg: tuple[float, float] = (25.0, 60.0)
+    """Range of the camera elevation above the table, degrees."""
+    table_half_size: float = 1.5
+    """Half the side of the square table top, metres."""
+    settle_max_s: float = 4.0
+    """Longest settling simulation before the scene is rejected as still moving, seconds."""
+    rest_speed: float = 2e-3
+    """Every body slower than this (m/s, and rad/s x 0.05 m) counts as at rest."""
+    min_visible_pixels: int = 150
+    """Each object must show at least this many pixels, or another camera is drawn."""
+    max_attempts: int = 8
+    """Layouts (and cameras per layout) tried before giving up on a seed."""
+    timestep: float = 0.002
+    """MuJoCo timestep of the settling simulation, seconds."""
+
+
+@dataclass(frozen=True)
+class GTObject:
+    """One ground-truth object.
+
+    Attributes:
+        name: Unique slug (``mug_2``), the suffix being ``mask_id``.
+        label: Shape family (``mug``).
+        mask_id: Id in the instance masks.
+        mesh: Visual mesh (union of the pieces) in the object frame.
+        pieces: Convex collision pieces in the object frame.
+        world_from_object: Pose at rest.
+        rgba: Colour used in the rendering.
+        density: Density used in the settling simulation, kg/m^3.
+        visible_pixels: How many pixels of the mask show it.
+    """
+
+    name: str
+    label: str
+    mask_id: int
+    mesh: trimesh.Trimesh
+    pieces: tuple[trimesh.Trimesh, ...]
+    world_from_object: np.ndarray
+    rgba: tuple[float, float, float, float]
+    density: float
+    visible_pixels: int = 0
+
+
+@dataclass(frozen=True)
+class GTScene:
+    """A rendered scene with its ground truth.
+
+    Attributes:
+        seed: The seed it was generated from.
+        rgb: H x W x 3 uint8.
+        depth: H x W float32 metric depth along the OpenCV camera z axis; NaN = no hit.
+        masks: H x W uint16 instance ids (0 = table/background).
+        intrinsics: ``{fx, fy, cx, cy, width, height}`` (OpenCV, pixel centres at integers).
+        world_from_camera: 4x4 OpenCV camera pose in the MuJoCo world (z up, table at z = 0).
+        objects: The objects, ``mask_id`` = index + 1.
+        relations: ``{"parent", "child"}`` for each stack as built (before settling).
+        settle_time: Simulated seconds until everything was at rest.
+        attempts: Layouts tried.
+        timings: Wall seconds per phase (build, settle, render).
+    """
+
+    seed: int
+    rgb: np.ndarray
+    depth: np.ndarray
+    masks: np.ndarray
+    intrinsics: dict[str, float]
+    world_from_camera: np.ndarray
+    objects: tuple[GTObject, ...]
+    relations: tuple[dict[str, str], ...] = ()
+    settle_time: float = 0.0
+    attempts: int = 1
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the intrinsic matrix
+        k = self.intrinsics
+        return np.array([[k["fx"], 0.0, k["cx"]], [0.0, k["fy"], k["cy"]], [0.0, 0.0, 1.0]])
+
+    def camera_from_object(self, obj: GTObject) -> np.ndarray:
+        return np.linalg.inv(self.world_from_camera) @ obj.world_from_object
+
+
+# ------------------------------------------------------------------------- layout
+
+
+@dataclass(frozen=True)
+class _Placed:
+    shape: shapes.Shape
+    world_from_object: np.ndarray
+    parent: int | None  # index of the supporting object in a stack
+
+
+def _yaw(theta: float, xyz: tuple[float, float, float]) -> np.ndarray:
+    m = trimesh.transformations.rotation_matrix(theta, [0, 0, 1])
+    m[:3, 3] = xyz
+    return m
+
+
+def _layout(rng: np.random.Generator, opts: SceneOptions) -> list[_Placed]:
+    """Objects placed without overlap, a few millimetres above their support."""
+    target = int(rng.integers(opts.min_objects, opts.max_objects + 1))
+    units: list[list[shapes.Shape]] = []
+    count = 0
+    while count < target:
+        if target - count >= 2 and rng.random() < opts.stack_probability:
+            bottom_name, top_name = shapes.STACKS[rng.choice(sorted(shapes.STACKS))]
+            bottom = shapes.SINGLES[bottom_name](rng)
+            if top_name == "box":
+                top = shapes.small_box(rng, bottom.support_radius)
+            else:
+                top = shapes.SINGLES[top_name](rng)
+            if top.footprint_radius > bottom.support_radius * 1.2:
+                continue
+            units.append([bottom, top])
+            count += 2
+        else:
+            units.append([shapes.SINGLES[rng.choice(sorted(shapes.SINGLES))](rng)])
+            count += 1
+    placed: list[_Placed] = []
+    centres: list[tuple[np.ndarray, float]] = []
+    half = 0.10 + 0.035 * count
+    for unit in units:
+        radius = max(s.footprint_radius for s in unit)
+        for _ in range(200):
+            xy = rng.uniform(-half, half, 2)
+            if all(np.linalg.norm(xy - c) > radius + r + 0.012 for c, r in centres):
+                break
+        else:
+            half *= 1.15
+            continue
+        centres.append((xy, radius))
+        bottom = unit[0]
+        placed.append(_Placed(bottom, _yaw(rng.uniform(0, 2 * np.pi), (xy[0], xy[1], 0.002)), None))
+        if len(unit) == 2:
+            top = unit[1]
+            slack = max(0.0, bottom.support_radius - top.footprint_radius) * 0.5
+            off = rng.uniform(-slack, slack, 2) if slack > 0 else np.zeros(2)
+            z = 0.002 + float(bottom.support_height) + 0.003
+            placed.append(_Placed(top, _yaw(rng.uniform(0, 2 * np.pi), (xy[0] + off[0], xy[1] + off[1], z)),
+                                  len(placed) - 1))
+    return placed
+
+
+# ------------------------------------------------------------------------- MuJoCo model
+
+
+def _random_rgba(rng: np.random.Generator) -> tuple[float, float, float, float]:
+    hsv = np.array([[[rng.uniform(0, 180), rng.uniform(40, 220), rng.uniform(70, 235)]]], np.uint8)
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0] / 255.0
+    return (float(rgb[0]), float(rgb[1]), float(rgb[2]), 1.0)
+
+
+def _wood_texture(rng: np.random.Generator, size: int = 256) -> bytes:
+    """A procedural wood-grain image: warped bands of two random browns.
+
+    Integer frequencies keep it tileable, so the repeats on the table show no seam.
+    """
+    y, x = np.mgrid[0:size, 0:size] / size
+    warp = sum(rng.uniform(0.005, 0.03) * np.sin(2 * np.pi * (int(rng.integers(1, 4)) * y + rng.uniform(0, 1)))
+               for _ in range(3))
+    grain = 0.5 + 0.5 * np.sin(2 * np.pi * int(rng.integers(6, 16)) * (x + warp))
+    grain = grain ** rng.uniform(1.0, 3.0)
+    c1 = np.array(_random_rgba(rng)[:3]) * 0.6 + np.array([0.45, 0.3, 0.15]) * 0.4
+    c2 = c1 * rng.uniform(0.5, 0.8)
+    img = c1[None, None] * (1 - grain[..., None]) + c2[None, None] * grain[..., None]
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8).tobytes()
+
+
+def _build_spec(placed: list[_Placed], rgba: list[tuple[float, ...]], densities: list[float],
+                rng: np.random.Generator, opts: SceneOptions) -> mujoco.MjSpec:
+    spec = mujoco.MjSpec()
+    spec.modelname = "benchmark_scene"
+    spec.option.timestep = opts.timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.visual.global_.offwidth = opts.width
+    spec.visual.global_.offheight = opts.height
+    spec.visual.quality.shadowsize = 4096
+    spec.visual.map.znear = 0.005
+    spec.visual.map.zfar = 20.0
+    spec.stat.extent = 1.0
+    spec.visual.headlight.ambient = [0.25, 0.25, 0.25]
+    spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
+
+    tex = spec.add_texture(name="table", type=mujoco.mjtTexture.mjTEXTURE_2D)
+    kind = rng.choice(["checker", "gradient", "flat", "wood", "wood"])
+    c1, c2 = _random_rgba(rng)[:3], _random_rgba(rng)[:3]
+    if kind == "wood":
+        tex.width = tex.height = 256
+        tex.nchannel = 3
+        tex.data = _wood_texture(rng)
+    else:
+        tex.builtin = {"checker": mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                       "gradient": mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                       "flat": mujoco.mjtBuiltin.mjBUILTIN_FLAT}[kind]
+        tex.width = tex.height = 256
+        tex.rgb1, tex.rgb2 = c1, c2
+    mat = spec.add_material(name="table")
+    textures = [""] * int(mujoco.mjtTextureRole.mjNTEXROLE)
+    textures[int(mujoco.mjtTextureRole.mjTEXROLE_RGB)] = "table"
+    mat.textures = textures
+    repeat = float(rng.uniform(0.8, 1.6) if kind == "wood" else rng.uniform(2, 8))
+    mat.texrepeat = [repeat, repeat]
+    mat.texuniform = True
+    mat.reflectance = 0.0
+
+    world = spec.worldbody
+    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE,
+                   size=[opts.table_half_size, opts.table_half_size, 0.01], material="table",
+                   friction=[0.8, 0.005, 0.0001])
+    azim = rng.uniform(0, 2 * np.pi)
+    light_dir = np.array([np.cos(azim) * 0.5, np.sin(azim) * 0.5, -1.0])
+    # A spot light high above: its shadow map covers the objects at full resolution,
+    # which a directional light's clip box over the whole table does not.
+    world.add_light(name="lamp", type=mujoco.mjtLightType.mjLIGHT_SPOT, castshadow=True,
+                    pos=(-light_dir * 2.5).tolist(), dir=(light_dir / np.linalg.norm(light_dir)).tolist(),
+                    cutoff=70.0, exponent=2.0, attenuation=[1.0, 0.0, 0.0],
+                    diffuse=[0.75, 0.75, 0.75], ambient=[0.15, 0.15, 0.15], specular=[0.2, 0.2, 0.2])
+
+    for i, p in enumerate(placed):
+        body = world.add_body(name=f"obj{i}", pos=p.world_from_object[:3, 3].tolist())
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, p.world_from_object[:3, :3].flatten())
+        body.quat = quat.tolist()
+        body.add_freejoint()
+        for k, piece in enumerate(p.shape.pieces):
+            mesh = spec.add_mesh(name=f"obj{i}_p{k}")
+            mesh.uservert = piece.vertices.astype(np.float32).flatten().tolist()
+            mesh.userface = piece.faces.astype(np.int32).flatten().tolist()
+            body.add_geom(name=f"obj{i}_g{k}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"obj{i}_p{k}",
+                          rgba=list(rgba[i]), density=densities[i], friction=[0.8, 0.005, 0.0001])
+    return spec
+
+
+def _body_pose(data: mujoco.MjData, body_id: int) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = data.xmat[body_id].reshape(3, 3)
+    m[:3, 3] = data.xpos[body_id]
+    return m
+
+
+def _settle(model: mujoco.MjModel, data: mujoco.MjData, opts: SceneOptions) -> float | None:
+    """Step until every body is at rest; the simulated time, or None if it never rests."""
+    check_every = max(1, int(0.05 / model.opt.timestep))
+    steps = int(opts.settle_max_s / model.opt.timestep)
+    # At rest means slow at every check over a 0.5 s window: a body balancing on an
+    # edge is slow at first too, but not for long.
+    calm_needed, calm = 10, 0
+    for step in range(1, steps + 1):
+        mujoco.mj_step(model, data)
+        if step % check_every == 0:
+            v = data.qvel.reshape(-1, 6)
+            slow = np.all(np.linalg.norm(v[:, :3], axis=1) < opts.rest_speed) and np.all(
+                np.linalg.norm(v[:, 3:], axis=1) * 0.05 < opts.rest_speed
+            )
+            calm = calm + 1 if slow else 0
+            if calm >= calm_needed and data.time > 0.5:
+                return float(data.time)
+    return None
+
+
+# ------------------------------------------------------------------------- camera
+
+
+def _camera_pose(rng: np.random.Generator, meshes: list[trimesh.Trimesh],
+                 opts: SceneOptions) -> np.ndarray:
+    """OpenCV ``world_from_camera`` looking at the objects from a random direction."""
+    pts = np.concatenate([m.vertices for m in meshes])
+    lo, hi = pts.min(0), pts.max(0)
+    target = (lo + hi) / 2
+    radius = float(np.linalg.norm(hi - lo) / 2)
+    aspect = opts.width / opts.height
+    half_fov = np.radians(opts.fovy_deg) / 2
+    half_fov = min(half_fov, np.arctan(np.tan(half_fov) * aspect))
+    dist = radius / np.sin(half_fov) * rng.uniform(0.85, 1.05)
+    el = np.radians(rng.uniform(*opts.elevation_deg))
+    az = rng.uniform(0, 2 * np.pi)
+    eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    m = np.eye(4)
+    m[:3, :3] = np.stack([x, y, z], axis=1)
+    m[:3, 3] = eye
+    return m
+
+
+def intrinsics_from_fovy(width: int, height: int, fovy_deg: float) -> dict[str, float]:
+    """Pinhole intrinsics of a MuJoCo camera (square pixels, centred principal point).
+
+    OpenCV puts pixel centres at integer coordinates, so the image centre is at
+    ``(width - 1) / 2``.
+    """
+    fy = (height / 2.0) / np.tan(np.radians(fovy_deg) / 2.0)
+    return {"fx": float(fy), "fy": float(fy), "cx": (width - 1) / 2.0, "cy": (height - 1) / 2.0,
+            "width": int(width), "height": int(height)}
+
+
+def _render(model: mujoco.MjModel, data: mujoco.MjData, body_of_object: dict[int, int],
+            opts: SceneOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    renderer = mujoco.Renderer(model, opts.height, opts.width)
+    try:
+        renderer.update_scene(data, camera="view")
+        rgb = renderer.render().copy()
+        renderer.enable_depth_rendering()
+        renderer.update_scene(data, camera="view")
+        depth = renderer.render().astype(np.float32).copy()
+        renderer.disable_depth_rendering()
+        renderer.enable_segmentation_rendering()
+        renderer.update_scene(data, camera="view")
+        seg = renderer.render().copy()
+        renderer.disable_segmentation_rendering()
+    finally:
+        renderer.close()
+    # The renderer's depth is already metric distance along the view axis (verified by
+    # the back-projection test); past the far plane nothing was hit.
+    depth[depth >= model.vis.map.zfar * model.stat.extent * 0.999] = np.nan
+    masks = np.zeros(seg.shape[:2], np.uint16)
+    geom = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] >= 0)
+    body = np.full(model.ngeom, -1)
+    body[:] = model.geom_bodyid
+    lut = np.zeros(model.nbody, np.uint16)
+    for mask_id, body_id in body_of_object.items():
+        lut[body_id] = mask_id
+    masks[geom] = lut[body[seg[..., 0][geom]]]
+    return rgb, depth, masks
+
+
+# ------------------------------------------------------------------------- entry point
+
+
+def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
+    """Generate, settle and render one scene.
+
+    Args:
+        seed: Seed of everything random (layout, shapes, colours, texture, camera).
+        options: Generation options.
+
+    Returns:
+        The rendered scene with its ground truth.
+
+    Raises:
+        SceneGenerationError: No layout settled (or no camera saw every object) within
+            ``options.max_attempts``.
+    """
+    import time
+
+    opts = options or SceneOptions()
+    rng = np.random.default_rng(seed)
+    timings = {"build": 0.0, "settle": 0.0, "render": 0.0}
+    for attempt in range(1, opts.max_attempts + 1):
+        t0 = time.perf_counter()
+        placed = _layout(rng, opts)
+        rgba = [_random_rgba(rng) for _ in placed]
+        densities = [float(rng.uniform(400, 900)) for _ in placed]
+        spec = _build_spec(placed, rgba, densities, rng, opts)
+        spec.worldbody.add_camera(name="view", fovy=opts.fovy_deg)
+        model = spec.compile()
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        t1 = time.perf_counter()
+        settle_time = _settle(model, data, opts)
+        t2 = time.perf_counter()
+        timings["build"] += t1 - t0
+        timings["settle"] += t2 - t1
+        body_ids = [model.body(f"obj{i}").id for i in range(len(placed))]
+        poses = [_body_pose(data, b) for b in body_ids]
+        if settle_time is None:
+            log.info("seed %d attempt %d: still moving after %.1f s", seed, attempt, opts.settle_max_s)
+            continue
+        fell = [i for i, m in enumerate(poses) if m[2, 3] < -0.01 or np.abs(m[:2, 3]).max() > opts.table_half_size]
+        lost = [i for i, p in enumerate(placed) if p.parent is not None and poses[i][2, 3] < 0.004]
+        if fell or lost:
+            log.info("seed %d attempt %d: objects fell (%s) or slid off their stack (%s)", seed, attempt, fell, lost)
+            continue
+        world_meshes = [p.shape.union().apply_transform(m) for p, m in zip(placed, poses)]
+        intr = intrinsics_from_fovy(opts.width, opts.height, opts.fovy_deg)
+        for _ in range(opts.max_attempts):
+            world_from_camera = _camera_pose(rng, world_meshes, opts)
+            # OpenCV -> MuJoCo camera frame at the edge: MuJoCo looks along -z with y up.
+            world_from_mjcam = world_from_camera @ MUJOCO_FROM_OPENCV_CAMERA
+            cam_id = model.camera("view").id
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, world_from_mjcam[:3, :3].flatten())
+            model.cam_pos[cam_id] = world_from_mjcam[:3, 3]
+            model.cam_quat[cam_id] = quat
+            mujoco.mj_forward(model, data)
+            t3 = time.perf_counter()
+            rgb, depth, masks = _render(model, data, {i + 1: b for i, b in enumerate(body_ids)}, opts)
+            timings["render"] += time.perf_counter() - t3
+            counts = np.bincount(masks.ravel(), minlength=len(placed) + 1)[1:]
+            if counts.min() >= opts.min_visible_pixels:
+                break
+        else:
+            log.info("seed %d attempt %d: no camera saw every object", seed, attempt)
+            continue
+        objects = []
+        for i, p in enumerate(placed):
+            mask_id = i + 1
+            objects.append(GTObject(
+                name=f"{p.shape.label}_{mask_id}", label=p.shape.label, mask_id=mask_id,
+                mesh=world_meshes[i].copy().apply_transform(np.linalg.inv(poses[i])),
+                pieces=p.shape.pieces, world_from_object=poses[i], rgba=rgba[i],
+                density=densities[i], visible_pixels=int(counts[i]),
+            ))
+        relations = tuple({"parent": objects[p.parent].name, "child": objects[i].name, "kind": "support",
+                           "detail": "stack"} for i, p in enumerate(placed) if p.parent is not None)
+        return GTScene(seed=seed, rgb=rgb, depth=depth, masks=masks, intrinsics=intr,
+                       world_from_camera=world_from_camera, objects=tuple(objects), relations=relations,
+                       settle_time=settle_time, attempts=attempt,
+                       timings={k: round(v, 4) for k, v in timings.items()})
+    raise SceneGenerationError(
+        f"seed {seed}: no layout came to rest with every object visible in {opts.max_attempts} attempts; "
+        "try another seed or raise SceneOptions.max_attempts"
+    )
+
+
+# ------------------------------------------------------------------------- files
+
+
+def write_scene(scene: GTScene, out_dir: str | Path, *, pieces: bool = False) -> Path:
+    """Write a scene as the inputs cast-sim takes plus its ground truth.
+
+    Writes ``rgb.png``, ``depth.png`` (uint16 millimetres, 0 = missing), ``masks.png``
+    (uint16 labels), ``intrinsics.json``, ``labels.json``, ``ground_truth.json`` and
+    ``meshes/<name>.obj`` (object frame); with ``pieces`` also the convex collision
+    pieces as ``meshes/<name>/piece_<k>.obj``.
+
+    Args:
+        scene: The scene.
+        out_dir: Folder to write (created).
+        pieces: Also write the convex pieces.
+
+    Returns:
+        The folder.
+    """
+    out = Path(out_dir)
+    (out / "meshes").mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out / "rgb.png"), cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
+    depth_mm = np.nan_to_num(scene.depth * 1000.0, nan=0.0)
+    cv2.imwrite(str(out / "depth.png"), np.clip(np.round(depth_mm), 0, 65535).astype(np.uint16))
+    cv2.imwrite(str(out / "masks.png"), scene.masks.astype(np.uint16))
+    (out / "intrinsics.json").write_text(json.dumps(scene.intrinsics, indent=2) + "\n")
+    labels = {str(o.mask_id): o.label for o in scene.objects}
+    (out / "labels.json").write_text(json.dumps(labels, indent=2) + "\n")
+    objects: list[dict[str, Any]] = []
+    for o in scene.objects:
+        mesh_path = f"meshes/{o.name}.obj"
+        o.mesh.export(out / mesh_path)
+        entry: dict[str, Any] = {
+            "name": o.name, "label": o.label, "mask_id": o.mask_id, "mesh": mesh_path,
+            "world_from_object": np.round(o.world_from_object, 7).tolist(),
+            "camera_from_object": np.round(scene.camera_from_object(o), 7).tolist(),
+            "rgba": [round(c, 4) for c in o.rgba], "density": round(o.density, 2),
+            "visible_pixels": o.visible_pixels,
+        }
+        if pieces:
+            (out / "meshes" / o.name).mkdir(exist_ok=True)
+            entry["pieces"] = []
+            for k, piece in enumerate(o.pieces):
+                rel = f"meshes/{o.name}/piece_{k}.obj"
+                piece.export(out / rel)
+                entry["pieces"].append(rel)
+        objects.append(entry)
+    gt = {
+        "seed": scene.seed,
+        "conventions": "metres; world z up with the table at z = 0; camera frame OpenCV "
+                       "(x right, y down, z forward); object frame origin at the bottom centre, z up",
+        "camera": {**scene.intrinsics, "world_from_camera": np.round(scene.world_from_camera, 7).tolist()},
+        "objects": objects,
+        "relations": list(scene.relations),
+        "settle_time": scene.settle_time,
+    }
+    (out / "ground_truth.json").write_text(json.dumps(gt, indent=2) + "\n")
+    return out
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
+    """Camera-frame points (N x 3) of the valid depth pixels (inside ``mask`` if given)."""
+    v, u = np.nonzero(np.isfinite(depth) & (depth > 0) & (True if mask is None else mask))
+    z = depth[v, u].astype(float)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.column_stack([x, y, z])
