@@ -1,0 +1,165 @@
+"""Settle an exported scene's ``scene.xml`` in MuJoCo and measure how each object moves."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from cast_sim.errors import ValidationError
+from cast_sim.scene import Scene
+from cast_sim.validate.motion import MotionTracker, PoseCallback, bounding_radius, stable_fraction
+from cast_sim.validate.report import Contact, EngineReport, ValidateOptions
+
+log = logging.getLogger(__name__)
+
+FLOOR = "floor"
+KEYFRAME = "initial"
+
+
+def _load_model(scene_dir: Path, scene: Scene) -> mujoco.MjModel:
+    xml = scene_dir / scene.files.get("mjcf", "scene.xml")
+    if not xml.is_file():
+        raise ValidationError(f"{xml}: no MJCF here; export the scene first (cast-sim export)")
+    try:
+        return mujoco.MjModel.from_xml_path(str(xml))
+    except ValueError as e:
+        raise ValidationError(f"{xml}: MuJoCo cannot load it ({e})") from None
+
+
+def _body_name(model: mujoco.MjModel, geom_id: int) -> str:
+    body = int(model.geom_bodyid[geom_id])
+    if body == 0:
+        # Anything fixed to the world (the floor plane, a fixed table) counts as the floor.
+        return FLOOR
+    return model.body(body).name
+
+
+def initial_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[Contact, ...]:
+    """The body pairs in contact after ``mj_forward``, with the deepest overlap of each pair."""
+    deepest: dict[tuple[str, str], float] = {}
+    for k in range(data.ncon):
+        c = data.contact[k]
+        a, b = sorted((_body_name(model, c.geom1), _body_name(model, c.geom2)))
+        depth = max(0.0, -float(c.dist))
+        deepest[(a, b)] = max(deepest.get((a, b), 0.0), depth)
+    return tuple(Contact(a, b, d) for (a, b), d in sorted(deepest.items()))
+
+
+def _world_from_body(data: mujoco.MjData, body_id: int) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = data.xmat[body_id].reshape(3, 3)
+    m[:3, 3] = data.xpos[body_id]
+    return m
+
+
+def settle_mujoco(
+    scene_dir: Path,
+    scene: Scene,
+    options: ValidateOptions = ValidateOptions(),
+    on_poses: PoseCallback | None = None,
+) -> EngineReport:
+    """Load ``scene.xml``, reset to keyframe ``initial`` and step for ``options.seconds``.
+
+    Args:
+        scene_dir: The exported scene folder.
+        scene: The scene loaded from it (its ``world_from_object`` poses are the reference).
+        options: Tolerances, duration, rest threshold and logging rate.
+        on_poses: Called with ``(sim_time, {name: world_from_object})`` every
+            ``options.log_every`` simulated seconds (and at t = 0 and at the end).
+
+    Returns:
+        The MuJoCo :class:`EngineReport`.
+
+    Raises:
+        ValidationError: ``scene.xml`` is missing or does not load, or lacks an object's body.
+    """
+    start = time.perf_counter()
+    scene_dir = Path(scene_dir)
+    model = _load_model(scene_dir, scene)
+    data = mujoco.MjData(model)
+    names = scene.names
+    body_names = {model.body(i).name for i in range(model.nbody)}
+    missing = [n for n in names if n not in body_names]
+    if missing:
+        raise ValidationError(
+            f"{scene_dir / 'scene.xml'}: no body for object(s) {', '.join(missing)}; bodies are: "
+            f"{', '.join(sorted(body_names - {'world'})) or '(none)'}"
+        )
+    body_ids = [model.body(n).id for n in names]
+
+    key_names = [model.key(i).name for i in range(model.nkey)]
+    if KEYFRAME in key_names:
+        mujoco.mj_resetDataKeyframe(model, data, model.key(KEYFRAME).id)
+    else:
+        log.warning("scene.xml has no keyframe %r (keyframes: %s); starting from the default pose",
+                    KEYFRAME, ", ".join(key_names) or "none")
+        mujoco.mj_resetData(model, data)
+    mujoco.mj_forward(model, data)
+    contacts = initial_contacts(model, data)
+
+    reference = {o.name: o.world_from_object for o in scene.objects}
+    for name, bid in zip(names, body_ids):
+        offset = np.linalg.norm(_world_from_body(data, bid)[:3, 3] - reference[name][:3, 3])
+        if offset > 1e-3:
+            log.warning("mujoco: %s starts %.1f mm from its scene.json pose", name, offset * 1000)
+
+    dt = float(model.opt.timestep)
+    steps = max(1, int(round(options.seconds / dt)))
+    log_stride = max(1, int(round(options.log_every / dt)))
+    radii = [bounding_radius(o.mesh) for o in scene.objects]
+    tracker = MotionTracker(names, radii, options.rest_speed)
+    velocity = np.zeros(6)
+    linear = np.zeros(len(names))
+    angular = np.zeros(len(names))
+
+    def poses() -> dict[str, np.ndarray]:
+        return {n: _world_from_body(data, b) for n, b in zip(names, body_ids)}
+
+    def measure() -> None:
+        for i, bid in enumerate(body_ids):
+            # mjOBJ_BODY: velocity of the centre of mass (xipos), rotation part first.
+            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, bid, velocity, 0)
+            angular[i] = np.linalg.norm(velocity[:3])
+            linear[i] = np.linalg.norm(velocity[3:])
+
+    if on_poses is not None:
+        on_poses(0.0, poses())
+    for step in range(1, steps + 1):
+        mujoco.mj_step(model, data)
+        measure()
+        tracker.update(float(data.time), linear, angular)
+        if on_poses is not None and (step % log_stride == 0 or step == steps):
+            on_poses(float(data.time), poses())
+
+    kinetic = np.zeros(len(names))
+    for i, bid in enumerate(body_ids):
+        # Local (inertial-frame) velocity so that the diagonal body_inertia applies directly.
+        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, bid, velocity, 1)
+        w, v = velocity[:3], velocity[3:]
+        kinetic[i] = 0.5 * model.body_mass[bid] * v @ v + 0.5 * w @ (model.body_inertia[bid] * w)
+
+    final = poses()
+    objects = tracker.results(reference, final, kinetic, options.translation_tol, options.rotation_tol_deg)
+    warnings = 0
+    for k in range(int(mujoco.mjtWarning.mjNWARNING)):
+        count = int(data.warning[k].number)
+        if count:
+            log.warning("mujoco: %s raised %d time(s)", mujoco.mjtWarning(k).name, count)
+            warnings += count
+    return EngineReport(
+        engine="mujoco",
+        stable_fraction=stable_fraction(objects),
+        max_penetration=max((c.penetration for c in contacts), default=0.0),
+        contacts=contacts,
+        warnings=warnings,
+        seconds=time.perf_counter() - start,
+        sim_seconds=steps * dt,
+        objects=objects,
+        final_world_from_object=final,
+        translation_tol=options.translation_tol,
+        rotation_tol_deg=options.rotation_tol_deg,
+    )

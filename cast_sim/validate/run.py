@@ -1,0 +1,183 @@
+"""The validation stage: settle an exported folder in each engine, write the reports.
+
+Also ``cast-sim view``: open the folder's Rerun recording.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+from cast_sim.errors import ValidationError
+from cast_sim.scene import load, save
+from cast_sim.validate.motion import PoseCallback
+from cast_sim.validate.mujoco_settle import settle_mujoco
+from cast_sim.validate.pybullet_settle import settle_pybullet
+from cast_sim.validate.report import ENGINES, EngineReport, StabilityReport, ValidateOptions
+
+log = logging.getLogger(__name__)
+
+REPORT_FILE = "report.json"
+RECORDING_FILE = "settle.rrd"
+
+_SETTLE = {"mujoco": settle_mujoco, "pybullet": settle_pybullet}
+
+
+def _recording_path(scene_dir: Path, rerun: Path) -> Path:
+    rerun = Path(rerun)
+    # A bare file name belongs inside the scene folder; anything with a folder is taken as given.
+    return scene_dir / rerun if rerun.parent == Path(".") and not rerun.is_absolute() else rerun
+
+
+def validate(
+    scene_dir: str | Path,
+    options: ValidateOptions = ValidateOptions(),
+    progress: Callable[[str], None] | None = None,
+) -> StabilityReport:
+    """Settle an exported scene folder in each engine and score every object's stability.
+
+    Writes ``report.json``, updates ``scene.json`` (``validation`` and
+    ``timings["validate"]``), writes the Rerun recording when ``options.rerun`` is set,
+    and refreshes ``preview.png`` with the MuJoCo-settled poses when the exporter
+    provides ``write_preview``.
+
+    Args:
+        scene_dir: A folder written by ``cast-sim export``.
+        options: Engines, duration, tolerances, recording.
+        progress: Called with a short message as each engine starts.
+
+    Returns:
+        The :class:`StabilityReport`.
+
+    Raises:
+        ValidationError: An unknown engine, a missing file, or an engine that cannot load
+            the scene.
+        SceneFormatError: ``scene.json`` cannot be read.
+    """
+    say = progress or (lambda _message: None)
+    scene_dir = Path(scene_dir)
+    bad = [e for e in options.engines if e not in ENGINES]
+    if bad or not options.engines:
+        raise ValidationError(
+            f"engines {', '.join(options.engines) or '(none)'}: expected one or more of {', '.join(ENGINES)}"
+        )
+    if options.seconds <= 0:
+        raise ValidationError(f"seconds must be > 0, got {options.seconds}")
+    start = time.perf_counter()
+    scene = load(scene_dir)
+    engines = tuple(dict.fromkeys(options.engines))
+
+    recording = None
+    if options.rerun is not None:
+        from cast_sim.validate.recording import SettleRecording
+
+        recording = SettleRecording(_recording_path(scene_dir, options.rerun), scene, engines)
+
+    reports: dict[str, EngineReport] = {}
+    for engine in engines:
+        say(f"{engine}: settling {len(scene.objects)} object(s) for {options.seconds:g} s")
+        on_poses: PoseCallback | None = None
+        if recording is not None:
+            on_poses = lambda t, poses, engine=engine: recording.record(engine, t, poses)  # noqa: E731
+        report = _SETTLE[engine](scene_dir, scene, options, on_poses=on_poses)
+        for name in report.unstable:
+            o = next(x for x in report.objects if x.name == name)
+            log.warning("%s: %s is unstable (moved %.1f mm, turned %.1f deg)", engine, name,
+                        o.translation_drift * 1000, o.rotation_drift_deg)
+        if report.max_penetration > options.translation_tol:
+            log.warning("%s: bodies start %.1f mm inside each other", engine, report.max_penetration * 1000)
+        reports[engine] = report
+
+    result = StabilityReport(
+        engines=reports,
+        tolerances={"translation": options.translation_tol, "rotation_deg": options.rotation_tol_deg},
+    )
+    if recording is not None:
+        path = recording.close()
+        say(f"rerun recording: {path}")
+
+    doc = result.to_json()
+    tmp = scene_dir / (REPORT_FILE + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    os.replace(tmp, scene_dir / REPORT_FILE)
+    files = dict(scene.files)
+    if recording is not None:
+        try:
+            files["rerun"] = str(recording.path.resolve().relative_to(scene_dir.resolve()))
+        except ValueError:
+            pass  # written outside the scene folder: not one of its files
+    scene = replace(scene, validation=doc, files=files).with_timing("validate", time.perf_counter() - start)
+    save(scene, scene_dir, meshes=False)
+
+    if "mujoco" in reports:
+        _refresh_preview(scene_dir, scene, reports["mujoco"])
+    return result
+
+
+def _refresh_preview(scene_dir: Path, scene, mujoco_report: EngineReport) -> None:
+    try:
+        from cast_sim.export import write_preview
+    except (ImportError, AttributeError) as e:
+        log.info("preview not refreshed with the settled poses: cast_sim.export.write_preview unavailable (%s)", e)
+        return
+    try:
+        write_preview(scene_dir, scene, settled_world_from_object=mujoco_report.final_world_from_object)
+    except Exception as e:  # noqa: BLE001 - a preview must never fail the validation
+        log.warning("preview.png not refreshed with the settled poses: %s", e)
+
+
+def find_recording(scene_dir: str | Path) -> Path:
+    """``settle.rrd`` in the scene folder, else the newest ``.rrd`` there.
+
+    Raises:
+        ValidationError: The folder holds no recording.
+    """
+    scene_dir = Path(scene_dir)
+    default = scene_dir / RECORDING_FILE
+    if default.is_file():
+        return default
+    found = sorted(scene_dir.glob("*.rrd"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise ValidationError(
+            f"{scene_dir}: no .rrd recording here; make one with "
+            f"`cast-sim validate {scene_dir} --rerun {RECORDING_FILE}`"
+        )
+    return found[-1]
+
+
+class NoDisplayError(ValidationError):
+    """The Rerun viewer cannot open a window here; the message says how to view the file."""
+
+
+def _rerun_executable() -> str | None:
+    beside = Path(sys.executable).with_name("rerun")
+    return str(beside) if beside.is_file() else shutil.which("rerun")
+
+
+def view(scene_dir: str | Path) -> None:
+    """Open the scene folder's Rerun recording in the Rerun viewer (a separate process).
+
+    Raises:
+        ValidationError: No recording in the folder, or no ``rerun`` executable.
+        NoDisplayError: No display (neither ``DISPLAY`` nor ``WAYLAND_DISPLAY`` is set).
+    """
+    path = find_recording(scene_dir)
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise NoDisplayError(
+            f"no display here to open the Rerun viewer on {path}. Copy the file to a machine with a "
+            f"display and run `rerun {path.name}`, or serve it to a browser from here with "
+            f"`rerun --serve-web {path}` and open the printed address (forward the port over ssh)"
+        )
+    exe = _rerun_executable()
+    if exe is None:
+        raise ValidationError("the `rerun` viewer executable is not installed; pip install rerun-sdk")
+    log.info("opening %s in the Rerun viewer", path)
+    subprocess.Popen([exe, str(path)], start_new_session=True)  # noqa: S603 - our own file, no shell
