@@ -175,9 +175,11 @@ class StabilityReport:
 
 def rotation_angle_deg(a_rotation: np.ndarray, b_rotation: np.ndarray) -> float:
     """Geodesic angle between two 3x3 rotations, degrees."""
-    relative = np.asarray(a_rotation, float).T @ np.asarray(b_rotation, float)
-    cos = (np.trace(relative) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    r = np.asarray(a_rotation, float).T @ np.asarray(b_rotation, float)
+    # atan2 of the skew and symmetric parts stays accurate near 0 deg, where arccos does not.
+    sin = np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2.0
+    cos = (np.trace(r) - 1.0) / 2.0
+    return float(np.degrees(np.arctan2(sin, cos)))
 
 
 def judge(
