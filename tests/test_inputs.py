@@ -16,7 +16,9 @@ from cast_sim.reconstruct.inputs import load_inputs
 H, W = 40, 60
 
 
-def _photo(tmp_path: Path, name: str = "photo.png", mode: str = "RGB", exif: Image.Exif | None = None) -> Path:
+def _photo(
+    tmp_path: Path, name: str = "photo.png", mode: str = "RGB", exif: Image.Exif | None = None
+) -> Path:
     a = np.full((H, W, 3), 60, np.uint8)
     a[:10, :20] = 250  # a bright top-left block shows where orientation moved the image
     img = Image.fromarray(a)
@@ -88,8 +90,11 @@ def test_exif_orientation_and_35mm_focal(tmp_path, name):
 def test_exif_focal_length_and_focal_plane_resolution(tmp_path):
     exif = Image.Exif()
     exif.get_ifd(ExifTags.IFD.Exif).update(
-        {ExifTags.Base.FocalLength: 4.0, ExifTags.Base.FocalPlaneXResolution: 25.0,
-         ExifTags.Base.FocalPlaneResolutionUnit: 4}  # 25 px per mm
+        {
+            ExifTags.Base.FocalLength: 4.0,
+            ExifTags.Base.FocalPlaneXResolution: 25.0,
+            ExifTags.Base.FocalPlaneResolutionUnit: 4,
+        }  # 25 px per mm
     )
     inp = load_inputs(_photo(tmp_path, "photo.jpg", exif=exif))
     assert inp.intrinsics_source == "exif"
@@ -115,7 +120,9 @@ def test_depth_npy_float_metres_missing_values(tmp_path):
     d = np.full((H, W), 0.8, np.float64)
     d[0, :3] = [0.0, np.nan, np.inf]
     np.save(tmp_path / "d.npy", d)
-    inp = load_inputs(_photo(tmp_path), depth=tmp_path / "d.npy", depth_scale=5.0)  # floats ignore scale
+    inp = load_inputs(
+        _photo(tmp_path), depth=tmp_path / "d.npy", depth_scale=5.0
+    )  # floats ignore scale
     assert np.isnan(inp.depth[0, :3]).all()
     assert np.nanmax(inp.depth) == pytest.approx(0.8)
 
@@ -140,7 +147,9 @@ def test_depth_of_another_size_is_resized_with_a_warning(tmp_path):
     inp = load_inputs(_photo(tmp_path), depth=tmp_path / "d.npy")
     assert inp.depth.shape == (H, W)
     assert np.isnan(inp.depth[:2, :2]).all() and np.isfinite(inp.depth[2:, 2:]).all()
-    np.testing.assert_array_equal(inp.depth[::2, ::2][1:, 1:], small[1:, 1:])  # nearest: no new values
+    np.testing.assert_array_equal(
+        inp.depth[::2, ::2][1:, 1:], small[1:, 1:]
+    )  # nearest: no new values
     assert any("resized" in w for w in inp.warnings)
 
 
@@ -152,7 +161,9 @@ def test_intrinsics_json_and_scaling(tmp_path):
     inp = load_inputs(_photo(tmp_path), intrinsics=path)
     assert (inp.fx, inp.fy, inp.cx, inp.cy, inp.intrinsics_source) == (50, 52, 29.5, 19.5, "file")
     assert inp.warnings == ()
-    big = _save_json(tmp_path / "k2.json", {"fx": 100, "fy": 100, "cx": 60, "cy": 40, "width": 120, "height": 80})
+    big = _save_json(
+        tmp_path / "k2.json", {"fx": 100, "fy": 100, "cx": 60, "cy": 40, "width": 120, "height": 80}
+    )
     inp = load_inputs(_photo(tmp_path), intrinsics=big)
     assert (inp.fx, inp.fy, inp.cx, inp.cy) == (50, 50, 30, 20)
     assert any("scaled" in w for w in inp.warnings)
@@ -191,7 +202,9 @@ def test_folder_of_binary_masks_in_name_order_with_overlap(tmp_path):
     Image.fromarray(b).save(folder / "b_plate.png")
     Image.fromarray(a).save(folder / "a_mug.png")
     (folder / "notes.txt").write_text("ignored")
-    inp = load_inputs(_photo(tmp_path), masks=folder, labels=_save_json(tmp_path / "l.json", ["mug", "plate"]))
+    inp = load_inputs(
+        _photo(tmp_path), masks=folder, labels=_save_json(tmp_path / "l.json", ["mug", "plate"])
+    )
     assert inp.mask_ids == [1, 2] and inp.masks[5, 5] == 1 and inp.masks[25, 25] == 2
     assert inp.masks[15, 15] == 2  # overlap goes to the later file
     assert any("overlaps" in w and "b_plate.png" in w for w in inp.warnings)

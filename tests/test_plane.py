@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import synth
 import trimesh
 
-import synth
 from cast_sim.errors import ReconstructError
 from cast_sim.reconstruct.plane import (
     PlaneOptions,
@@ -42,7 +42,9 @@ def _rolled(world_from_camera: np.ndarray, roll_deg: float) -> np.ndarray:
 
 def _scene(world_from_camera, noise, extra=(), **kw):
     meshes = _boxes() + list(extra)
-    r = synth.render(meshes, [(200, 40, 40)] * len(meshes), world_from_camera, width=160, height=120, **kw)
+    r = synth.render(
+        meshes, [(200, 40, 40)] * len(meshes), world_from_camera, width=160, height=120, **kw
+    )
     rng = np.random.default_rng(0)
     depth = r.depth * (1.0 + noise * rng.standard_normal(r.depth.shape))
     points = backproject(depth, r.K[0, 0], r.K[1, 1], r.K[0, 2], r.K[1, 2])
@@ -111,7 +113,9 @@ def test_table_preferred_over_the_floor_around_it():
     r, points, objects = _scene(wfc, 0.002, extra=[floor], plane_size=0.8)
     assert np.mean(r.masks == 4) > np.mean((r.masks == 0) & np.isfinite(r.depth))  # floor is larger
     for exclude in (objects, None):
-        _check(fit_support_plane(points, exclude=exclude), wfc, points, objects, exclude is not None)
+        _check(
+            fit_support_plane(points, exclude=exclude), wfc, points, objects, exclude is not None
+        )
 
 
 def test_noisy_depth_widens_the_inlier_band():
@@ -181,26 +185,31 @@ def test_world_frame_without_object_points_uses_the_optical_axis():
     est = world_from_camera_for_plane(fit, None)
     assert is_rigid(est)
     # The optical axis hits the plane at the look-at target: that is the origin.
-    hit = est[:3, :3] @ (fit.offset_camera / fit.normal_camera[2] * np.array([0, 0, 1.0])) + est[:3, 3]
+    hit = (
+        est[:3, :3] @ (fit.offset_camera / fit.normal_camera[2] * np.array([0, 0, 1.0]))
+        + est[:3, 3]
+    )
     np.testing.assert_allclose(hit, 0.0, atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(est[:3, 3]), 0.9, atol=0.003)
 
 
 def test_world_frame_looking_straight_down_and_at_the_horizon():
-    down = PlaneFit_like(np.array([0.0, 0.0, -1.0]), -1.2)
+    down = _plane_fit(np.array([0.0, 0.0, -1.0]), -1.2)
     est = world_from_camera_for_plane(down, None)
     assert is_rigid(est)
     np.testing.assert_allclose(est[:3, 3], [0, 0, 1.2], atol=1e-12)
     np.testing.assert_allclose(est[:3, 1] @ [1, 0, 0], -1.0, atol=1e-12)  # image-down points back
     # Optical axis parallel to the plane (camera looks at the horizon): foot point origin.
-    level = PlaneFit_like(np.array([0.0, -1.0, 0.0]), -0.5)
+    level = _plane_fit(np.array([0.0, -1.0, 0.0]), -0.5)
     est = world_from_camera_for_plane(level, None)
     assert is_rigid(est)
     np.testing.assert_allclose(est[:3, 3], [0, 0, 0.5], atol=1e-12)
     np.testing.assert_allclose(est[:3, 2], [1, 0, 0], atol=1e-12)
 
 
-def PlaneFit_like(normal: np.ndarray, offset: float):  # noqa: N802 - reads like the class
+def _plane_fit(normal: np.ndarray, offset: float):
     from cast_sim.reconstruct.plane import PlaneFit
 
-    return PlaneFit(normal_camera=normal, offset_camera=offset, inliers=np.zeros((2, 2), bool), rms=0.0)
+    return PlaneFit(
+        normal_camera=normal, offset_camera=offset, inliers=np.zeros((2, 2), bool), rms=0.0
+    )

@@ -180,7 +180,8 @@ def _check_file(path: Path, extensions: tuple[str, ...], what: str) -> str:
     ext = path.suffix.lower()
     if ext not in extensions:
         raise InputError(
-            path, f"unsupported {what} file type {ext or '(none)'!r}; supported: {', '.join(extensions)}"
+            path,
+            f"unsupported {what} file type {ext or '(none)'!r}; supported: {', '.join(extensions)}",
         )
     return ext
 
@@ -228,7 +229,9 @@ def _load_photo(path: Path, warn: Any) -> tuple[np.ndarray, float | None]:
     rgb = _to_rgb8(oriented)
     if rgb.shape[0] < 2 or rgb.shape[1] < 2:
         raise InputError(path, f"photo is {_size(rgb.shape[:2])} pixels; expected at least 2x2")
-    focal = _exif_focal_px(exif, raw_size, (rgb.shape[0], rgb.shape[1]), path, warn) if exif else None
+    focal = (
+        _exif_focal_px(exif, raw_size, (rgb.shape[0], rgb.shape[1]), path, warn) if exif else None
+    )
     return rgb, focal
 
 
@@ -289,11 +292,13 @@ def _positive(value: Any) -> float | None:
 # --------------------------------------------------------------------------- depth
 
 
-def _load_depth(
-    path: Path, depth_scale: float, shape: tuple[int, int], warn: Any
-) -> np.ndarray:
-    if not (isinstance(depth_scale, (int, float)) and math.isfinite(depth_scale) and depth_scale > 0):
-        raise InputError(None, f"depth scale must be a positive number of metres per unit, got {depth_scale!r}")
+def _load_depth(path: Path, depth_scale: float, shape: tuple[int, int], warn: Any) -> np.ndarray:
+    if not (
+        isinstance(depth_scale, (int, float)) and math.isfinite(depth_scale) and depth_scale > 0
+    ):
+        raise InputError(
+            None, f"depth scale must be a positive number of metres per unit, got {depth_scale!r}"
+        )
     ext = _check_file(path, DEPTH_EXTENSIONS, "depth")
     if ext == ".png":
         img = _open_image(path, "depth")
@@ -319,7 +324,9 @@ def _load_depth(
         raw = _read_exr(path)
     raw = np.where(np.isfinite(raw), raw, np.nan)
     if np.any(raw < 0):
-        raise InputError(path, f"depth has negative values (min {np.nanmin(raw):.4g}); expected distances >= 0")
+        raise InputError(
+            path, f"depth has negative values (min {np.nanmin(raw):.4g}); expected distances >= 0"
+        )
     raw[raw == 0] = np.nan
     if not np.any(np.isfinite(raw)):
         raise InputError(path, "depth has no valid value (all 0, NaN or inf)")
@@ -329,9 +336,16 @@ def _load_depth(
             raise InputError(
                 path,
                 f"depth is {_size(depth.shape)} but the photo is {_size(shape)}: the aspect "
-                "ratios differ; expected the same size or a scaled copy",
+                "ratios differ; expected the same size or a scaled copy"
+                + (
+                    " (was the photo rotated by its EXIF orientation?)"
+                    if depth.shape == shape[::-1]
+                    else ""
+                ),
             )
-        warn(f"{path}: depth is {_size(depth.shape)}, resized to the photo's {_size(shape)} (nearest neighbour)")
+        warn(
+            f"{path}: depth is {_size(depth.shape)}, resized to the photo's {_size(shape)} (nearest neighbour)"
+        )
         depth = _resize_nearest(depth, shape)
     return depth
 
@@ -372,7 +386,9 @@ def _read_exr(path: Path) -> np.ndarray:
     else:
         reason = "OpenCV could not decode it (corrupt, or this OpenCV build has no OpenEXR support)"
     if arr is None:
-        raise InputError(path, f"cannot read EXR depth: {reason}; convert it to .npy (float metres)")
+        raise InputError(
+            path, f"cannot read EXR depth: {reason}; convert it to .npy (float metres)"
+        )
     if arr.ndim == 3:
         arr = arr[..., 0]  # single-channel depth stored as R (or Y) plane
     return arr.astype(np.float64)
@@ -407,12 +423,16 @@ def _resolve_intrinsics(
         except (TypeError, ValueError):
             fov_f = math.nan
         if not (math.isfinite(fov_f) and 1.0 < fov_f < 179.0):
-            raise InputError(None, f"field of view must be in (1, 179) degrees (horizontal), got {fov!r}")
+            raise InputError(
+                None, f"field of view must be in (1, 179) degrees (horizontal), got {fov!r}"
+            )
         f = width / 2.0 / math.tan(math.radians(fov_f) / 2.0)
         return f, f, width / 2.0, height / 2.0, "fov"
     if exif_focal is not None:
         return exif_focal, exif_focal, width / 2.0, height / 2.0, "exif"
-    warn(f"no intrinsics, field of view or EXIF focal length: assuming a {DEFAULT_FOV_DEG:g} deg horizontal field of view")
+    warn(
+        f"no intrinsics, field of view or EXIF focal length: assuming a {DEFAULT_FOV_DEG:g} deg horizontal field of view"
+    )
     f = width / 2.0 / math.tan(math.radians(DEFAULT_FOV_DEG) / 2.0)
     return f, f, width / 2.0, height / 2.0, "default"
 
@@ -446,7 +466,9 @@ def _load_intrinsics(
             raise InputError(where, f"intrinsics {k} = {v!r} is not a finite number; {expected}")
         vals[k] = float(v)
     if ("width" in vals) != ("height" in vals):
-        raise InputError(where, "intrinsics give only one of width/height; expected both or neither")
+        raise InputError(
+            where, "intrinsics give only one of width/height; expected both or neither"
+        )
     fx, fy, cx, cy = vals["fx"], vals["fy"], vals["cx"], vals["cy"]
     if "width" in vals:
         w0, h0 = vals["width"], vals["height"]
@@ -461,7 +483,9 @@ def _load_intrinsics(
                 )
             sx, sy = width / w0, height / h0
             fx, cx, fy, cy = fx * sx, cx * sx, fy * sy, cy * sy
-            warn(f"{where or 'intrinsics'}: given for {w0:g}x{h0:g}, scaled to the photo's {width}x{height}")
+            warn(
+                f"{where or 'intrinsics'}: given for {w0:g}x{h0:g}, scaled to the photo's {width}x{height}"
+            )
     if fx <= 0 or fy <= 0:
         raise InputError(where, f"intrinsics fx, fy must be > 0, got fx={fx:g}, fy={fy:g}")
     if not (0.0 <= cx <= width and 0.0 <= cy <= height):
@@ -486,7 +510,9 @@ def _load_masks(path: Path, shape: tuple[int, int], warn: Any) -> np.ndarray:
         else:
             labels = _masks_from_array(path, _load_array(path, ("masks", "labels"), "masks"), warn)
         if labels.shape != shape:
-            raise InputError(path, f"masks are {_size(labels.shape)} but the photo is {_size(shape)}")
+            raise InputError(
+                path, f"masks are {_size(labels.shape)} but the photo is {_size(shape)}"
+            )
     if not np.any(labels):
         raise InputError(path, "masks contain no object (every pixel is 0 = background)")
     return labels
@@ -507,14 +533,18 @@ def _label_png(path: Path) -> np.ndarray:
             )
         arr = chans[..., 0].astype(np.int64)
     else:
-        raise InputError(path, f"masks PNG has mode {img.mode!r}; expected an 8 or 16 bit label PNG")
+        raise InputError(
+            path, f"masks PNG has mode {img.mode!r}; expected an 8 or 16 bit label PNG"
+        )
     return _check_ids(path, arr)
 
 
 def _check_ids(path: Path, arr: np.ndarray) -> np.ndarray:
     lo, hi = int(arr.min()), int(arr.max())
     if lo < 0 or hi > _MAX_LABEL_ID:
-        raise InputError(path, f"mask ids span [{lo}, {hi}]; expected 0 (background) to {_MAX_LABEL_ID}")
+        raise InputError(
+            path, f"mask ids span [{lo}, {hi}]; expected 0 (background) to {_MAX_LABEL_ID}"
+        )
     return arr.astype(np.uint16)
 
 
@@ -529,7 +559,9 @@ def _binary(a: np.ndarray) -> np.ndarray:
 
 def _masks_from_array(path: Path, arr: np.ndarray, warn: Any) -> np.ndarray:
     if arr.dtype != bool and not np.issubdtype(arr.dtype, np.number):
-        raise InputError(path, f"masks array has dtype {arr.dtype}; expected integer labels or booleans")
+        raise InputError(
+            path, f"masks array has dtype {arr.dtype}; expected integer labels or booleans"
+        )
     if arr.ndim == 2:
         if arr.dtype == bool:
             return arr.astype(np.uint16)
@@ -539,14 +571,20 @@ def _masks_from_array(path: Path, arr: np.ndarray, warn: Any) -> np.ndarray:
     if arr.ndim == 3:
         if arr.shape[0] > _MAX_LABEL_ID:
             raise InputError(path, f"masks stack has {arr.shape[0]} masks; at most {_MAX_LABEL_ID}")
-        return _stack_to_labels([_binary(m) for m in arr], [f"mask {i}" for i in range(len(arr))], path, warn)
-    raise InputError(path, f"masks array has shape {arr.shape}; expected H x W labels or N x H x W binary masks")
+        return _stack_to_labels(
+            [_binary(m) for m in arr], [f"mask {i}" for i in range(len(arr))], path, warn
+        )
+    raise InputError(
+        path, f"masks array has shape {arr.shape}; expected H x W labels or N x H x W binary masks"
+    )
 
 
 def _masks_from_folder(folder: Path, shape: tuple[int, int], warn: Any) -> np.ndarray:
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() == ".png")
     if not files:
-        raise InputError(folder, "masks folder holds no .png file; expected one binary PNG per object")
+        raise InputError(
+            folder, "masks folder holds no .png file; expected one binary PNG per object"
+        )
     if len(files) > _MAX_LABEL_ID:
         raise InputError(folder, f"masks folder holds {len(files)} masks; at most {_MAX_LABEL_ID}")
     binaries = []
@@ -559,7 +597,9 @@ def _masks_from_folder(folder: Path, shape: tuple[int, int], warn: Any) -> np.nd
     return _stack_to_labels(binaries, [f.name for f in files], folder, warn)
 
 
-def _stack_to_labels(binaries: list[np.ndarray], names: list[str], path: Path, warn: Any) -> np.ndarray:
+def _stack_to_labels(
+    binaries: list[np.ndarray], names: list[str], path: Path, warn: Any
+) -> np.ndarray:
     labels = np.zeros(binaries[0].shape, np.uint16)
     for k, (b, name) in enumerate(zip(binaries, names, strict=True), start=1):
         if not b.any():
@@ -567,7 +607,9 @@ def _stack_to_labels(binaries: list[np.ndarray], names: list[str], path: Path, w
             continue
         overlap = int(np.count_nonzero(b & (labels > 0)))
         if overlap:
-            warn(f"{path}: {name} (id {k}) overlaps earlier masks on {overlap} pixels; they go to id {k}")
+            warn(
+                f"{path}: {name} (id {k}) overlaps earlier masks on {overlap} pixels; they go to id {k}"
+            )
         labels[b] = k
     return labels
 
@@ -591,15 +633,14 @@ def _load_labels(
     if isinstance(data, list):
         data = {i: v for i, v in enumerate(data, start=1)}
     if not isinstance(data, Mapping):
-        raise InputError(where, f'labels JSON is a {type(data).__name__}; expected {{"1": "mug", ...}}')
+        raise InputError(
+            where, f'labels JSON is a {type(data).__name__}; expected {{"1": "mug", ...}}'
+        )
     out: dict[int, str] = {}
     for k, v in data.items():
-        try:
-            if isinstance(k, bool):
-                raise ValueError
-            key = int(k)
-        except (TypeError, ValueError):
-            raise InputError(where, f"label key {k!r} is not a mask id (an integer)") from None
+        key = _as_id(k)
+        if key is None:
+            raise InputError(where, f"label key {k!r} is not a mask id (an integer)")
         if not isinstance(v, str) or not v.strip():
             raise InputError(where, f"label of id {key} is {v!r}; expected non-empty text")
         out[key] = v.strip()
@@ -607,7 +648,7 @@ def _load_labels(
         if out:
             raise InputError(where, "labels given without masks; labels name mask ids")
         return out
-    present = set(int(i) for i in np.unique(masks) if i != 0)
+    present = {int(i) for i in np.unique(masks) if i != 0}
     unknown = sorted(set(out) - present)
     if unknown:
         raise InputError(
@@ -615,3 +656,13 @@ def _load_labels(
             f"labels refer to mask ids {unknown} that are not in the masks (ids present: {sorted(present)})",
         )
     return out
+
+
+def _as_id(key: Any) -> int | None:
+    if isinstance(key, bool):
+        return None
+    if isinstance(key, int):
+        return key
+    if isinstance(key, str) and key.strip().lstrip("+-").isdigit():
+        return int(key)
+    return None

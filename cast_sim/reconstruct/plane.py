@@ -150,7 +150,9 @@ def fit_support_plane(
             "expected a visible table or floor"
         )
     rng = np.random.default_rng(options.seed)
-    sample = idx if n_valid <= options.max_points else rng.choice(idx, options.max_points, replace=False)
+    sample = (
+        idx if n_valid <= options.max_points else rng.choice(idx, options.max_points, replace=False)
+    )
     flat = pts.reshape(-1, 3)
     sample_pts = flat[sample]
     object_pts = flat[objects.ravel()]
@@ -181,8 +183,13 @@ def fit_support_plane(
         dist = all_pts @ normal - offset
         band = np.abs(dist) <= 2.0 * thr
         sigma = 1.4826 * float(np.median(np.abs(dist[band]))) if band.any() else 0.0
-        thr = float(np.clip(3.0 * sigma, options.distance_threshold,
-                            options.max_threshold_factor * options.distance_threshold))
+        thr = float(
+            np.clip(
+                3.0 * sigma,
+                options.distance_threshold,
+                options.max_threshold_factor * options.distance_threshold,
+            )
+        )
     dist = all_pts @ normal - offset
     on = np.abs(dist) <= thr
     if on.sum() < options.min_inlier_fraction * n_valid:
@@ -193,7 +200,9 @@ def fit_support_plane(
     inliers = np.zeros(valid.size, bool)
     inliers[idx[on]] = True
     rms = float(np.sqrt(np.mean(dist[on] ** 2)))
-    log.debug("support plane n=%s d=%.4f inliers=%d rms=%.4f thr=%.4f", normal, offset, on.sum(), rms, thr)
+    log.debug(
+        "support plane n=%s d=%.4f inliers=%d rms=%.4f thr=%.4f", normal, offset, on.sum(), rms, thr
+    )
     return PlaneFit(
         normal_camera=normal,
         offset_camera=float(offset),
@@ -236,8 +245,10 @@ def _candidates(points: np.ndarray, options: PlaneOptions) -> list[tuple[np.ndar
 def _svd_plane(points: np.ndarray, hint: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares plane through ``points``, normal oriented like ``hint`` then to the camera."""
     c = points.mean(axis=0)
-    _, _, vt = np.linalg.svd(points - c, full_matrices=False)
-    n = vt[-1]
+    q = points - c
+    # Smallest right singular vector of q, via the 3 x 3 scatter (no N x 3 U factor).
+    _, vecs = np.linalg.eigh(q.T @ q)
+    n = vecs[:, 0]
     if n @ hint < 0:
         n = -n
     offset = float(n @ c)
@@ -268,7 +279,9 @@ def _choose(
     return n, d
 
 
-def world_from_camera_for_plane(plane: PlaneFit, object_points_camera: np.ndarray | None) -> np.ndarray:
+def world_from_camera_for_plane(
+    plane: PlaneFit, object_points_camera: np.ndarray | None
+) -> np.ndarray:
     """The world frame defined by the support plane, as a rigid ``world_from_camera``.
 
     z is the plane normal (up, the camera's side), the plane is z = 0, the origin is
