@@ -26,6 +26,7 @@ import trimesh  # noqa: E402
 
 from benchmarks import shapes  # noqa: E402
 from cast_sim.errors import CastSimError  # noqa: E402
+from cast_sim.reconstruct.plane import PIXEL_CENTER  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -345,11 +346,11 @@ def _camera_pose(rng: np.random.Generator, meshes: list[trimesh.Trimesh],
 def intrinsics_from_fovy(width: int, height: int, fovy_deg: float) -> dict[str, float]:
     """Pinhole intrinsics of a MuJoCo camera (square pixels, centred principal point).
 
-    OpenCV puts pixel centres at integer coordinates, so the image centre is at
-    ``(width - 1) / 2``.
+    cast-sim puts the centre of pixel ``(u, v)`` at ``(u + 0.5, v + 0.5)``
+    (``cast_sim.reconstruct.plane.PIXEL_CENTER``), so the image centre is ``width / 2``.
     """
     fy = (height / 2.0) / np.tan(np.radians(fovy_deg) / 2.0)
-    return {"fx": float(fy), "fy": float(fy), "cx": (width - 1) / 2.0, "cy": (height - 1) / 2.0,
+    return {"fx": float(fy), "fy": float(fy), "cx": width / 2.0, "cy": height / 2.0,
             "width": int(width), "height": int(height)}
 
 
@@ -533,9 +534,12 @@ def write_scene(scene: GTScene, out_dir: str | Path, *, pieces: bool = False) ->
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
-    """Camera-frame points (N x 3) of the valid depth pixels (inside ``mask`` if given)."""
+    """Camera-frame points (N x 3) of the valid depth pixels (inside ``mask`` if given).
+
+    Pixel centres at ``index + PIXEL_CENTER``, as everywhere in cast-sim.
+    """
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0) & (True if mask is None else mask))
     z = depth[v, u].astype(float)
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
+    x = (u + PIXEL_CENTER - K[0, 2]) * z / K[0, 0]
+    y = (v + PIXEL_CENTER - K[1, 2]) * z / K[1, 1]
     return np.column_stack([x, y, z])

@@ -1,0 +1,305 @@
+"""Fidelity and physics metrics of an exported scene against the ground truth.
+
+Everything here is independent of cast-sim's validator: the exported files
+(``scene.json``, ``scene.xml``, ``urdf/*.urdf``) are loaded and settled by short
+MuJoCo and PyBullet loops of our own. Only the stability verdict itself is shared
+(:func:`cast_sim.validate.report.judge`) so the benchmark and cast-sim's report agree
+on what "stable" means.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import mujoco
+import numpy as np
+import trimesh
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from benchmarks.scenes import GTScene
+from cast_sim.validate.report import judge
+
+
+@dataclass(frozen=True)
+class MetricOptions:
+    """Thresholds and sample counts of the metrics."""
+
+    fscore_threshold: float = 0.01
+    """Distance under which a surface point counts as matched, metres."""
+    samples_per_object: int = 3000
+    """Surface points sampled per mesh for Chamfer and F-score."""
+    mask_iou_found: float = 0.5
+    """Mask IoU above which a matched object counts as found."""
+    settle_seconds: float = 2.0
+    """Simulated time of the drift test, seconds."""
+    translation_tol: float = 0.01
+    """Stable when the object moved less than this, metres."""
+    rotation_tol_deg: float = 5.0
+    """Stable when the object turned less than this, degrees."""
+    seed: int = 0
+    """Seed of the surface sampling."""
+
+
+# ------------------------------------------------------------------------- geometry
+
+
+def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int = 0) -> np.ndarray:
+    """``count`` points uniformly on the surface (area-weighted, seeded)."""
+    points, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(points, float)
+
+
+def chamfer_fscore(a: np.ndarray, b: np.ndarray, threshold: float = 0.01) -> tuple[float, float]:
+    """Chamfer distance (mean of the two directed mean distances) and F-score.
+
+    Args:
+        a: N x 3 points (e.g. the prediction).
+        b: M x 3 points (e.g. the ground truth).
+        threshold: F-score distance threshold, metres.
+
+    Returns:
+        ``(chamfer_m, fscore)``; F-score is the harmonic mean of the fraction of ``a``
+        within ``threshold`` of ``b`` (precision) and of ``b`` within it of ``a`` (recall).
+    """
+    if len(a) == 0 or len(b) == 0:
+        return float("inf"), 0.0
+    d_ab, _ = cKDTree(b).query(a)
+    d_ba, _ = cKDTree(a).query(b)
+    chamfer = 0.5 * (float(d_ab.mean()) + float(d_ba.mean()))
+    precision, recall = float((d_ab < threshold).mean()), float((d_ba < threshold).mean())
+    f = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+    return chamfer, f
+
+
+def box_iou(a_min: np.ndarray, a_max: np.ndarray, b_min: np.ndarray, b_max: np.ndarray) -> float:
+    """IoU of two axis-aligned 3D boxes given by their corners."""
+    lo, hi = np.maximum(a_min, b_min), np.minimum(a_max, b_max)
+    inter = float(np.prod(np.clip(hi - lo, 0, None)))
+    va, vb = float(np.prod(np.asarray(a_max) - a_min)), float(np.prod(np.asarray(b_max) - b_min))
+    union = va + vb - inter
+    return inter / union if union > 0 else 0.0
+
+
+def match_masks(gt: np.ndarray, pred: np.ndarray) -> list[tuple[int, int, float]]:
+    """Hungarian matching of instance masks by IoU.
+
+    Returns:
+        ``(gt_id, pred_id, iou)`` for every matched pair with IoU > 0.
+    """
+    gt_ids = [int(i) for i in np.unique(gt) if i]
+    pred_ids = [int(i) for i in np.unique(pred) if i]
+    if not gt_ids or not pred_ids:
+        return []
+    iou = np.zeros((len(gt_ids), len(pred_ids)))
+    for r, g in enumerate(gt_ids):
+        gm = gt == g
+        for c, p in enumerate(pred_ids):
+            pm = pred == p
+            union = np.count_nonzero(gm | pm)
+            iou[r, c] = np.count_nonzero(gm & pm) / union if union else 0.0
+    rows, cols = linear_sum_assignment(-iou)
+    return [(gt_ids[r], pred_ids[c], float(iou[r, c])) for r, c in zip(rows, cols) if iou[r, c] > 0]
+
+
+# ------------------------------------------------------------------------- exported files
+
+
+@dataclass(frozen=True)
+class ExportedObject:
+    name: str
+    mask_id: int
+    mesh: trimesh.Trimesh  # object frame
+    world_from_object: np.ndarray
+
+
+def read_export(out_dir: str | Path) -> tuple[np.ndarray, list[ExportedObject], np.ndarray | None]:
+    """``(world_from_camera, objects, masks)`` from an exported folder's own files."""
+    root = Path(out_dir)
+    manifest = json.loads((root / "scene.json").read_text())
+    world_from_camera = np.asarray(manifest["camera"]["world_from_camera"], float)
+    objects = []
+    for o in manifest["objects"]:
+        mesh = trimesh.load(root / o["mesh"], force="mesh", process=False)
+        objects.append(ExportedObject(o["name"], int(o["mask_id"]), mesh, np.asarray(o["world_from_object"], float)))
+    masks_file = root / manifest.get("files", {}).get("masks", "masks.png")
+    masks = cv2.imread(str(masks_file), cv2.IMREAD_UNCHANGED) if masks_file.exists() else None
+    return world_from_camera, objects, masks
+
+
+def fidelity(gt: GTScene, out_dir: str | Path, options: MetricOptions = MetricOptions()) -> dict[str, Any]:
+    """Chamfer, F-score, box IoU and objects found, in the camera frame.
+
+    Both sides share the camera: ground truth goes through ``gt.world_from_camera``,
+    the prediction through the camera pose it wrote itself. Boxes are axis-aligned in
+    the ground-truth world (z up), i.e. gravity-aligned.
+    """
+    pred_world_from_camera, pred, pred_masks = read_export(out_dir)
+    cam_from_pred_world = np.linalg.inv(pred_world_from_camera)
+    gt_cam_from_world = np.linalg.inv(gt.world_from_camera)
+    seed = options.seed
+    gt_cam = {o.mask_id: o.mesh.copy().apply_transform(gt_cam_from_world @ o.world_from_object) for o in gt.objects}
+    pred_cam = {o.mask_id: o.mesh.copy().apply_transform(cam_from_pred_world @ o.world_from_object) for o in pred}
+    gt_pts = {k: sample_surface(m, options.samples_per_object, seed) for k, m in gt_cam.items()}
+    pred_pts = {k: sample_surface(m, options.samples_per_object, seed) for k, m in pred_cam.items()}
+
+    all_gt = np.concatenate(list(gt_pts.values()))
+    all_pred = np.concatenate(list(pred_pts.values())) if pred_pts else np.zeros((0, 3))
+    scene_cd, scene_f = chamfer_fscore(all_pred, all_gt, options.fscore_threshold)
+
+    matches = match_masks(gt.masks, pred_masks) if pred_masks is not None else []
+    by_gt = {g: (p, iou) for g, p, iou in matches if p in pred_cam}
+    per_object = []
+    for o in gt.objects:
+        row: dict[str, Any] = {"name": o.name, "label": o.label, "found": False, "mask_iou": 0.0}
+        if o.mask_id in by_gt:
+            p, iou = by_gt[o.mask_id]
+            cd, f = chamfer_fscore(pred_pts[p], gt_pts[o.mask_id], options.fscore_threshold)
+            # Gravity-aligned boxes: both meshes in the ground-truth world frame.
+            g = gt_cam[o.mask_id].copy().apply_transform(gt.world_from_camera)
+            q = pred_cam[p].copy().apply_transform(gt.world_from_camera)
+            row.update(found=iou > options.mask_iou_found, mask_iou=round(iou, 4), chamfer=cd, fscore=f,
+                       box_iou=box_iou(g.bounds[0], g.bounds[1], q.bounds[0], q.bounds[1]))
+        per_object.append(row)
+    matched = [r for r in per_object if "chamfer" in r]
+
+    def mean(key: str) -> float | None:
+        return float(np.mean([r[key] for r in matched])) if matched else None
+
+    return {
+        "scene_chamfer": scene_cd, "scene_fscore": scene_f,
+        "object_chamfer": mean("chamfer"), "object_fscore": mean("fscore"), "box_iou": mean("box_iou"),
+        "found": sum(r["found"] for r in per_object), "objects": len(per_object),
+        "predicted": len(pred), "per_object": per_object,
+    }
+
+
+# ------------------------------------------------------------------------- physics
+
+
+def _mj_pose(data: mujoco.MjData, body_id: int) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = data.xmat[body_id].reshape(3, 3)
+    m[:3, 3] = data.xpos[body_id]
+    return m
+
+
+def max_penetration_mujoco(model: mujoco.MjModel, data: mujoco.MjData) -> float:
+    """Largest penetration depth (m, >= 0) among the contacts of the current state."""
+    mujoco.mj_forward(model, data)
+    depths = [-float(data.contact[i].dist) for i in range(data.ncon)]
+    return max([0.0, *depths])
+
+
+def settle_mujoco_file(scene_xml: str | Path, names: list[str], seconds: float) -> dict[str, Any]:
+    """Load an exported MJCF, measure the t = 0 penetration, then simulate.
+
+    Args:
+        scene_xml: The exported ``scene.xml``.
+        names: Object (body) names to track.
+        seconds: Simulated time.
+
+    Returns:
+        ``{"penetration": m, "poses": {name: (initial, final)}}``.
+    """
+    model = mujoco.MjModel.from_xml_path(str(scene_xml))
+    data = mujoco.MjData(model)
+    if model.nkey:
+        mujoco.mj_resetDataKeyframe(model, data, 0)
+    penetration = max_penetration_mujoco(model, data)
+    ids = {n: model.body(n).id for n in names}
+    initial = {n: _mj_pose(data, b) for n, b in ids.items()}
+    for _ in range(int(round(seconds / model.opt.timestep))):
+        mujoco.mj_step(model, data)
+    return {"penetration": penetration, "poses": {n: (initial[n], _mj_pose(data, b)) for n, b in ids.items()}}
+
+
+def settle_pybullet_files(urdfs: dict[str, tuple[Path, np.ndarray]], seconds: float) -> dict[str, Any]:
+    """Load exported URDFs at their manifest poses on a plane and simulate.
+
+    PyBullet reports a base's pose at its inertial frame, so the object frame is
+    recovered through the base's local inertial offset.
+
+    Args:
+        urdfs: ``{name: (urdf path, world_from_object)}``.
+        seconds: Simulated time.
+
+    Returns:
+        ``{"poses": {name: (initial, final)}}`` of the object frames.
+    """
+    import pybullet as pb
+    import pybullet_data
+
+    client = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=client)
+        dt = 1.0 / 240.0
+        pb.setTimeStep(dt, physicsClientId=client)
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=client)
+        pb.loadURDF("plane.urdf", physicsClientId=client)
+        bodies = {}
+        for name, (path, world_from_object) in urdfs.items():
+            # SciPy order (x, y, z, w) is PyBullet's.
+            from scipy.spatial.transform import Rotation
+
+            q_xyzw = Rotation.from_matrix(world_from_object[:3, :3]).as_quat()
+            bodies[name] = pb.loadURDF(str(path), basePosition=world_from_object[:3, 3].tolist(),
+                                       baseOrientation=q_xyzw.tolist(), flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                                       physicsClientId=client)
+
+        def pose(body: int) -> np.ndarray:
+            pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=client)
+            info = pb.getDynamicsInfo(body, -1, physicsClientId=client)
+            world_from_inertial = np.eye(4)
+            world_from_inertial[:3, :3] = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            world_from_inertial[:3, 3] = pos
+            object_from_inertial = np.eye(4)
+            object_from_inertial[:3, :3] = np.array(pb.getMatrixFromQuaternion(info[4])).reshape(3, 3)
+            object_from_inertial[:3, 3] = info[3]
+            return world_from_inertial @ np.linalg.inv(object_from_inertial)
+
+        initial = {n: pose(b) for n, b in bodies.items()}
+        for _ in range(int(round(seconds / dt))):
+            pb.stepSimulation(physicsClientId=client)
+        return {"poses": {n: (initial[n], pose(b)) for n, b in bodies.items()}}
+    finally:
+        pb.disconnect(client)
+
+
+def physics(out_dir: str | Path, options: MetricOptions = MetricOptions()) -> dict[str, Any]:
+    """Penetration at t = 0 (MuJoCo) and per-object drift after ``settle_seconds`` in both engines."""
+    root = Path(out_dir)
+    manifest = json.loads((root / "scene.json").read_text())
+    names = [o["name"] for o in manifest["objects"]]
+    result: dict[str, Any] = {}
+    mjcf = root / manifest.get("files", {}).get("mjcf", "scene.xml")
+    engines: dict[str, dict[str, Any]] = {}
+    try:
+        mj = settle_mujoco_file(mjcf, names, options.settle_seconds)
+        result["penetration"] = mj["penetration"]
+        engines["mujoco"] = mj["poses"]
+    except Exception as e:  # noqa: BLE001 - a broken export is a result, not a crash
+        result["mujoco_error"] = f"{type(e).__name__}: {e}"
+    try:
+        urdfs = {o["name"]: (root / o["urdf"], np.asarray(o["world_from_object"], float))
+                 for o in manifest["objects"]}
+        engines["pybullet"] = settle_pybullet_files(urdfs, options.settle_seconds)["poses"]
+    except Exception as e:  # noqa: BLE001
+        result["pybullet_error"] = f"{type(e).__name__}: {e}"
+    for engine, poses in engines.items():
+        rows = []
+        for name, (a, b) in poses.items():
+            t, r, ok = judge(a, b, options.translation_tol, options.rotation_tol_deg)
+            rows.append({"name": name, "translation": t, "rotation_deg": r, "stable": ok})
+        result[engine] = {
+            "stable_fraction": float(np.mean([r["stable"] for r in rows])) if rows else None,
+            "mean_translation": float(np.mean([r["translation"] for r in rows])) if rows else None,
+            "max_translation": float(np.max([r["translation"] for r in rows])) if rows else None,
+            "mean_rotation_deg": float(np.mean([r["rotation_deg"] for r in rows])) if rows else None,
+            "per_object": rows,
+        }
+    return result

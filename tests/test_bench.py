@@ -1,0 +1,123 @@
+"""Benchmark metrics on known shapes, the stability judgement, and a tiny generated scene."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+# dash ships a top-level ``benchmarks`` package into site-packages; ours (the repo's)
+# must win, so the repository root goes first on the path.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np
+import pytest
+import trimesh
+
+from benchmarks.metrics import box_iou, chamfer_fscore, match_masks, sample_surface, settle_mujoco_file
+from benchmarks.scenes import SceneOptions, backproject, generate_scene, write_scene
+from cast_sim.validate.report import judge
+
+
+def _sphere_points(offset: float, n: int = 4000) -> np.ndarray:
+    pts = sample_surface(trimesh.creation.icosphere(subdivisions=4, radius=1.0), n, seed=1)
+    return pts + np.array([offset, 0.0, 0.0])
+
+
+def test_chamfer_identical_points_is_zero() -> None:
+    a = _sphere_points(0.0)
+    cd, f = chamfer_fscore(a, a.copy(), 0.01)
+    assert cd == 0.0
+    assert f == 1.0
+
+
+def test_chamfer_offset_spheres_grows_with_offset() -> None:
+    a = _sphere_points(0.0, 20000)
+    # A point of a unit sphere lies |d cos(theta)| (to first order) from the same sphere
+    # shifted by d; the mean over the sphere is d / 2. Offsets well above the sample
+    # spacing (~2.5 cm) keep the discretisation error small.
+    for d in (0.1, 0.2, 0.4):
+        cd, _ = chamfer_fscore(a, _sphere_points(d, 20000), 0.01)
+        assert cd == pytest.approx(d / 2, rel=0.1)
+    _, f_far = chamfer_fscore(a, _sphere_points(0.3), 0.01)
+    _, f_near = chamfer_fscore(a, _sphere_points(0.002), 0.01)
+    assert f_near > 0.95
+    assert f_far < 0.1
+
+
+def test_box_iou_known_boxes() -> None:
+    zero, one = np.zeros(3), np.ones(3)
+    assert box_iou(zero, one, zero, one) == pytest.approx(1.0)
+    # Shifted by half along x: intersection 0.5, union 1.5.
+    assert box_iou(zero, one, np.array([0.5, 0, 0]), np.array([1.5, 1, 1])) == pytest.approx(1 / 3)
+    assert box_iou(zero, one, np.full(3, 2.0), np.full(3, 3.0)) == 0.0
+    # One inside the other: the small one's volume over the big one's.
+    assert box_iou(zero, 2 * one, zero, one) == pytest.approx(1 / 8)
+
+
+def test_match_masks_hungarian() -> None:
+    gt = np.zeros((10, 10), np.uint16)
+    gt[:5], gt[5:] = 1, 2
+    pred = np.zeros_like(gt)
+    pred[5:], pred[:4] = 7, 3
+    assert sorted(match_masks(gt, pred)) == [(1, 3, pytest.approx(0.8)), (2, 7, pytest.approx(1.0))]
+
+
+_BOX_XML = """<mujoco>
+  <option timestep="0.002"/>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 0.1"/>
+    <body name="box" pos="{pos}" euler="{euler}">
+      <freejoint/>
+      <geom type="box" size="{size}" density="500"/>
+    </body>
+  </worldbody>
+</mujoco>"""
+
+
+def _settle_box(tmp_path: Path, size: str, pos: str, euler: str) -> tuple[float, float, bool, float]:
+    xml = tmp_path / "box.xml"
+    xml.write_text(_BOX_XML.format(size=size, pos=pos, euler=euler))
+    out = settle_mujoco_file(xml, ["box"], 1.5)
+    initial, final = out["poses"]["box"]
+    return (*judge(initial, final, 0.01, 5.0), out["penetration"])
+
+
+def test_box_at_rest_is_stable(tmp_path: Path) -> None:
+    t, r, stable, penetration = _settle_box(tmp_path, "0.05 0.05 0.05", "0 0 0.05", "0 0 0")
+    assert stable
+    assert t < 0.002 and r < 0.5
+    assert penetration < 0.002
+
+
+def test_toppling_box_is_unstable(tmp_path: Path) -> None:
+    # A tall slab standing on an edge, tilted 25 degrees: it falls over.
+    h, half_w = 0.1, 0.02
+    tilt = np.radians(25.0)
+    z = h * np.cos(tilt) + half_w * np.sin(tilt)
+    t, r, stable, _ = _settle_box(tmp_path, f"{half_w} 0.05 {h}", f"0 0 {z:.4f}", "0 25 0")
+    assert not stable
+    assert r > 30.0
+
+
+def test_tiny_scene_depth_lies_on_the_meshes(tmp_path: Path) -> None:
+    opts = SceneOptions(width=160, height=120, min_objects=3, max_objects=3, min_visible_pixels=20)
+    scene = generate_scene(3, opts)
+    assert len(scene.objects) == 3
+    assert scene.rgb.shape == (120, 160, 3) and scene.depth.shape == (120, 160)
+    assert set(np.unique(scene.masks)) <= {0, 1, 2, 3}
+    for o in scene.objects:
+        pts = backproject(scene.depth, scene.K, scene.masks == o.mask_id)
+        assert len(pts) >= 20
+        mesh = o.mesh.copy().apply_transform(scene.camera_from_object(o))
+        _, d, _ = trimesh.proximity.closest_point(mesh, pts)
+        assert np.percentile(d, 95) < 0.003, o.name
+    # The table points lie on z = 0 of the world.
+    table = backproject(scene.depth, scene.K, scene.masks == 0)
+    world = table @ scene.world_from_camera[:3, :3].T + scene.world_from_camera[:3, 3]
+    assert np.percentile(np.abs(world[:, 2]), 95) < 0.003
+    # Deterministic from the seed, and the files round-trip.
+    again = generate_scene(3, opts)
+    assert np.array_equal(again.rgb, scene.rgb) and np.array_equal(again.masks, scene.masks)
+    out = write_scene(scene, tmp_path / "scene")
+    for name in ("rgb.png", "depth.png", "masks.png", "intrinsics.json", "labels.json", "ground_truth.json"):
+        assert (out / name).is_file()
