@@ -312,3 +312,22 @@ def test_view_without_display_says_how(checked, monkeypatch: pytest.MonkeyPatch,
         view(out)
     with pytest.raises(ValidationError, match="--rerun"):
         view(tmp_path)
+
+
+def test_mujoco_kinetic_energy_matches_mujoco() -> None:
+    import mujoco
+
+    from cast_sim.validate.mujoco_settle import kinetic_energy
+
+    xml = (
+        '<mujoco><option gravity="0 0 0"><flag energy="enable"/></option><worldbody>'
+        '<body name="b" pos="0 0 1"><freejoint/>'
+        '<inertial pos="0.1 0.05 0" mass="2" diaginertia="0.01 0.02 0.03" quat="0.9 0.1 0.2 0.3"/>'
+        "</body></worldbody></mujoco>"
+    )
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    data.qvel[:] = [0.3, -0.2, 0.5, 1.0, 2.0, -1.5]
+    mujoco.mj_forward(model, data)
+    mujoco.mj_energyVel(model, data)
+    assert kinetic_energy(model, data, 1) == pytest.approx(data.energy[1], rel=1e-9)

@@ -56,6 +56,15 @@ def _world_from_body(data: mujoco.MjData, body_id: int) -> np.ndarray:
     return m
 
 
+def kinetic_energy(model: mujoco.MjModel, data: mujoco.MjData, body_id: int) -> float:
+    """Translational plus rotational kinetic energy of one body, J."""
+    velocity = np.zeros(6)
+    # Local (inertial-frame) velocity at the centre of mass, so the diagonal body_inertia applies.
+    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, body_id, velocity, 1)
+    w, v = velocity[:3], velocity[3:]
+    return float(0.5 * model.body_mass[body_id] * v @ v + 0.5 * w @ (model.body_inertia[body_id] * w))
+
+
 def settle_mujoco(
     scene_dir: Path,
     scene: Scene,
@@ -135,12 +144,7 @@ def settle_mujoco(
         if on_poses is not None and (step % log_stride == 0 or step == steps):
             on_poses(float(data.time), poses())
 
-    kinetic = np.zeros(len(names))
-    for i, bid in enumerate(body_ids):
-        # Local (inertial-frame) velocity so that the diagonal body_inertia applies directly.
-        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, bid, velocity, 1)
-        w, v = velocity[:3], velocity[3:]
-        kinetic[i] = 0.5 * model.body_mass[bid] * v @ v + 0.5 * w @ (model.body_inertia[bid] * w)
+    kinetic = np.array([kinetic_energy(model, data, bid) for bid in body_ids])
 
     final = poses()
     objects = tracker.results(reference, final, kinetic, options.translation_tol, options.rotation_tol_deg)
