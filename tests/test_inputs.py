@@ -201,14 +201,18 @@ def test_folder_of_binary_masks_in_name_order_with_overlap(tmp_path):
     b[10:30, 10:30] = 1  # 0/1 masks are fine too
     Image.fromarray(b).save(folder / "b_plate.png")
     Image.fromarray(a).save(folder / "a_mug.png")
+    c = np.zeros((H, W, 4), np.uint8)
+    c[..., :3] = 255
+    c[35:, 50:, 3] = 255  # white cut-out whose shape is only in the alpha channel
+    Image.fromarray(c, mode="RGBA").save(folder / "c_cutout.png")
     (folder / "notes.txt").write_text("ignored")
-    inp = load_inputs(
-        _photo(tmp_path), masks=folder, labels=_save_json(tmp_path / "l.json", ["mug", "plate"])
-    )
-    assert inp.mask_ids == [1, 2] and inp.masks[5, 5] == 1 and inp.masks[25, 25] == 2
+    labels = _save_json(tmp_path / "l.json", ["mug", "plate", "cutout"])
+    inp = load_inputs(_photo(tmp_path), masks=folder, labels=labels)
+    assert inp.mask_ids == [1, 2, 3] and (inp.masks == 3).sum() == 5 * 10
+    assert inp.masks[5, 5] == 1 and inp.masks[25, 25] == 2
     assert inp.masks[15, 15] == 2  # overlap goes to the later file
     assert any("overlaps" in w and "b_plate.png" in w for w in inp.warnings)
-    assert inp.labels == {1: "mug", 2: "plate"}
+    assert inp.labels == {1: "mug", 2: "plate", 3: "cutout"}
 
 
 def test_npz_masks_label_array_and_stack(tmp_path):

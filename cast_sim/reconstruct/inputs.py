@@ -591,6 +591,10 @@ def _masks_from_folder(folder: Path, shape: tuple[int, int], warn: Any) -> np.nd
     for f in files:
         img = _open_image(f, "mask")
         a = np.asarray(img.convert("L") if img.mode not in ("1", "L", "I", "I;16", "F") else img)
+        if img.mode in ("RGBA", "LA", "PA") or "transparency" in img.info:
+            alpha = np.asarray(img.convert("RGBA"))[..., 3]
+            if a.min() == a.max() and alpha.min() != alpha.max():
+                a = alpha  # cut-out saved as uniform colour on transparency: the shape is alpha
         if a.shape != shape:
             raise InputError(f, f"mask is {_size(a.shape)} but the photo is {_size(shape)}")
         binaries.append(_binary(a))
