@@ -36,18 +36,31 @@ FAST = ValidateOptions(seconds=1.0)
 # so that these tests do not depend on cast_sim.export.
 
 
-def box_object(name: str, extents: tuple[float, float, float], world_from_object: np.ndarray,
-               density: float = 500.0, friction: float = 0.8) -> SceneObject:
+def box_object(
+    name: str,
+    extents: tuple[float, float, float],
+    world_from_object: np.ndarray,
+    density: float = 500.0,
+    friction: float = 0.8,
+) -> SceneObject:
     """A box whose object frame sits at the bottom centre, with its mass properties."""
     mesh = trimesh.creation.box(extents)
     mesh.apply_translation((0.0, 0.0, extents[2] / 2.0))
     mesh.density = density
     return SceneObject(
-        name=name, label="box", mask_id=0, mesh=mesh,
-        world_from_object=world_from_object, initial_world_from_object=world_from_object,
-        collision=(mesh.copy(),), collision_method="convex",
-        mass=float(mesh.mass), density=density, friction=friction,
-        center_of_mass=np.asarray(mesh.center_mass), inertia=np.asarray(mesh.moment_inertia),
+        name=name,
+        label="box",
+        mask_id=0,
+        mesh=mesh,
+        world_from_object=world_from_object,
+        initial_world_from_object=world_from_object,
+        collision=(mesh.copy(),),
+        collision_method="convex",
+        mass=float(mesh.mass),
+        density=density,
+        friction=friction,
+        center_of_mass=np.asarray(mesh.center_mass),
+        inertia=np.asarray(mesh.moment_inertia),
     )
 
 
@@ -55,12 +68,17 @@ def _mjcf(scene: Scene) -> str:
     assets, bodies, qpos = [], [], []
     for o in scene.objects:
         assets.append(f'<mesh name="{o.name}_visual" file="{o.mesh_path()}"/>')
-        geoms = [f'<geom name="{o.name}_visual" type="mesh" mesh="{o.name}_visual" group="2" '
-                 f'contype="0" conaffinity="0" density="0"/>']
+        visual = (
+            f'<geom name="{o.name}_visual" type="mesh" mesh="{o.name}_visual" group="2" '
+            'contype="0" conaffinity="0" density="0"/>'
+        )
+        geoms = [visual]
         for k, path in enumerate(o.collision_paths()):
             assets.append(f'<mesh name="{o.name}_collision_{k}" file="{path}"/>')
-            geoms.append(f'<geom name="{o.name}_collision_{k}" type="mesh" mesh="{o.name}_collision_{k}" '
-                         f'group="3" friction="{o.friction} 0.005 0.0001"/>')
+            geoms.append(
+                f'<geom name="{o.name}_collision_{k}" type="mesh" mesh="{o.name}_collision_{k}" '
+                f'group="3" friction="{o.friction} 0.005 0.0001"/>'
+            )
         i = o.inertia
         pos = o.world_from_object[:3, 3]
         quat_xyzw = Rotation.from_matrix(o.world_from_object[:3, :3]).as_quat()
@@ -71,14 +89,15 @@ def _mjcf(scene: Scene) -> str:
             f'<freejoint name="{o.name}_joint"/>'
             f'<inertial pos="{" ".join(map(str, o.center_of_mass))}" mass="{o.mass}" '
             f'fullinertia="{i[0, 0]} {i[1, 1]} {i[2, 2]} {i[0, 1]} {i[0, 2]} {i[1, 2]}"/>'
-            + "".join(geoms) + "</body>"
+            + "".join(geoms)
+            + "</body>"
         )
     return (
         '<mujoco model="scene"><compiler angle="radian" meshdir="."/>'
         '<option timestep="0.002"/>'
-        f'<asset>{"".join(assets)}</asset>'
+        f"<asset>{''.join(assets)}</asset>"
         '<worldbody><geom name="floor" type="plane" size="0 0 0.05" friction="1 0.005 0.0001"/>'
-        f'{"".join(bodies)}</worldbody>'
+        f"{''.join(bodies)}</worldbody>"
         f'<keyframe><key name="initial" qpos="{" ".join(map(str, qpos))}"/></keyframe></mujoco>'
     )
 
@@ -95,7 +114,7 @@ def _urdf(o: SceneObject) -> str:
         f'<contact><lateral_friction value="{o.friction}"/></contact>'
         f'<inertial><origin xyz="{c[0]} {c[1]} {c[2]}" rpy="0 0 0"/><mass value="{o.mass}"/>'
         f'<inertia ixx="{i[0, 0]}" ixy="{i[0, 1]}" ixz="{i[0, 2]}" iyy="{i[1, 1]}" iyz="{i[1, 2]}" izz="{i[2, 2]}"/>'
-        f'</inertial><visual>{geometry}</visual>{collisions}</link></robot>'
+        f"</inertial><visual>{geometry}</visual>{collisions}</link></robot>"
     )
 
 
@@ -108,7 +127,9 @@ def write_scene(out: Path, objects: list[SceneObject], photo: bool = False) -> P
         objects=tuple(replace(o, mask_id=k + 1) for k, o in enumerate(objects)),
         files={"mjcf": "scene.xml"},
         photo=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) if photo else None,
-        masks=np.repeat(np.arange(64, dtype=np.uint16)[None] % (len(objects) + 1), 48, 0) if photo else None,
+        masks=np.repeat(np.arange(64, dtype=np.uint16)[None] % (len(objects) + 1), 48, 0)
+        if photo
+        else None,
     )
     save(scene, out)
     (out / "scene.xml").write_text(_mjcf(scene))
@@ -125,7 +146,9 @@ def pose(xyz=(0.0, 0.0, 0.0), rotvec=(0.0, 0.0, 0.0)) -> np.ndarray:
     return m
 
 
-def resting(extents: tuple[float, float, float], xy: tuple[float, float], rotvec=(0.0, 0.0, 0.0)) -> np.ndarray:
+def resting(
+    extents: tuple[float, float, float], xy: tuple[float, float], rotvec=(0.0, 0.0, 0.0)
+) -> np.ndarray:
     """A pose at ``xy`` with rotation ``rotvec`` whose lowest vertex touches z = 0."""
     m = pose((xy[0], xy[1], 0.0), rotvec)
     corners = trimesh.creation.box(extents).vertices + (0.0, 0.0, extents[2] / 2.0)
@@ -166,7 +189,9 @@ def test_box_at_rest_is_stable(checked, engine: str) -> None:
     assert o.time_to_rest is not None and o.time_to_rest < 0.5
     assert o.final_kinetic_energy < 1e-5
     contacts = {(c.a, c.b): c.penetration for c in report.engines[engine].contacts}
-    assert contacts[("floor", "rest")] < 1e-3  # touching, not penetrating (PyBullet margin tolerated)
+    assert (
+        contacts[("floor", "rest")] < 1e-3
+    )  # touching, not penetrating (PyBullet margin tolerated)
 
 
 @pytest.mark.parametrize("engine", ENGINES)
@@ -215,7 +240,9 @@ def test_reports_are_written(checked) -> None:
         assert {"stable_fraction", "max_penetration", "warnings", "objects"} <= set(rep)
         names = [o["name"] for o in rep["objects"]]
         assert names == ["rest", "edge", "float", "left", "right"]
-        assert {"name", "translation_drift", "rotation_drift_deg", "peak_speed", "stable"} <= set(rep["objects"][0])
+        assert {"name", "translation_drift", "rotation_drift_deg", "peak_speed", "stable"} <= set(
+            rep["objects"][0]
+        )
         assert rep["warnings"] == 0
     assert not report.all_stable
 
@@ -226,7 +253,13 @@ def test_rerun_recording_is_valid(checked) -> None:
     out, _ = checked
     rrd = out / "settle.rrd"
     rerun_cli = Path(sys.executable).with_name("rerun")
-    done = subprocess.run([str(rerun_cli), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [str(rerun_cli), "rrd", "verify", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert done.returncode == 0, done.stderr
     reader = rr.chunk.RrdReader(rrd)
     assert reader.blueprints(), "the recording carries its blueprint"
@@ -289,7 +322,9 @@ def test_pose_callback_and_engine_agreement(tmp_path: Path) -> None:
     for report in (mj, pb):
         assert report.objects[0].stable
         # Final poses are the object (link) frame, not PyBullet's centre-of-mass frame.
-        np.testing.assert_allclose(report.final_world_from_object["slab"][:3, 3], start[:3, 3], atol=0.003)
+        np.testing.assert_allclose(
+            report.final_world_from_object["slab"][:3, 3], start[:3, 3], atol=0.003
+        )
 
 
 def test_bad_engine_and_missing_files(tmp_path: Path) -> None:
@@ -304,7 +339,9 @@ def test_bad_engine_and_missing_files(tmp_path: Path) -> None:
         validate(out, replace(FAST, engines=("mujoco",)))
 
 
-def test_view_without_display_says_how(checked, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+def test_view_without_display_says_how(
+    checked, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     out, _ = checked
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)

@@ -59,7 +59,10 @@ class MotionTracker:
         out = []
         for i, name in enumerate(self.names):
             translation, rotation, stable = judge(
-                initial_world_from_object[name], final_world_from_object[name], translation_tol, rotation_tol_deg
+                initial_world_from_object[name],
+                final_world_from_object[name],
+                translation_tol,
+                rotation_tol_deg,
             )
             rest = self.rest_since[i]
             out.append(

@@ -12,7 +12,7 @@ import numpy as np
 from cast_sim.errors import ValidationError
 from cast_sim.scene import Scene
 from cast_sim.validate.motion import MotionTracker, PoseCallback, bounding_radius, stable_fraction
-from cast_sim.validate.report import Contact, EngineReport, ValidateOptions
+from cast_sim.validate.report import DEFAULT_OPTIONS, Contact, EngineReport, ValidateOptions
 
 log = logging.getLogger(__name__)
 
@@ -62,13 +62,15 @@ def kinetic_energy(model: mujoco.MjModel, data: mujoco.MjData, body_id: int) -> 
     # Local (inertial-frame) velocity at the centre of mass, so the diagonal body_inertia applies.
     mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, body_id, velocity, 1)
     w, v = velocity[:3], velocity[3:]
-    return float(0.5 * model.body_mass[body_id] * v @ v + 0.5 * w @ (model.body_inertia[body_id] * w))
+    return float(
+        0.5 * model.body_mass[body_id] * v @ v + 0.5 * w @ (model.body_inertia[body_id] * w)
+    )
 
 
 def settle_mujoco(
     scene_dir: Path,
     scene: Scene,
-    options: ValidateOptions = ValidateOptions(),
+    options: ValidateOptions = DEFAULT_OPTIONS,
     on_poses: PoseCallback | None = None,
 ) -> EngineReport:
     """Load ``scene.xml``, reset to keyframe ``initial`` and step for ``options.seconds``.
@@ -104,8 +106,11 @@ def settle_mujoco(
     if KEYFRAME in key_names:
         mujoco.mj_resetDataKeyframe(model, data, model.key(KEYFRAME).id)
     else:
-        log.warning("scene.xml has no keyframe %r (keyframes: %s); starting from the default pose",
-                    KEYFRAME, ", ".join(key_names) or "none")
+        log.warning(
+            "scene.xml has no keyframe %r (keyframes: %s); starting from the default pose",
+            KEYFRAME,
+            ", ".join(key_names) or "none",
+        )
         mujoco.mj_resetData(model, data)
     mujoco.mj_forward(model, data)
     contacts = initial_contacts(model, data)
@@ -117,8 +122,8 @@ def settle_mujoco(
             log.warning("mujoco: %s starts %.1f mm from its scene.json pose", name, offset * 1000)
 
     dt = float(model.opt.timestep)
-    steps = max(1, int(round(options.seconds / dt)))
-    log_stride = max(1, int(round(options.log_every / dt)))
+    steps = max(1, round(options.seconds / dt))
+    log_stride = max(1, round(options.log_every / dt))
     radii = [bounding_radius(o.mesh) for o in scene.objects]
     tracker = MotionTracker(names, radii, options.rest_speed)
     velocity = np.zeros(6)
@@ -147,7 +152,9 @@ def settle_mujoco(
     kinetic = np.array([kinetic_energy(model, data, bid) for bid in body_ids])
 
     final = poses()
-    objects = tracker.results(reference, final, kinetic, options.translation_tol, options.rotation_tol_deg)
+    objects = tracker.results(
+        reference, final, kinetic, options.translation_tol, options.rotation_tol_deg
+    )
     warnings = 0
     for k in range(int(mujoco.mjtWarning.mjNWARNING)):
         count = int(data.warning[k].number)

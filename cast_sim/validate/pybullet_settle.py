@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from cast_sim.errors import ValidationError
 from cast_sim.scene import Scene
 from cast_sim.validate.motion import MotionTracker, PoseCallback, bounding_radius, stable_fraction
-from cast_sim.validate.report import Contact, EngineReport, ValidateOptions
+from cast_sim.validate.report import DEFAULT_OPTIONS, Contact, EngineReport, ValidateOptions
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +33,7 @@ def _rigid(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
 def settle_pybullet(
     scene_dir: Path,
     scene: Scene,
-    options: ValidateOptions = ValidateOptions(),
+    options: ValidateOptions = DEFAULT_OPTIONS,
     on_poses: PoseCallback | None = None,
 ) -> EngineReport:
     """Load each ``urdf/<name>.urdf`` at its manifest pose on a ground plane and step.
@@ -71,28 +71,39 @@ def settle_pybullet(
         plane = pybullet.createMultiBody(0.0, plane_shape, physicsClientId=cid)
         # PyBullet multiplies the two frictions of a contact: a floor of 1 makes the object's own
         # friction coefficient the one that acts against the floor.
-        pybullet.changeDynamics(plane, -1, lateralFriction=1.0, restitution=0.0, physicsClientId=cid)
+        pybullet.changeDynamics(
+            plane, -1, lateralFriction=1.0, restitution=0.0, physicsClientId=cid
+        )
 
         bodies: list[int] = []
         link_from_com: list[np.ndarray] = []
         for o, urdf in zip(scene.objects, urdfs):
             world_from_object = o.world_from_object
-            quat_xyzw = Rotation.from_matrix(world_from_object[:3, :3]).as_quat()  # SciPy and PyBullet: xyzw
+            quat_xyzw = Rotation.from_matrix(
+                world_from_object[:3, :3]
+            ).as_quat()  # SciPy and PyBullet: xyzw
             try:
                 # basePosition/baseOrientation place the URDF link frame (== the object frame).
                 body = pybullet.loadURDF(
-                    str(urdf), basePosition=world_from_object[:3, 3].tolist(), baseOrientation=quat_xyzw.tolist(),
-                    flags=pybullet.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid,
+                    str(urdf),
+                    basePosition=world_from_object[:3, 3].tolist(),
+                    baseOrientation=quat_xyzw.tolist(),
+                    flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+                    physicsClientId=cid,
                 )
             except pybullet.error as e:
                 raise ValidationError(f"{urdf}: PyBullet cannot load it ({e})") from None
-            pybullet.changeDynamics(body, -1, lateralFriction=o.friction, restitution=0.0, physicsClientId=cid)
+            pybullet.changeDynamics(
+                body, -1, lateralFriction=o.friction, restitution=0.0, physicsClientId=cid
+            )
             info = pybullet.getDynamicsInfo(body, -1, physicsClientId=cid)
             link_from_com.append(_rigid(np.asarray(info[3]), np.asarray(info[4])))
             bodies.append(body)
         com_from_link = [np.linalg.inv(m) for m in link_from_com]
         masses = np.array([pybullet.getDynamicsInfo(b, -1, physicsClientId=cid)[0] for b in bodies])
-        inertia_diag = np.array([pybullet.getDynamicsInfo(b, -1, physicsClientId=cid)[2] for b in bodies])
+        inertia_diag = np.array(
+            [pybullet.getDynamicsInfo(b, -1, physicsClientId=cid)[2] for b in bodies]
+        )
 
         by_id = {plane: FLOOR, **{b: n for b, n in zip(bodies, names)}}
         pybullet.performCollisionDetection(physicsClientId=cid)
@@ -107,10 +118,14 @@ def settle_pybullet(
             deepest[(a, b)] = max(deepest.get((a, b), 0.0), depth)
         contacts = tuple(Contact(a, b, d) for (a, b), d in sorted(deepest.items()))
 
-        def state() -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+        def state() -> tuple[
+            dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+        ]:
             poses, raw = {}, []
             for name, body, com_link in zip(names, bodies, com_from_link):
-                position, quat_xyzw = pybullet.getBasePositionAndOrientation(body, physicsClientId=cid)
+                position, quat_xyzw = pybullet.getBasePositionAndOrientation(
+                    body, physicsClientId=cid
+                )
                 # PyBullet's base pose is the centre-of-mass frame; bring it back to the link frame.
                 world_from_com = _rigid(np.asarray(position), np.asarray(quat_xyzw))
                 poses[name] = world_from_com @ com_link
@@ -118,16 +133,16 @@ def settle_pybullet(
                 raw.append((world_from_com, np.asarray(linear), np.asarray(angular)))
             return poses, raw
 
-        steps = max(1, int(round(options.seconds / TIMESTEP)))
-        log_stride = max(1, int(round(options.log_every / TIMESTEP)))
-        tracker = MotionTracker(names, [bounding_radius(o.mesh) for o in scene.objects], options.rest_speed)
+        steps = max(1, round(options.seconds / TIMESTEP))
+        log_stride = max(1, round(options.log_every / TIMESTEP))
+        tracker = MotionTracker(
+            names, [bounding_radius(o.mesh) for o in scene.objects], options.rest_speed
+        )
         if on_poses is not None:
             on_poses(0.0, state()[0])
         for step in range(1, steps + 1):
             pybullet.stepSimulation(physicsClientId=cid)
-            speeds = [
-                pybullet.getBaseVelocity(b, physicsClientId=cid) for b in bodies
-            ]
+            speeds = [pybullet.getBaseVelocity(b, physicsClientId=cid) for b in bodies]
             tracker.update(
                 step * TIMESTEP,
                 np.array([np.linalg.norm(v) for v, _ in speeds]),
@@ -144,14 +159,19 @@ def settle_pybullet(
             kinetic[i] = 0.5 * masses[i] * v @ v + 0.5 * w_com @ (inertia_diag[i] * w_com)
             z = world_from_com[2, 3]
             if not np.all(np.isfinite(world_from_com)) or z < -FELL_THROUGH:
-                log.warning("pybullet: %s left the simulation (centre of mass at z = %.3f m)", names[i], z)
+                log.warning(
+                    "pybullet: %s left the simulation (centre of mass at z = %.3f m)", names[i], z
+                )
                 issues += 1
     finally:
         pybullet.disconnect(physicsClientId=cid)
 
     objects = tracker.results(
-        {o.name: o.world_from_object for o in scene.objects}, final, kinetic,
-        options.translation_tol, options.rotation_tol_deg,
+        {o.name: o.world_from_object for o in scene.objects},
+        final,
+        kinetic,
+        options.translation_tol,
+        options.rotation_tol_deg,
     )
     return EngineReport(
         engine="pybullet",

@@ -41,9 +41,13 @@ def _blueprint(scene: Scene, engines: tuple[str, ...]) -> rrb.Blueprint:
                 )
             )
     left = rrb.Vertical(
-        rrb.Spatial2DView(origin="/input", name="input photo and masks"), *views_3d, row_shares=[1] + [2] * len(views_3d)
+        rrb.Spatial2DView(origin="/input", name="input photo and masks"),
+        *views_3d,
+        row_shares=[1] + [2] * len(views_3d),
     )
-    return rrb.Blueprint(rrb.Horizontal(left, rrb.Vertical(*plots), column_shares=[3, 2]), collapse_panels=True)
+    return rrb.Blueprint(
+        rrb.Horizontal(left, rrb.Vertical(*plots), column_shares=[3, 2]), collapse_panels=True
+    )
 
 
 class SettleRecording:
@@ -78,18 +82,42 @@ class SettleRecording:
                 rr.AnnotationInfo(id=int(o.mask_id), label=o.name) for o in scene.objects
             ]
             rec.log("/input/masks", rr.AnnotationContext(labels), static=True)
-            rec.log("/input/masks", rr.SegmentationImage(np.asarray(scene.masks, dtype=np.uint16), opacity=0.5),
-                    static=True)
+            rec.log(
+                "/input/masks",
+                rr.SegmentationImage(np.asarray(scene.masks, dtype=np.uint16), opacity=0.5),
+                static=True,
+            )
         camera = scene.camera
         for engine in self.engines:
             rec.log(f"/{engine}", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            rec.log(f"/{engine}/floor", rr.Boxes3D(half_sizes=[[0.5, 0.5, 0.0005]], centers=[[0, 0, -0.0005]],
-                                                    colors=[(150, 140, 120)], fill_mode="solid"), static=True)
-            rec.log(f"/{engine}/camera", rr.Transform3D(
-                translation=camera.world_from_camera[:3, 3], mat3x3=camera.world_from_camera[:3, :3]), static=True)
-            rec.log(f"/{engine}/camera", rr.Pinhole(image_from_camera=camera.K, resolution=[camera.width, camera.height],
-                                                     camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1),
-                    static=True)
+            rec.log(
+                f"/{engine}/floor",
+                rr.Boxes3D(
+                    half_sizes=[[0.5, 0.5, 0.0005]],
+                    centers=[[0, 0, -0.0005]],
+                    colors=[(150, 140, 120)],
+                    fill_mode="solid",
+                ),
+                static=True,
+            )
+            rec.log(
+                f"/{engine}/camera",
+                rr.Transform3D(
+                    translation=camera.world_from_camera[:3, 3],
+                    mat3x3=camera.world_from_camera[:3, :3],
+                ),
+                static=True,
+            )
+            rec.log(
+                f"/{engine}/camera",
+                rr.Pinhole(
+                    image_from_camera=camera.K,
+                    resolution=[camera.width, camera.height],
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                    image_plane_distance=0.1,
+                ),
+                static=True,
+            )
             for o in scene.objects:
                 mesh = o.mesh
                 rec.log(
@@ -118,14 +146,23 @@ class SettleRecording:
                 mats = np.stack([poses[name] for _, poses in samples])
                 quat_xyzw = Rotation.from_matrix(mats[:, :3, :3]).as_quat()  # SciPy and Rerun: xyzw
                 rec.send_columns(
-                    f"/{engine}/{name}", indexes=[times],
-                    columns=rr.Transform3D.columns(translation=mats[:, :3, 3], quaternion=quat_xyzw),
+                    f"/{engine}/{name}",
+                    indexes=[times],
+                    columns=rr.Transform3D.columns(
+                        translation=mats[:, :3, 3], quaternion=quat_xyzw
+                    ),
                 )
                 drift = np.array([judge(self.initial[name], m)[:2] for m in mats])
-                rec.send_columns(f"/drift/{engine}/{name}/translation", indexes=[times],
-                                 columns=rr.Scalars.columns(scalars=drift[:, 0]))
-                rec.send_columns(f"/drift/{engine}/{name}/rotation", indexes=[times],
-                                 columns=rr.Scalars.columns(scalars=drift[:, 1]))
+                rec.send_columns(
+                    f"/drift/{engine}/{name}/translation",
+                    indexes=[times],
+                    columns=rr.Scalars.columns(scalars=drift[:, 0]),
+                )
+                rec.send_columns(
+                    f"/drift/{engine}/{name}/rotation",
+                    indexes=[times],
+                    columns=rr.Scalars.columns(scalars=drift[:, 1]),
+                )
         rec.flush()
         rec.disconnect()
         return self.path

@@ -46,6 +46,10 @@ class ValidateOptions:
     pybullet_margin: float = 0.0015
 
 
+DEFAULT_OPTIONS = ValidateOptions()
+"""The defaults, shared as the default argument of the stage functions."""
+
+
 @dataclass(frozen=True)
 class ObjectStability:
     """How one object moved while settling in one engine.
@@ -75,7 +79,9 @@ class ObjectStability:
             "translation_drift": round(float(self.translation_drift), 6),
             "rotation_drift_deg": round(float(self.rotation_drift_deg), 4),
             "peak_speed": round(float(self.peak_speed), 6),
-            "time_to_rest": None if self.time_to_rest is None else round(float(self.time_to_rest), 4),
+            "time_to_rest": None
+            if self.time_to_rest is None
+            else round(float(self.time_to_rest), 4),
             "final_kinetic_energy": float(f"{self.final_kinetic_energy:.6g}"),
             "stable": bool(self.stable),
         }
@@ -126,7 +132,9 @@ class EngineReport:
     seconds: float
     sim_seconds: float
     objects: tuple[ObjectStability, ...]
-    final_world_from_object: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    final_world_from_object: dict[str, np.ndarray] = field(
+        default_factory=dict, repr=False, compare=False
+    )
     translation_tol: float = ValidateOptions.translation_tol
     rotation_tol_deg: float = ValidateOptions.rotation_tol_deg
 
@@ -206,7 +214,11 @@ def judge(
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
         return float("inf"), float("inf"), False
     rotation = rotation_angle_deg(a[:3, :3], b[:3, :3])
-    return translation, rotation, bool(translation <= translation_tol and rotation <= rotation_tol_deg)
+    return (
+        translation,
+        rotation,
+        bool(translation <= translation_tol and rotation <= rotation_tol_deg),
+    )
 
 
 def _fraction_style(fraction: float) -> str:
@@ -236,7 +248,9 @@ def render_table(report: StabilityReport) -> Table:
         table.add_column("turn deg", justify="right")
         table.add_column("peak m/s", justify="right")
         table.add_column("rest s", justify="right")
-        table.add_column("ok", justify="center", footer=f"[{style}]{r.stable_fraction:.0%}[/{style}]")
+        table.add_column(
+            "ok", justify="center", footer=f"[{style}]{r.stable_fraction:.0%}[/{style}]"
+        )
     names = [o.name for o in engines[0].objects] if engines else []
     for i, name in enumerate(names):
         cells = [name]

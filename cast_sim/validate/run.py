@@ -21,7 +21,13 @@ from cast_sim.scene import load, save
 from cast_sim.validate.motion import PoseCallback
 from cast_sim.validate.mujoco_settle import settle_mujoco
 from cast_sim.validate.pybullet_settle import settle_pybullet
-from cast_sim.validate.report import ENGINES, EngineReport, StabilityReport, ValidateOptions
+from cast_sim.validate.report import (
+    DEFAULT_OPTIONS,
+    ENGINES,
+    EngineReport,
+    StabilityReport,
+    ValidateOptions,
+)
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +45,7 @@ def _recording_path(scene_dir: Path, rerun: Path) -> Path:
 
 def validate(
     scene_dir: str | Path,
-    options: ValidateOptions = ValidateOptions(),
+    options: ValidateOptions = DEFAULT_OPTIONS,
     progress: Callable[[str], None] | None = None,
 ) -> StabilityReport:
     """Settle an exported scene folder in each engine and score every object's stability.
@@ -86,19 +92,29 @@ def validate(
         say(f"{engine}: settling {len(scene.objects)} object(s) for {options.seconds:g} s")
         on_poses: PoseCallback | None = None
         if recording is not None:
-            on_poses = lambda t, poses, engine=engine: recording.record(engine, t, poses)  # noqa: E731
+            on_poses = lambda t, poses, engine=engine: recording.record(engine, t, poses)
         report = _SETTLE[engine](scene_dir, scene, options, on_poses=on_poses)
         for name in report.unstable:
             o = next(x for x in report.objects if x.name == name)
-            log.warning("%s: %s is unstable (moved %.1f mm, turned %.1f deg)", engine, name,
-                        o.translation_drift * 1000, o.rotation_drift_deg)
+            log.warning(
+                "%s: %s is unstable (moved %.1f mm, turned %.1f deg)",
+                engine,
+                name,
+                o.translation_drift * 1000,
+                o.rotation_drift_deg,
+            )
         if report.max_penetration > options.translation_tol:
-            log.warning("%s: bodies start %.1f mm inside each other", engine, report.max_penetration * 1000)
+            log.warning(
+                "%s: bodies start %.1f mm inside each other", engine, report.max_penetration * 1000
+            )
         reports[engine] = report
 
     result = StabilityReport(
         engines=reports,
-        tolerances={"translation": options.translation_tol, "rotation_deg": options.rotation_tol_deg},
+        tolerances={
+            "translation": options.translation_tol,
+            "rotation_deg": options.rotation_tol_deg,
+        },
     )
     if recording is not None:
         path = recording.close()
@@ -114,7 +130,9 @@ def validate(
             files["rerun"] = str(recording.path.resolve().relative_to(scene_dir.resolve()))
         except ValueError:
             pass  # written outside the scene folder: not one of its files
-    scene = replace(scene, validation=doc, files=files).with_timing("validate", time.perf_counter() - start)
+    scene = replace(scene, validation=doc, files=files).with_timing(
+        "validate", time.perf_counter() - start
+    )
     save(scene, scene_dir, meshes=False)
 
     if "mujoco" in reports:
@@ -126,10 +144,15 @@ def _refresh_preview(scene_dir: Path, scene, mujoco_report: EngineReport) -> Non
     try:
         from cast_sim.export import write_preview
     except (ImportError, AttributeError) as e:
-        log.info("preview not refreshed with the settled poses: cast_sim.export.write_preview unavailable (%s)", e)
+        log.info(
+            "preview not refreshed with the settled poses: cast_sim.export.write_preview unavailable (%s)",
+            e,
+        )
         return
     try:
-        write_preview(scene_dir, scene, settled_world_from_object=mujoco_report.final_world_from_object)
+        write_preview(
+            scene_dir, scene, settled_world_from_object=mujoco_report.final_world_from_object
+        )
     except Exception as e:  # noqa: BLE001 - a preview must never fail the validation
         log.warning("preview.png not refreshed with the settled poses: %s", e)
 
@@ -178,6 +201,8 @@ def view(scene_dir: str | Path) -> None:
         )
     exe = _rerun_executable()
     if exe is None:
-        raise ValidationError("the `rerun` viewer executable is not installed; pip install rerun-sdk")
+        raise ValidationError(
+            "the `rerun` viewer executable is not installed; pip install rerun-sdk"
+        )
     log.info("opening %s in the Rerun viewer", path)
-    subprocess.Popen([exe, str(path)], start_new_session=True)  # noqa: S603 - our own file, no shell
+    subprocess.Popen([exe, str(path)], start_new_session=True)  # our own file, no shell
