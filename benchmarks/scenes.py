@@ -26,13 +26,15 @@ import trimesh  # noqa: E402
 
 from benchmarks import shapes  # noqa: E402
 from cast_sim.errors import CastSimError  # noqa: E402
-from cast_sim.reconstruct.plane import PIXEL_CENTER  # noqa: E402
 
 log = logging.getLogger(__name__)
 
 # MuJoCo's camera looks along its -z axis with y up; OpenCV looks along +z with y down.
 # Right-multiplying a MuJoCo camera pose by this gives the OpenCV pose (same centre).
 MUJOCO_FROM_OPENCV_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
+
+PIXEL_CENTER = 0.5
+"""Centre of pixel (u, v) is (u + 0.5, v + 0.5), as ``cast_sim.reconstruct.plane.PIXEL_CENTER``."""
 
 
 class SceneGenerationError(CastSimError):

@@ -38,9 +38,11 @@ def test_chamfer_offset_spheres_grows_with_offset() -> None:
     for d in (0.1, 0.2, 0.4):
         cd, _ = chamfer_fscore(a, _sphere_points(d, 20000), 0.01)
         assert cd == pytest.approx(d / 2, rel=0.1)
-    _, f_far = chamfer_fscore(a, _sphere_points(0.3), 0.01)
-    _, f_near = chamfer_fscore(a, _sphere_points(0.002), 0.01)
-    assert f_near > 0.95
+    # The same samples shifted by 2 mm all match at 1 cm; shifted by 30 cm only the
+    # few points near the two spheres' intersection circle do.
+    _, f_near = chamfer_fscore(a, _sphere_points(0.002, 20000), 0.01)
+    _, f_far = chamfer_fscore(a, _sphere_points(0.3, 20000), 0.01)
+    assert f_near == 1.0
     assert f_far < 0.1
 
 
