@@ -1,0 +1,481 @@
+"""Single-view shape completion: a watertight mesh of the whole object from one RGB-D view.
+
+The method is space carving on a world-frame voxel grid, completed by shape priors:
+
+1. The object's depth pixels are lifted to world points; the support height below
+   it is the plane z = 0 or the top of another object seen under and around it.
+2. Carving: a voxel is *empty* when the camera saw through it (it projects to a
+   pixel whose observed depth is beyond it, whoever's pixel it is). The hidden
+   volume under each visible top reaches down to the support ("support below").
+   Cavities (holes in the top view through which free space was seen) stay open
+   down to a floor as thick as the wall around them.
+3. Priors fill what the view could not see (behind occluders, behind the object):
+   rotational symmetry about a vertical axis, mirror symmetry about a vertical
+   plane, a box, or a vertical extrusion. Each candidate is scored by how well it
+   explains the observations and the best acceptable one is kept; otherwise the
+   plain carving is used. No candidate may fill observed free space.
+4. Cleanup (largest component, interior voids filled), marching cubes, Taubin
+   smoothing, quadric simplification while staying watertight.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+from cast_sim.errors import InputError, ReconstructError
+from cast_sim.reconstruct.voxels import (
+    PIXEL_CENTER,
+    Grid,
+    clean,
+    column_field,
+    column_tops,
+    free_space,
+    height_field,
+    surface_distance,
+    to_mesh,
+)
+
+log = logging.getLogger(__name__)
+
+PRIORS = ("rotational", "mirror", "box", "extrude")
+"""Every shape prior :func:`complete_object` knows."""
+
+MIN_POINTS = 30
+"""Fewer visible depth points than this cannot be completed meaningfully."""
+
+
+@dataclass(frozen=True)
+class CompletionOptions:
+    """Options of single-view shape completion."""
+
+    voxel_size: float | None = None
+    """Voxel edge in metres; None = adaptive: the largest object extent over 48, at least 2 mm."""
+
+    priors: tuple[str, ...] = PRIORS
+    """Candidate shape priors, tried in this order (the order breaks near-ties in score)."""
+
+    max_faces: int = 4000
+    """The final mesh is simplified to at most this many faces (small meshes keep CoACD fast)."""
+
+    seed: int = 0
+    """Seed of the random subsampling used when scoring candidates."""
+
+    min_score: float = 0.85
+    """A prior is accepted only when its score (see :class:`Completion`) reaches this."""
+
+    max_contradiction: float = 0.04
+    """A prior is rejected when more than this fraction of its raw volume is observed free space."""
+
+
+@dataclass(frozen=True)
+class Completion:
+    """A completed object.
+
+    Attributes:
+        mesh_world: Watertight, manifold mesh in the world frame (z up, support at z = 0).
+        method: ``"carve"`` or ``"carve+<prior>"``; recorded in scene.json ``completion``.
+        visible_points: How many depth points of this object were used.
+        score: Agreement of the chosen shape with the view, in [0, 1]: the fraction of
+            visible points within 1.5 voxels of the completed surface, times the fraction
+            of the prior's raw (uncarved) volume that does not lie in observed free space.
+            For plain carving the second factor is 1.
+    """
+
+    mesh_world: trimesh.Trimesh
+    method: str
+    visible_points: int
+    score: float
+
+
+@dataclass(frozen=True)
+class _View:
+    """Everything the carving and the priors need about one object in one view."""
+
+    grid: Grid
+    points: np.ndarray  # visible world points of the object, N x 3
+    seen: np.ndarray  # fraction of each voxel observed as free space
+    empty: np.ndarray  # seen > 0.5
+    field: np.ndarray  # carving as an occupancy fraction (support below, cavities open, free space out)
+    carve: np.ndarray  # field >= 0.5
+    top_z: float  # robust top height of the object
+    wall: float  # estimated wall/floor thickness of cavities, metres (0 = no cavity)
+
+
+def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                    world_from_camera: np.ndarray,
+                    options: CompletionOptions = CompletionOptions()) -> Completion:
+    """Complete one object's shape from a single RGB-D view.
+
+    Args:
+        mask_id: The object's id in ``masks``.
+        masks: H x W uint16 instance masks of all objects (0 = background).
+        depth: H x W float32 metres along camera z (NaN = missing).
+        K: 3 x 3 camera intrinsics.
+        world_from_camera: 4 x 4 OpenCV camera -> world (z up, support plane z = 0).
+        options: Completion options.
+
+    Returns:
+        The completed mesh with the chosen method and its score.
+
+    Raises:
+        InputError: On an unknown prior or mismatched image sizes.
+        ReconstructError: When the object has too few depth points or the result is degenerate.
+    """
+    unknown = [p for p in options.priors if p not in PRIORS]
+    if unknown:
+        raise InputError(None, f"unknown completion prior(s) {unknown}; valid: {list(PRIORS)}")
+    if masks.shape != depth.shape:
+        raise InputError(None, f"masks {masks.shape} and depth {depth.shape} must have the same size")
+    rng = np.random.default_rng(options.seed)
+    view = _carve(mask_id, masks, depth, K, world_from_camera, options)
+
+    candidates: list[tuple[float, str, np.ndarray]] = []
+    carve_score = _score(view, view.carve, None, rng)
+    for name in options.priors:
+        raw, occupied = _PRIOR_BUILDERS[name](view)
+        if raw is None or not occupied.any():
+            continue
+        s = _score(view, occupied, raw, rng)
+        log.debug("object %d: prior %s score %.3f", mask_id, name, s)
+        if s >= options.min_score and _contradiction(view, raw) <= options.max_contradiction:
+            candidates.append((s, name, occupied))
+    method, score, occupied = "carve", carve_score, view.carve
+    if candidates:
+        best = max(c[0] for c in candidates)
+        # Near-ties go to the earlier prior in options.priors (the more specific one).
+        s, name, occupied = next(c for c in candidates if c[0] >= best - 0.01)
+        method, score = f"carve+{name}", s
+    occupied = clean(occupied)
+    if occupied.sum() < 8:
+        raise ReconstructError(f"object {mask_id}: completion left fewer than 8 voxels "
+                               f"(voxel {view.grid.voxel * 1000:.1f} mm); is the mask right?")
+    # Observed voxels keep their partial occupancy so the surface lands between voxel
+    # centres where the view put it; prior-filled ones are solid unless partly seen through.
+    field = np.where(occupied, np.where(view.carve, view.field, 1.0 - view.seen),
+                     np.minimum(view.field, 0.49))
+    field[~ndimage.binary_dilation(occupied)] = 0.0
+    mesh = _finish(to_mesh(field, view.grid), view.grid.origin[2], options.max_faces)
+    return Completion(mesh_world=mesh, method=method, visible_points=len(view.points), score=float(score))
+
+
+# ----------------------------------------------------------------------------- carving
+
+
+def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
+           world_from_camera: np.ndarray, options: CompletionOptions) -> _View:
+    valid = np.isfinite(depth) & (depth > 0)
+    own = (masks == mask_id) & valid
+    n = int(own.sum())
+    if n < MIN_POINTS:
+        raise ReconstructError(f"object {mask_id}: only {n} pixels with depth in its mask "
+                               f"(need at least {MIN_POINTS})")
+    points = _lift(own, depth, K, world_from_camera)
+    other_pix = (masks != mask_id) & (masks != 0) & valid
+    others = _lift(other_pix, depth, K, world_from_camera)
+
+    lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
+    extent_xy = float(max(hi[0] - lo[0], hi[1] - lo[1]))
+    z_min_own = float(lo[2])
+    voxel = options.voxel_size or max(0.002, max(extent_xy, hi[2]) / 48.0)
+    support = _support_height(points, others, z_min_own, voxel)
+    points = points[points[:, 2] >= support - voxel]
+    top_z = float(np.percentile(points[:, 2], 99.5))
+
+    margin = 0.25 * max(extent_xy, top_z - support) + 2 * voxel
+    origin = np.array([lo[0] - margin, lo[1] - margin, support])
+    size = np.array([hi[0] + margin, hi[1] + margin, top_z + voxel]) - origin
+    shape = tuple(int(s) for s in np.maximum(np.ceil(size / voxel), 1).astype(int))
+    grid = Grid(origin=origin, voxel=float(voxel), shape=shape)  # type: ignore[arg-type]
+
+    seen = free_space(grid, depth, K, world_from_camera, margin=0.5 * voxel)
+    empty = seen > 0.5
+    # Gaps between depth samples on the object, in sub-columns: one pixel's footprint at its range.
+    pixel = float(np.median(depth[own])) / float(K[0, 0])
+    sub_tops = column_tops(grid, points, int(np.ceil(1.5 * pixel / (voxel / 2))), sub=2)
+    field = column_field(grid, sub_tops)
+    cavities = _open_cavities(grid, sub_tops, empty, field)
+    field = cavities.field * (1.0 - seen)
+    return _View(grid=grid, points=points, seen=seen, empty=empty, field=field, carve=field >= 0.5,
+                 top_z=top_z, wall=cavities.wall)
+
+
+def _lift(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+    rows, cols = np.nonzero(pixels)
+    z = depth[rows, cols].astype(np.float64)
+    x = (cols + PIXEL_CENTER - K[0, 2]) / K[0, 0] * z
+    y = (rows + PIXEL_CENTER - K[1, 2]) / K[1, 1] * z
+    cam = np.stack([x, y, z], axis=1)
+    return cam @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
+
+
+def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, voxel: float) -> float:
+    """Height the object's hidden volume reaches down to: z = 0 or the top of an object below.
+
+    Other objects' points count when they lie under or just around the object's
+    footprint and no higher than the object's lowest visible point (plus a tolerance).
+    """
+    if len(others) == 0:
+        return 0.0
+    tol = 2.0 * voxel
+    extent = float((points[:, :2].max(0) - points[:, :2].min(0)).max())
+    ring = int(np.ceil(max(4 * voxel, 0.15 * extent) / voxel))  # the view shows the lower top only around
+    lo, hi = points[:, :2].min(0) - (ring + 1) * voxel, points[:, :2].max(0) + (ring + 1) * voxel
+    near = np.all((others[:, :2] >= lo) & (others[:, :2] <= hi), axis=1) & (others[:, 2] <= z_min_own + tol)
+    if near.sum() < 10:
+        return 0.0
+    # Keep only points under the footprint or in a ring around it.
+    cells = np.floor((points[:, :2] - lo) / voxel).astype(int)
+    foot = np.zeros(tuple(np.floor((hi - lo) / voxel).astype(int) + 1), bool)
+    foot[cells[:, 0], cells[:, 1]] = True
+    foot = ndimage.binary_dilation(ndimage.binary_fill_holes(ndimage.binary_closing(foot)), iterations=ring)
+    oc = np.floor((others[near, :2] - lo) / voxel).astype(int)
+    ok = np.all((oc >= 0) & (oc < foot.shape), axis=1)
+    zs = others[near][ok][foot[oc[ok, 0], oc[ok, 1]]][:, 2]
+    if len(zs) < 10:
+        return 0.0
+    return float(np.clip(np.percentile(zs, 90), 0.0, max(z_min_own, 0.0)))
+
+
+@dataclass(frozen=True)
+class _Cavities:
+    field: np.ndarray
+    wall: float  # median wall thickness around the cavities, metres (0 = none)
+
+
+def _open_cavities(grid: Grid, sub_tops: np.ndarray, empty: np.ndarray, field: np.ndarray) -> _Cavities:
+    """Holes in the top view: cavities get a floor, occlusion gaps get filled.
+
+    A hole in the footprint through which free space was seen below the rim is a
+    cavity (a mug seen from above): its hidden lower part stays empty down to a
+    floor as thick as the thinnest wall around it. A hole with no free space seen
+    (something lay across the top) is filled to the height of its rim.
+    """
+    nx, ny, _ = grid.shape
+    sub = sub_tops.shape[0] // nx
+    blocks = sub_tops.reshape(nx, sub, ny, sub)
+    foot = np.isfinite(blocks).mean(axis=(1, 3)) >= 0.5
+    tops = blocks.max(axis=(1, 3))
+    solid = ndimage.binary_fill_holes(foot)
+    labels, n = ndimage.label(solid & ~foot)
+    if n == 0:
+        return _Cavities(field, 0.0)
+    inward = ndimage.distance_transform_edt(solid) * grid.voxel
+    z = grid.axis(2)
+    walls = []
+    field = field.copy()
+    for k in range(1, n + 1):
+        hole = labels == k
+        ring = ndimage.binary_dilation(hole) & foot
+        rim = float(np.median(tops[ring])) if ring.any() else float(z[-1])
+        seen = empty[hole][:, z < rim - grid.voxel].any(axis=1)
+        if seen.mean() > 0.5:
+            wall = float(max(inward[hole].min() - 0.5 * grid.voxel, grid.voxel))
+            walls.append(wall)
+            field[hole] = height_field(grid, grid.origin[2] + wall)[hole]
+        else:
+            field[hole] = height_field(grid, rim)[hole]
+    return _Cavities(field, float(np.median(walls)) if walls else 0.0)
+
+
+# ----------------------------------------------------------------------------- priors
+# Each builder returns (raw prior volume or None when the prior does not apply,
+# the candidate occupancy). Candidates never fill observed free space.
+
+
+def _footprint(view: _View) -> np.ndarray:
+    return view.carve.any(axis=2)
+
+
+def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
+    g = view.grid
+    foot = ndimage.binary_fill_holes(_footprint(view))
+    boundary = foot & ~ndimage.binary_erosion(foot)
+    bx, by = np.nonzero(boundary)
+    if len(bx) < 12:
+        return None, view.carve
+    xy = np.stack([g.axis(0)[bx], g.axis(1)[by]], axis=1)
+    fit = _fit_circle(xy, g.voxel)
+    if fit is None:
+        return None, view.carve
+    center, radius = fit
+    c = g.centers()
+    r = np.hypot(c[..., 0] - center[0], c[..., 1] - center[1])
+    rb = np.floor(r / g.voxel).astype(np.int64)
+    nz = g.shape[2]
+    nr = int(rb.max()) + 1
+    zi = np.broadcast_to(np.arange(nz), g.shape)
+    flat = (rb * nz + zi).ravel()
+    ring_count = np.bincount(flat, minlength=nr * nz).reshape(nr, nz)
+    ring_empty = np.bincount(flat, weights=view.empty.ravel(), minlength=nr * nz).reshape(nr, nz)
+    empty_frac = ring_empty / np.maximum(ring_count, 1)
+    # Visible radial profile: the highest visible point in each radial bin (from all angles).
+    pr = np.floor(np.hypot(view.points[:, 0] - center[0], view.points[:, 1] - center[1]) / g.voxel).astype(int)
+    keep = pr < nr
+    prof_top = np.full(nr, -np.inf)
+    np.maximum.at(prof_top, pr[keep], view.points[keep, 2])
+    prof_top = ndimage.grey_closing(np.where(np.isfinite(prof_top), prof_top, g.origin[2] - 1.0), size=3)
+    prof_top = np.where(prof_top > g.origin[2] - 0.5, prof_top, -np.inf)
+    z = g.axis(2)
+    inside = np.arange(nr) * g.voxel <= radius + g.voxel
+    solid = (z[None, :] <= prof_top[:, None]) & inside[:, None]
+    # Inner radial bins with no visible top but seen-through above: a cavity, keep its floor.
+    seen_any = (empty_frac > 0.2).any(axis=1)
+    cavity = inside & ~np.isfinite(prof_top) & seen_any
+    if view.wall > 0:
+        solid[cavity] = (z <= g.origin[2] + view.wall)[None, :]
+    solid &= empty_frac < 0.2
+    raw = solid[np.minimum(rb, nr - 1), zi]
+    # Parts off the body (a handle) come from the carving, unchanged.
+    appendage = view.carve & (r > radius + 1.5 * g.voxel)
+    return raw, (raw | appendage) & ~view.empty
+
+
+def _fit_circle(xy: np.ndarray, voxel: float) -> tuple[np.ndarray, float] | None:
+    """Trimmed algebraic circle fit; None when the points are not round enough."""
+    keep = np.ones(len(xy), bool)
+    for _ in range(4):
+        p = xy[keep]
+        a = np.column_stack([2 * p, np.ones(len(p))])
+        b = (p**2).sum(1)
+        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+        center = sol[:2]
+        radius = float(np.sqrt(max(sol[2] + center @ center, 0.0)))
+        res = np.abs(np.linalg.norm(xy - center, axis=1) - radius)
+        keep = res < max(1.5 * voxel, 2.5 * np.median(res[keep]))
+    if radius < 2 * voxel or keep.mean() < 0.6:
+        return None
+    if np.sqrt(np.mean(res[keep] ** 2)) > 1.0 * voxel:
+        return None
+    angles = np.arctan2(*(xy[keep] - center).T[::-1])
+    if len(np.unique(np.floor((angles + np.pi) / (np.pi / 8)))) < 10:  # boundary covers < 10/16 of the turn
+        return None
+    return center, radius
+
+
+def _prior_mirror(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
+    g = view.grid
+    fx, fy = np.nonzero(_footprint(view))
+    if len(fx) < 4:
+        return None, view.carve
+    xy = np.stack([g.axis(0)[fx], g.axis(1)[fy]], axis=1)
+    mean = xy.mean(0)
+    _, vecs = np.linalg.eigh(np.cov((xy - mean).T))
+    c = g.centers()
+    best: tuple[float, np.ndarray] | None = None
+    for k in range(2):
+        normal = vecs[:, k]  # mirror plane through the centroid, normal along one principal axis
+        d = (c[..., 0] - mean[0]) * normal[0] + (c[..., 1] - mean[1]) * normal[1]
+        mx = c[..., 0] - 2 * d * normal[0]
+        my = c[..., 1] - 2 * d * normal[1]
+        ix = np.floor((mx - g.origin[0]) / g.voxel).astype(int)
+        iy = np.floor((my - g.origin[1]) / g.voxel).astype(int)
+        ok = (ix >= 0) & (ix < g.shape[0]) & (iy >= 0) & (iy < g.shape[1])
+        iz = np.broadcast_to(np.arange(g.shape[2]), g.shape)
+        mirrored = np.zeros(g.shape, bool)
+        mirrored[ok] = view.carve[ix[ok], iy[ok], iz[ok]]
+        bad = (mirrored & view.empty).sum() / max(mirrored.sum(), 1)
+        if best is None or bad < best[0]:
+            best = (bad, mirrored)
+    assert best is not None
+    raw = view.carve | best[1]
+    return raw, raw & ~view.empty
+
+
+def _prior_box(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
+    import cv2
+
+    g = view.grid
+    fx, fy = np.nonzero(_footprint(view))
+    if len(fx) < 4:
+        return None, view.carve
+    xy = np.stack([g.axis(0)[fx], g.axis(1)[fy]], axis=1).astype(np.float32)
+    (cx, cy), (w, h), angle = cv2.minAreaRect(xy)
+    theta = np.radians(angle)
+    axes = np.array([[np.cos(theta), np.sin(theta)], [-np.sin(theta), np.cos(theta)]])
+    c = g.centers()
+    rel = np.stack([c[..., 0] - cx, c[..., 1] - cy], axis=-1)
+    # The rectangle spans voxel centres: widen it by one voxel so its faces sit on voxel faces.
+    half = np.array([w, h]) / 2 + 0.5 * g.voxel
+    inside = (np.abs(rel @ axes[0]) <= half[0] + 1e-9) & (np.abs(rel @ axes[1]) <= half[1] + 1e-9)
+    raw = inside & (c[..., 2] <= view.top_z)
+    return raw, raw & ~view.empty
+
+
+def _prior_extrude(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
+    g = view.grid
+    foot = _footprint(view)
+    if not foot.any():
+        return None, view.carve
+    raw = foot[:, :, None] & (g.axis(2) <= view.top_z)[None, None, :]
+    return raw, raw & ~view.empty
+
+
+_PRIOR_BUILDERS: dict[str, Callable[[_View], tuple[np.ndarray | None, np.ndarray]]] = {
+    "rotational": _prior_rotational,
+    "mirror": _prior_mirror,
+    "box": _prior_box,
+    "extrude": _prior_extrude,
+}
+
+
+# ----------------------------------------------------------------------------- scoring
+
+
+def _contradiction(view: _View, raw: np.ndarray) -> float:
+    return float((raw & view.empty).sum() / max(raw.sum(), 1))
+
+
+def _score(view: _View, occupied: np.ndarray, raw: np.ndarray | None, rng: np.random.Generator) -> float:
+    pts = view.points
+    if len(pts) > 4000:
+        pts = pts[rng.choice(len(pts), 4000, replace=False)]
+    near = float(np.mean(surface_distance(occupied, view.grid, pts) <= 1.5 * view.grid.voxel))
+    free = 1.0 if raw is None else 1.0 - _contradiction(view, raw)
+    return near * free
+
+
+# ----------------------------------------------------------------------------- meshing
+
+
+def _finish(mesh: trimesh.Trimesh, support: float, max_faces: int) -> trimesh.Trimesh:
+    """Smooth lightly, simplify to ``max_faces`` if that keeps it watertight, sit it on its support."""
+    if not mesh.is_watertight:
+        raise ReconstructError("marching cubes produced a mesh that is not watertight")
+    smoothed = mesh.copy()
+    trimesh.smoothing.filter_taubin(smoothed, lamb=0.5, nu=-0.53, iterations=5)
+    if smoothed.is_watertight and smoothed.is_volume:
+        mesh = smoothed
+    if len(mesh.faces) > max_faces:
+        simplified = _simplify(mesh, max_faces)
+        if simplified is not None:
+            mesh = simplified
+        else:
+            log.warning("simplification to %d faces broke watertightness; keeping %d faces",
+                        max_faces, len(mesh.faces))
+    v = mesh.vertices.copy()
+    v[:, 2] = np.maximum(v[:, 2], support)  # smoothing may push the bottom a hair below its support
+    mesh = trimesh.Trimesh(v, mesh.faces, process=True)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def _simplify(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh | None:
+    import open3d as o3d
+
+    o3m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                    o3d.utility.Vector3iVector(mesh.faces))
+    for target in (max_faces, int(max_faces * 0.9), int(max_faces * 0.75)):
+        out = o3m.simplify_quadric_decimation(target_number_of_triangles=target)
+        out.remove_degenerate_triangles()
+        out.remove_unreferenced_vertices()
+        result = trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=True)
+        if result.is_watertight and result.is_volume and len(result.faces) <= max_faces:
+            return result
+    return None
