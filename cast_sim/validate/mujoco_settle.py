@@ -126,26 +126,22 @@ def settle_mujoco(
     log_stride = max(1, round(options.log_every / dt))
     radii = [bounding_radius(o.mesh) for o in scene.objects]
     tracker = MotionTracker(names, radii, options.rest_speed)
-    velocity = np.zeros(6)
-    linear = np.zeros(len(names))
-    angular = np.zeros(len(names))
+    velocities = np.zeros((len(names), 6))  # rotation:translation per body
 
     def poses() -> dict[str, np.ndarray]:
         return {n: _world_from_body(data, b) for n, b in zip(names, body_ids)}
 
-    def measure() -> None:
+    def measure() -> tuple[np.ndarray, np.ndarray]:
         for i, bid in enumerate(body_ids):
             # mjOBJ_BODY: velocity of the centre of mass (xipos), rotation part first.
-            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, bid, velocity, 0)
-            angular[i] = np.linalg.norm(velocity[:3])
-            linear[i] = np.linalg.norm(velocity[3:])
+            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, bid, velocities[i], 0)
+        return np.linalg.norm(velocities[:, 3:], axis=1), np.linalg.norm(velocities[:, :3], axis=1)
 
     if on_poses is not None:
         on_poses(0.0, poses())
     for step in range(1, steps + 1):
         mujoco.mj_step(model, data)
-        measure()
-        tracker.update(float(data.time), linear, angular)
+        tracker.update(float(data.time), *measure())
         if on_poses is not None and (step % log_stride == 0 or step == steps):
             on_poses(float(data.time), poses())
 

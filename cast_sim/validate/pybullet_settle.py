@@ -142,12 +142,10 @@ def settle_pybullet(
             on_poses(0.0, state()[0])
         for step in range(1, steps + 1):
             pybullet.stepSimulation(physicsClientId=cid)
-            speeds = [pybullet.getBaseVelocity(b, physicsClientId=cid) for b in bodies]
-            tracker.update(
-                step * TIMESTEP,
-                np.array([np.linalg.norm(v) for v, _ in speeds]),
-                np.array([np.linalg.norm(w) for _, w in speeds]),
-            )
+            # (n, 2, 3): linear then angular velocity of each centre of mass, world frame.
+            speeds = np.array([pybullet.getBaseVelocity(b, physicsClientId=cid) for b in bodies])
+            speeds = np.linalg.norm(speeds.reshape(len(bodies), 2, 3), axis=2)
+            tracker.update(step * TIMESTEP, speeds[:, 0], speeds[:, 1])
             if on_poses is not None and (step % log_stride == 0 or step == steps):
                 on_poses(step * TIMESTEP, state()[0])
 
