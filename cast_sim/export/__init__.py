@@ -1,0 +1,160 @@
+"""Export stage: convex decomposition, mass and inertia, appearance, MJCF / URDF / USD, preview.
+
+    from cast_sim.export import export, ExportOptions
+    result = export(scene, "out/", formats=("mjcf", "urdf", "usd"))
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from cast_sim.errors import ExportError
+from cast_sim.export.appearance import bake_appearance
+from cast_sim.export.collision import Decomposition, compute_collision, decompose_meshes
+from cast_sim.export.decompose import decompose_files
+from cast_sim.export.mass import compute_mass, density_for_label
+from cast_sim.export.options import CoacdOptions, ExportOptions
+from cast_sim.export.preview import write_preview
+from cast_sim.scene import Scene, save
+
+log = logging.getLogger(__name__)
+
+FORMATS = ("mjcf", "urdf", "usd")
+_FILE_KEYS = ("mjcf", "urdf", "usd", "preview")
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What :func:`export` wrote.
+
+    Attributes:
+        scene: The exported scene (collision, mass, colours and ``files`` filled).
+        out_dir: The scene folder.
+        files: Format -> path(s) relative to ``out_dir`` (also in ``scene.files``).
+    """
+
+    scene: Scene
+    out_dir: Path
+    files: dict[str, Any]
+
+
+def resolve_formats(formats: Sequence[str] | str) -> tuple[str, ...]:
+    """Validate format names (``all`` expands to every format), keeping :data:`FORMATS` order."""
+    names = [formats] if isinstance(formats, str) else list(formats)
+    wanted = set()
+    for f in names:
+        f = f.strip().lower()
+        if f == "all":
+            wanted.update(FORMATS)
+        elif f in FORMATS:
+            wanted.add(f)
+        else:
+            raise ExportError(f"unknown format {f!r}; valid formats: {', '.join(FORMATS)}, all")
+    if not wanted:
+        raise ExportError(f"no format selected; valid formats: {', '.join(FORMATS)}, all")
+    return tuple(f for f in FORMATS if f in wanted)
+
+
+def _with_mass(scene: Scene, options: ExportOptions) -> Scene:
+    """Mass properties for objects that lack them (all objects when ``density`` overrides)."""
+    if options.density is None and all(
+        o.mass is not None and o.inertia is not None and o.center_of_mass is not None for o in scene.objects
+    ):
+        return scene.with_objects([replace(o, friction=options.friction) for o in scene.objects])
+    computed = compute_mass(scene, options)
+    if options.density is not None:
+        return computed
+    objects = [
+        replace(o, friction=options.friction) if o.mass is not None and o.inertia is not None
+        and o.center_of_mass is not None else c
+        for o, c in zip(scene.objects, computed.objects, strict=True)
+    ]
+    return replace(computed, objects=tuple(objects))
+
+
+def export(
+    scene: Scene,
+    out_dir: str | Path,
+    formats: Sequence[str] = FORMATS,
+    options: ExportOptions = ExportOptions(),
+    progress: Callable[[str], None] | None = None,
+) -> ExportResult:
+    """Write the scene folder: meshes, ``scene.json`` and the chosen simulator formats.
+
+    Args:
+        scene: A (corrected) scene; collision parts and mass properties are computed for
+            objects that lack them.
+        out_dir: The scene folder (created; files of the chosen formats are overwritten).
+        formats: Any of ``mjcf``, ``urdf``, ``usd`` (or ``all``).
+        options: Export options.
+        progress: Called with short progress lines.
+
+    Returns:
+        The :class:`ExportResult`; ``scene.files`` lists every file written.
+
+    Raises:
+        ExportError: Unknown format, or a writer failed (the message says which).
+    """
+    from cast_sim.export.mjcf import MJCF_FILE, write_mjcf
+    from cast_sim.export.urdf import write_urdfs
+    from cast_sim.export.usd import USD_FILE, write_usd
+
+    fmts = resolve_formats(formats)
+    say = progress or (lambda _msg: None)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    scene = compute_collision(scene, options, progress=progress)
+    scene = _with_mass(scene, options)
+    if scene.photo is not None:
+        say("baking appearance")
+        scene = bake_appearance(scene, options)
+    files: dict[str, Any] = {k: v for k, v in scene.files.items() if k not in _FILE_KEYS}
+    scene = replace(scene, files=files)
+    save(scene, out, meshes=True)
+
+    if "mjcf" in fmts:
+        say("writing MJCF")
+        write_mjcf(scene, out, options)
+        files["mjcf"] = MJCF_FILE
+    if "urdf" in fmts:
+        say("writing URDF")
+        files["urdf"] = write_urdfs(scene, out)
+    if "usd" in fmts:
+        say("writing USD")
+        write_usd(scene, out, options)
+        files["usd"] = USD_FILE
+    if options.preview:
+        if "mjcf" not in fmts:
+            scene = scene.with_warning("preview skipped: it renders scene.xml (add the mjcf format)")
+        else:
+            say("rendering preview")
+            if write_preview(out, scene) is None:
+                scene = scene.with_warning("preview skipped: MuJoCo offscreen rendering unavailable")
+            else:
+                files["preview"] = "preview.png"
+    scene = replace(scene, files=dict(files))
+    save(scene, out, meshes=False)
+    return ExportResult(scene=scene, out_dir=out, files=dict(files))
+
+
+__all__ = [
+    "FORMATS",
+    "CoacdOptions",
+    "Decomposition",
+    "ExportOptions",
+    "ExportResult",
+    "bake_appearance",
+    "compute_collision",
+    "compute_mass",
+    "decompose_files",
+    "decompose_meshes",
+    "density_for_label",
+    "export",
+    "resolve_formats",
+    "write_preview",
+]

@@ -1,0 +1,187 @@
+"""Appearance: bake the photo onto each object's visual mesh as a texture.
+
+The UV atlas is a triangle-soup atlas: the faces are paired into the cells of a square
+grid, each face taking one half of its cell, so every face gets its own undistorted
+chart with no packing search (fast, deterministic, any topology). Each texel is mapped
+back to its 3-D point, projected into the photo with ``scene.camera`` and kept when the
+point faces the camera, is not occluded by any object (open3d ray casting) and falls in
+the object's mask; texels the camera never saw take the object's mean photo colour.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+import trimesh
+
+from cast_sim.export.collision import geometry_only
+from cast_sim.export.options import ExportOptions
+from cast_sim.scene import Scene, SceneObject
+
+log = logging.getLogger(__name__)
+
+_MIN_CELL_PX = 4.0  # below this a face's chart is too small to carry a colour
+_MAX_TEXTURE = 2048
+_GUTTER_PX = 1.0
+
+
+def atlas_layout(n_faces: int, size: int) -> tuple[np.ndarray, float, int]:
+    """Pixel corners (F x 3 x 2, x right, y down) of each face's chart, the cell size, grid side.
+
+    Face ``2c`` takes the lower-left half of cell ``c``, face ``2c + 1`` the upper-right half;
+    a gutter keeps texture filtering from bleeding across charts.
+    """
+    n_cells = (n_faces + 1) // 2
+    grid = int(np.ceil(np.sqrt(n_cells)))
+    cell = size / grid
+    g, d = _GUTTER_PX, _GUTTER_PX
+    lower = np.array([[g, g], [cell - g - d, g], [g, cell - g - d]])
+    upper = np.array([[cell - g, cell - g], [g + d, cell - g], [cell - g, g + d]])
+    f = np.arange(n_faces)
+    c = f // 2
+    origin = np.stack([(c % grid) * cell, (c // grid) * cell], axis=1)
+    corners = np.where((f % 2 == 0)[:, None, None], lower[None], upper[None]) + origin[:, None, :]
+    return corners, cell, grid
+
+
+def _texel_barycentrics(size: int, cell: float, grid: int, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Face index and barycentric coordinates of every texel centre (clamped onto its chart).
+
+    Clamping makes gutter texels copy the nearest chart point, which dilates the charts.
+    """
+    ys, xs = np.mgrid[0:size, 0:size]
+    px = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
+    col = np.minimum((px[:, 0] // cell).astype(int), grid - 1)
+    row = np.minimum((px[:, 1] // cell).astype(int), grid - 1)
+    local = px - np.stack([col, row], axis=1) * cell
+    upper = local.sum(axis=1) > cell
+    face = 2 * (row * grid + col) + upper
+    face = np.minimum(face, n_faces - 1)
+    corners, _, _ = atlas_layout(n_faces, size)
+    tri = corners[face]  # T x 3 x 2
+    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    e1, e2, r = v1 - v0, v2 - v0, px - v0
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    b1 = (r[:, 0] * e2[:, 1] - r[:, 1] * e2[:, 0]) / det
+    b2 = (e1[:, 0] * r[:, 1] - e1[:, 1] * r[:, 0]) / det
+    bary = np.clip(np.stack([1 - b1 - b2, b1, b2], axis=1), 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return face, bary
+
+
+def _object_mask(scene: Scene, o: SceneObject) -> np.ndarray | None:
+    if scene.masks is None:
+        return None
+    mask = np.asarray(scene.masks) == o.mask_id
+    return mask if mask.any() else None
+
+
+def _mean_colour(photo: np.ndarray, mask: np.ndarray | None, fallback: np.ndarray | None) -> np.ndarray | None:
+    if mask is not None:
+        return photo[mask].reshape(-1, 3).astype(float).mean(axis=0)
+    return fallback
+
+
+def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> Scene:
+    """Give every object its photo colours: a baked texture (UVs on the mesh) and a mean colour.
+
+    Args:
+        scene: A scene with ``photo`` (and ideally ``masks``); without a photo it is returned
+            unchanged.
+        options: ``texture_size`` (0 = mean colour only).
+
+    Returns:
+        The scene with ``color`` set to each object's mean photo colour and, when textured,
+        ``mesh`` replaced by the same surface carrying UVs and ``texture`` the baked image.
+    """
+    if scene.photo is None or not scene.objects:
+        return scene
+    import open3d as o3d  # imported here: never before coacd in any process that has both
+
+    photo = np.asarray(scene.photo)[..., :3]
+    h_img, w_img = photo.shape[:2]
+    cam = scene.camera
+    scale = np.array([w_img / cam.width, h_img / cam.height])
+    camera_from_world = np.linalg.inv(cam.world_from_camera)
+    eye = cam.world_from_camera[:3, 3]
+
+    geoms = [geometry_only(o.mesh) for o in scene.objects]
+    rc = o3d.t.geometry.RaycastingScene()
+    for o, g in zip(scene.objects, geoms, strict=True):
+        wm = g.copy().apply_transform(o.world_from_object)
+        rc.add_triangles(
+            o3d.core.Tensor(np.asarray(wm.vertices, np.float32)),
+            o3d.core.Tensor(np.asarray(wm.faces, np.uint32)),
+        )
+
+    objects: list[SceneObject] = []
+    warnings: list[str] = []
+    for o, g in zip(scene.objects, geoms, strict=True):
+        mask = _object_mask(scene, o)
+        mean = _mean_colour(photo, mask, None)
+        size = options.texture_size
+        n_faces = len(g.faces)
+        if size > 0:
+            while size < _MAX_TEXTURE and size / np.ceil(np.sqrt((n_faces + 1) / 2)) < _MIN_CELL_PX:
+                size *= 2
+            if size / np.ceil(np.sqrt((n_faces + 1) / 2)) < _MIN_CELL_PX:
+                msg = f"{o.name}: {n_faces} faces do not fit a {_MAX_TEXTURE} px texture; colour only"
+                log.warning(msg)
+                warnings.append(msg)
+                size = 0
+        if size == 0:
+            colour = mean if mean is not None else np.asarray(o.color[:3]) * 255
+            objects.append(replace(o, color=(*(colour / 255.0).tolist(), 1.0)))
+            continue
+
+        corners, cell, grid = atlas_layout(n_faces, size)
+        face, bary = _texel_barycentrics(size, cell, grid, n_faces)
+        tri_world = (g.vertices[g.faces] @ o.world_from_object[:3, :3].T) + o.world_from_object[:3, 3]
+        points = np.einsum("tk,tkd->td", bary, tri_world[face])
+        normals = g.face_normals[face] @ o.world_from_object[:3, :3].T
+        to_eye = eye - points
+        facing = (normals * to_eye).sum(axis=1) > 0
+        pc = points @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
+        in_front = pc[:, 2] > 1e-6
+        uv = np.full((len(points), 2), -1.0)
+        uv[in_front] = (pc[in_front, :2] / pc[in_front, 2:3]) * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+        pix = np.floor(uv * scale).astype(int)
+        inside = in_front & (pix[:, 0] >= 0) & (pix[:, 0] < w_img) & (pix[:, 1] >= 0) & (pix[:, 1] < h_img)
+        candidate = facing & inside
+        if mask is not None:
+            candidate[candidate] = mask[pix[candidate, 1], pix[candidate, 0]]
+        seen = np.zeros(len(points), bool)
+        idx = np.flatnonzero(candidate)
+        if len(idx):
+            dist = np.linalg.norm(to_eye[idx], axis=1)
+            dirs = -to_eye[idx] / dist[:, None]
+            rays = np.concatenate([np.broadcast_to(eye, dirs.shape), dirs], axis=1).astype(np.float32)
+            t_hit = rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            seen[idx] = t_hit >= dist - (2e-3 + 2e-3 * dist)
+        sampled = photo[pix[seen, 1], pix[seen, 0]].astype(float)
+        if mean is None:
+            mean = sampled.mean(axis=0) if len(sampled) else np.asarray(o.color[:3]) * 255
+        texels = np.broadcast_to(mean, (len(points), 3)).copy()
+        texels[seen] = sampled
+        texture = np.clip(np.round(texels), 0, 255).astype(np.uint8).reshape(size, size, 3)
+
+        # UVs in the OBJ/trimesh convention: origin bottom-left, v up (image row 0 is v = 1).
+        uvs = corners.reshape(-1, 2) / size
+        uvs[:, 1] = 1.0 - uvs[:, 1]
+        from PIL import Image
+
+        textured = trimesh.Trimesh(
+            vertices=g.vertices[g.faces].reshape(-1, 3),
+            faces=np.arange(3 * n_faces).reshape(n_faces, 3),
+            visual=trimesh.visual.TextureVisuals(uv=uvs, image=Image.fromarray(texture)),
+            process=False,
+        )
+        objects.append(
+            replace(o, mesh=textured, texture=texture, color=(*(mean / 255.0).tolist(), 1.0))
+        )
+    out = scene.with_objects(objects)
+    for w in warnings:
+        out = out.with_warning(w)
+    return out
