@@ -127,7 +127,13 @@ def reconstruct(
     points_cam = backproject(depth, fx, fy, cx, cy)
     exclude = masks > 0 if masks is not None else None
     plane = fit_support_plane(points_cam, exclude=exclude, options=options.plane)
-    obj_pts = points_cam[exclude] if exclude is not None else points_cam[~plane.inliers]
+    if exclude is not None:
+        obj_pts = points_cam[exclude]
+    else:
+        # Without masks, "objects" are what stands a little above the plane; walls and the
+        # background beyond the table would pull the world origin away from the objects.
+        height = plane.signed_distance(points_cam)
+        obj_pts = points_cam[(height > 0.005) & (height < 0.4)]
     obj_pts = obj_pts[np.isfinite(obj_pts).all(axis=1)]
     world_from_camera = world_from_camera_for_plane(plane, obj_pts if len(obj_pts) else None)
     camera = Camera(
