@@ -1,0 +1,356 @@
+"""Single-view metrology: a synthetic metric depth map from masks, a camera and its height.
+
+With the support plane known in the camera frame (up normal from the vanishing
+line, and the camera height), every support pixel gets its depth by ray-plane
+intersection. Each object's footprint comes from its contact points (the lowest
+mask pixel of each column, cast onto the plane it stands on), classed as round
+(a circle through the front arc: it revolves) or boxy (one or two straight edges:
+it extrudes). Its height is the one that makes the solid's projected top meet the
+mask's top. The object's pixels then get the depth of that solid's visible front
+surface, ray-cast with Open3D, so the RGB-D completion downstream sees a sensible
+partial surface.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import trimesh
+from scipy import ndimage
+from skimage.measure import points_in_poly
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ObjectEstimate:
+    """One object as measured from a single view, in the plane frame (z up, camera foot at 0).
+
+    Attributes:
+        mask_id: Id in the masks image.
+        shape: ``round`` (revolved) or ``box`` (extruded).
+        footprint: K x 2 outline of the footprint (plane frame, metres).
+        base_z: Height of the surface it stands on (0 for the table, metres).
+        height: Height of the object above ``base_z``, metres.
+        supported_by: Mask id of the object it stands on, 0 for the support plane.
+        contact_points: Number of columns whose lowest pixel met the surface below.
+    """
+
+    mask_id: int
+    shape: str
+    footprint: np.ndarray
+    base_z: float
+    height: float
+    supported_by: int
+    contact_points: int
+
+
+@dataclass(frozen=True)
+class Metrology:
+    """Result of :func:`synthesise_depth`.
+
+    Attributes:
+        depth: H x W float32 metres along camera z, NaN where unknown.
+        objects: Per-object estimates, in mask id order.
+        camera_from_plane: 4x4 rigid transform from the plane frame to the OpenCV camera.
+        warnings: Problems worth telling the user.
+    """
+
+    depth: np.ndarray
+    objects: tuple[ObjectEstimate, ...]
+    camera_from_plane: np.ndarray
+    warnings: tuple[str, ...]
+
+
+def camera_from_plane(n_up: np.ndarray, camera_height: float) -> np.ndarray:
+    """The plane frame (z = n_up, x = optical axis projected on the plane, origin below the camera)."""
+    n = n_up / np.linalg.norm(n_up)
+    fwd = np.array([0.0, 0.0, 1.0]) - n[2] * n
+    fwd /= np.linalg.norm(fwd)
+    m = np.eye(4)
+    m[:3, :3] = np.column_stack([fwd, np.cross(n, fwd), n])
+    m[:3, 3] = -camera_height * n
+    return m
+
+
+def _rays(u: np.ndarray, v: np.ndarray, K: np.ndarray, plane_from_cam: np.ndarray) -> np.ndarray:  # noqa: N803
+    """Ray directions in the plane frame for pixels (u, v), scaled so that camera z = 1."""
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    return d @ plane_from_cam[:3, :3].T
+
+
+def _hit_height(dirs: np.ndarray, origin: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Intersect rays with the horizontal plane at height z: (points N x 3, t = camera depth)."""
+    dz = dirs[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (z - origin[2]) / dz
+    t = np.where((dz < -1e-9) & (t > 0), t, np.nan)
+    return origin + t[..., None] * dirs, t
+
+
+def _bottom_contacts(m: np.ndarray, masks: np.ndarray, support: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lowest pixel of each column and what lies just below it (0 = support, k = object, -1 other)."""
+    h = m.shape[0]
+    cols = np.flatnonzero(m.any(0))
+    rows = h - 1 - np.argmax(m[::-1, cols], axis=0)
+    # Along a silhouette's side (a box's vertical edge leaning in perspective) the lowest
+    # pixel of a column is not a contact: trim the steep runs at both ends of the bottom.
+    if len(cols) >= 5:
+        smooth = ndimage.uniform_filter1d(rows.astype(float), 5, mode="nearest")
+        steep = np.abs(np.gradient(smooth)) > 1.5
+        if not steep.all():
+            first = int(np.argmax(~steep))
+            last = len(cols) - int(np.argmax(~steep[::-1]))
+            cols, rows = cols[first:last], rows[first:last]
+    below = np.full(len(cols), -1)
+    for k, (c, r) in enumerate(zip(cols, rows)):
+        r2 = min(h - 1, r + 3)
+        if r2 == r:
+            continue
+        labels = masks[r + 1:r2 + 1, c]
+        others = labels[(labels > 0) & (labels != masks[r, c])]
+        if len(others):
+            below[k] = int(others[0])
+        elif support[r + 1:r2 + 1, c].any():
+            below[k] = 0
+    return cols, rows, below
+
+
+def _fit_footprint(q: np.ndarray, view: np.ndarray) -> tuple[str, np.ndarray]:
+    """Class the contact curve (N x 2, sorted along the lateral axis) as round or boxy; its outline."""
+    lateral = np.array([-view[1], view[0]])
+    s = q @ lateral
+    order = np.argsort(s)
+    q, s = q[order], s[order]
+    width = float(s[-1] - s[0])
+    if width <= 1e-6 or len(q) < 4:
+        r = max(width / 2, 1e-3)
+        c = q.mean(0) + view * r
+        return "round", c + r * np.column_stack([np.cos(np.linspace(0, 2 * np.pi, 48)),
+                                                 np.sin(np.linspace(0, 2 * np.pi, 48))])
+    # Round: the front arc of a circle of radius width/2. The depth semi-axis b is fitted
+    # (an ellipse) so that a few degrees of pitch error do not make a round thing boxy.
+    r = width / 2
+    s0 = (s[0] + s[-1]) / 2
+    dv = q @ view
+    arc = np.sqrt(np.clip(1 - ((s - s0) / r) ** 2, 0, 1))
+    a_mat = np.column_stack([np.ones_like(arc), -arc])
+    (dc, b), *_ = np.linalg.lstsq(a_mat, dv, rcond=None)
+    e_round = float(np.sqrt(np.mean((a_mat @ np.array([dc, b]) - dv) ** 2))) if b > 0 else np.inf
+    c = s0 * lateral + (dv.min() + r) * view
+    # Boxy: two straight edges meeting at a corner (or one edge when a face is frontal).
+    best = (np.inf, 0)
+    for k in range(2, len(q) - 2):
+        err = max(_line_residual(q[:k + 1]), _line_residual(q[k:]))
+        if err < best[0]:
+            best = (err, k)
+    e_one = _line_residual(q)
+    if e_round < min(best[0], e_one):
+        theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        return "round", c + r * np.column_stack([np.cos(theta), np.sin(theta)])
+    if e_one <= best[0] * 1.5 or best[1] == 0:
+        a, b = q[0], q[-1]
+        edge = b - a
+        back = view - (view @ edge) / (edge @ edge) * edge
+        back /= np.linalg.norm(back)
+        d = np.linalg.norm(edge)  # one face seen: extrude it back by its own width
+        return "box", np.array([a, b, b + back * d, a + back * d])
+    a, corner, b = q[0], q[best[1]], q[-1]
+    return "box", np.array([a, corner, b, a + (b - corner)])
+
+
+def _line_residual(p: np.ndarray) -> float:
+    if len(p) < 2:
+        return 0.0
+    c = p - p.mean(0)
+    return float(np.linalg.svd(c, compute_uv=False)[-1] / np.sqrt(len(p)))
+
+
+def _solid(shape: str, footprint: np.ndarray, base_z: float, height: float) -> trimesh.Trimesh:
+    if shape == "round":
+        c = footprint.mean(0)
+        r = float(np.linalg.norm(footprint - c, axis=1).mean())
+        m = trimesh.creation.cylinder(radius=r, height=height, sections=48)
+        m.apply_translation((c[0], c[1], base_z + height / 2))
+        return m
+    poly = np.asarray(footprint)
+    m = trimesh.creation.extrude_triangulation(
+        poly, np.array([[0, 1, 2], [0, 2, 3]]), height) if len(poly) == 4 else None
+    if m is None or not m.is_volume:
+        m = trimesh.convex.convex_hull(np.vstack([np.column_stack([poly, np.zeros(len(poly))]),
+                                                  np.column_stack([poly, np.full(len(poly), height)])]))
+    m.apply_translation((0, 0, base_z))
+    return m
+
+
+def _top_row(shape: str, footprint: np.ndarray, z: float, K: np.ndarray,  # noqa: N803
+             cam_from_plane: np.ndarray) -> float:
+    """Image row of the highest point of the solid's top outline at height z."""
+    if shape == "round":
+        c = footprint.mean(0)
+        r = float(np.linalg.norm(footprint - c, axis=1).mean())
+        theta = np.linspace(0, 2 * np.pi, 96, endpoint=False)
+        pts = c + r * np.column_stack([np.cos(theta), np.sin(theta)])
+    else:
+        pts = footprint
+    p = np.column_stack([pts, np.full(len(pts), z)]) @ cam_from_plane[:3, :3].T + cam_from_plane[:3, 3]
+    p = p[p[:, 2] > 1e-6]
+    if not len(p):
+        return -np.inf
+    return float((K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).min())
+
+
+def _solve_height(shape: str, footprint: np.ndarray, base_z: float, top_row: float,
+                  K: np.ndarray, cam_from_plane: np.ndarray, camera_height: float) -> float:  # noqa: N803
+    lo, hi = 0.0, 4.0 * camera_height
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        if _top_row(shape, footprint, base_z + mid, K, cam_from_plane) > top_row:
+            lo = mid
+        else:
+            hi = mid
+    return (lo + hi) / 2
+
+
+def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # noqa: N803
+                     n_up: np.ndarray, camera_height: float) -> Metrology:
+    """Synthetic metric depth of the support plane and of every object's front surface.
+
+    Args:
+        masks: H x W uint16 instance masks.
+        support: H x W bool, pixels of the support surface.
+        K: 3x3 intrinsics.
+        n_up: Unit up normal of the support plane in the camera frame.
+        camera_height: Camera height above the support plane, metres.
+
+    Returns:
+        The :class:`Metrology`.
+    """
+    h, w = masks.shape
+    warnings: list[str] = []
+    cam_from_plane = camera_from_plane(n_up, camera_height)
+    plane_from_cam = np.linalg.inv(cam_from_plane)
+    origin = plane_from_cam[:3, 3]
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    dirs = _rays(u, v, K, plane_from_cam)
+    _, t_plane = _hit_height(dirs, origin, 0.0)
+
+    depth = np.full((h, w), np.nan, np.float32)
+    free = masks == 0
+    lab, _ = ndimage.label(free & ~support)
+    background = np.isin(lab, np.unique(lab[0][lab[0] > 0]))  # beyond the table, above its far edge
+    table = free & ~background
+    depth[table] = t_plane[table]
+
+    ids = [int(i) for i in np.unique(masks) if i != 0]
+    info = {i: _bottom_contacts(masks == i, masks, support) for i in ids}
+    # Objects standing on the table first, then those standing on them (a cup on a saucer).
+    done: dict[int, ObjectEstimate] = {}
+    pending = list(ids)
+    while pending:
+        progressed = []
+        for i in pending:
+            _, _, below = info[i]
+            on_objects = below[below > 0]
+            parent = int(np.bincount(on_objects).argmax()) if len(on_objects) > (below == 0).sum() else 0
+            if parent and parent not in done and parent in pending:
+                continue  # its supporter first
+            est = _estimate_object(i, masks == i, *info[i], parent if parent in done else 0, done,
+                                   K, cam_from_plane, plane_from_cam, camera_height, warnings)
+            if est is not None:
+                done[i] = est
+            progressed.append(i)
+        if not progressed:  # a cycle of "stands on": break it by putting the first on the table
+            i = pending[0]
+            est = _estimate_object(i, masks == i, *info[i], 0, done, K, cam_from_plane,
+                                   plane_from_cam, camera_height, warnings)
+            if est is not None:
+                done[i] = est
+            progressed.append(i)
+        pending = [i for i in pending if i not in progressed]
+
+    for i, est in done.items():
+        m = masks == i
+        solid = _solid(est.shape, est.footprint, est.base_z, est.height)
+        solid.apply_transform(cam_from_plane)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.asarray(solid.vertices, np.float32)),
+                            o3d.core.Tensor(np.asarray(solid.faces, np.uint32)))
+        vs, us = np.nonzero(m)
+        d_cam = np.stack([(us + 0.5 - K[0, 2]) / K[0, 0], (vs + 0.5 - K[1, 2]) / K[1, 1],
+                          np.ones(len(us))], -1)
+        rays = np.concatenate([np.zeros_like(d_cam), d_cam], -1).astype(np.float32)
+        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # d_cam has z = 1: t is depth
+        miss = ~np.isfinite(t)
+        if miss.any():
+            # Mask pixels outside the prior solid (a handle, a lid): a vertical plane through
+            # the footprint's centre, facing the camera.
+            c = est.footprint.mean(0)
+            view = c / max(np.linalg.norm(c), 1e-9)
+            dp = d_cam[miss] @ plane_from_cam[:3, :3].T
+            denom = dp[:, :2] @ view
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = ((c - origin[:2]) @ view) / denom
+            t[miss] = np.where(denom > 1e-9, tt, np.nan)
+        depth[vs, us] = t.astype(np.float32)
+    for i in ids:
+        if i not in done:
+            msg = f"photo-only: object {i} has no visible contact with a surface; no depth for it"
+            log.warning(msg)
+            warnings.append(msg)
+    objects = tuple(done[i] for i in sorted(done))
+    return Metrology(depth=depth, objects=objects, camera_from_plane=cam_from_plane,
+                     warnings=tuple(warnings))
+
+
+def _estimate_object(mask_id: int, m: np.ndarray, cols: np.ndarray, rows: np.ndarray,
+                     below: np.ndarray, parent: int, done: dict[int, ObjectEstimate],
+                     K: np.ndarray, cam_from_plane: np.ndarray, plane_from_cam: np.ndarray,  # noqa: N803
+                     camera_height: float, warnings: list[str]) -> ObjectEstimate | None:
+    origin = plane_from_cam[:3, 3]
+    base_z = done[parent].base_z + done[parent].height if parent else 0.0
+    sel = below == parent
+    if sel.sum() < 3:
+        sel = below >= 0
+    if sel.sum() < 3:
+        return None
+    if not parent and (below > 0).sum() > sel.sum():
+        msg = f"photo-only: object {mask_id}'s bottom is hidden behind another object; its distance is a guess"
+        log.warning(msg)
+        warnings.append(msg)
+    d = _rays(cols[sel] + 0.5, rows[sel] + 1.0, K, plane_from_cam)
+    pts, t = _hit_height(d, origin, base_z)
+    if parent:
+        # Standing on it, or only hidden behind it? On it, the contacts fall inside its footprint.
+        outline = done[parent].footprint
+        c = outline.mean(0)
+        grown = c + (outline - c) * 1.15
+        ok = np.isfinite(t)
+        inside = points_in_poly(pts[ok, :2], grown) if ok.any() else np.zeros(0, bool)
+        if not len(inside) or inside.mean() < 0.5:
+            msg = (f"photo-only: object {mask_id}'s bottom is hidden behind object {parent}; "
+                   "its distance is a guess (it is placed just behind it)")
+            log.warning(msg)
+            warnings.append(msg)
+            base_z = 0.0
+            pts, t = _hit_height(d, origin, base_z)
+            parent = 0
+    ok = np.isfinite(t)
+    if ok.sum() < 3:
+        return None
+    q = pts[ok, :2]
+    view = q.mean(0) - origin[:2]
+    view /= max(np.linalg.norm(view), 1e-9)
+    shape, outline = _fit_footprint(q, view)
+    top = float(np.nonzero(m)[0].min())
+    if top <= 0:
+        msg = f"photo-only: object {mask_id} is cut by the top of the photo; its height is a lower bound"
+        log.warning(msg)
+        warnings.append(msg)
+    height = _solve_height(shape, outline, base_z, top, K, cam_from_plane, camera_height)
+    return ObjectEstimate(mask_id=mask_id, shape=shape, footprint=outline, base_z=base_z,
+                          height=max(height, 1e-3), supported_by=parent, contact_points=int(ok.sum()))

@@ -1,0 +1,372 @@
+"""Instance masks of the objects on a support surface, from the photo alone (no model).
+
+The support surface is modelled by a Gaussian mixture over colour (Lab) and local
+texture energy, sampled along the lower image border and refitted on the support
+region it finds. What differs from it, minus shadows and highlights (same
+chromaticity as the support, darker or brighter), forms connected components;
+each is refined by GrabCut from its box, then split into objects: by colour when
+one region nests inside another (a cup on a saucer) or when both stand on the
+support side by side, and by a distance-transform watershed when same-coloured
+objects touch. On a strongly textured support (wood grain, patterned cloth) the
+decision is made per Felzenszwalb region instead of per pixel.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+from skimage.feature import peak_local_max
+from skimage.segmentation import felzenszwalb, watershed
+
+log = logging.getLogger(__name__)
+
+_GMM_COMPONENTS = 3
+_TEXTURED_ENERGY = 6.0  # median local std of L (0-255) above which the support counts as textured
+_SHADOW_CHROMA = 0.012  # chromaticity distance within which a darker/brighter pixel is the support
+_SPLIT_CHROMA = 0.06  # chromaticity distance between two colour clusters that makes them two objects
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Result of :func:`segment_photo`.
+
+    Attributes:
+        masks: H x W uint16, 0 = support/background, k = object k.
+        support: H x W bool, the support surface's pixels.
+        textured: Whether the support was judged strongly textured (graph-based path).
+        warnings: Problems worth telling the user.
+    """
+
+    masks: np.ndarray
+    support: np.ndarray
+    textured: bool
+    warnings: tuple[str, ...]
+
+
+def _features(photo: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pixel features ``[0.5 L, a, b, texture]``, chromaticity (r, g) and intensity."""
+    blur = cv2.GaussianBlur(photo, (3, 3), 0)
+    lab = cv2.cvtColor(blur, cv2.COLOR_RGB2LAB).astype(np.float32)
+    lum = lab[..., 0]
+    mean = cv2.blur(lum, (7, 7))
+    sq = cv2.blur(lum * lum, (7, 7))
+    tex = np.sqrt(np.maximum(sq - mean * mean, 0.0))
+    # Lightness is down-weighted: illumination changes it across the table far more than hue.
+    feat = np.dstack([0.5 * lum, lab[..., 1], lab[..., 2], tex])
+    rgb = blur.astype(np.float32) + 1.0
+    s = rgb.sum(-1)
+    chroma = np.dstack([rgb[..., 0] / s, rgb[..., 1] / s])
+    return feat, chroma, s / 3.0
+
+
+@dataclass(frozen=True)
+class _Gmm:
+    means: np.ndarray  # K x D
+    inv_covs: np.ndarray  # K x D x D
+    log_norm: np.ndarray  # K
+
+    def loglik(self, x: np.ndarray) -> np.ndarray:
+        """Max-component log-likelihood of rows of ``x`` (N x D)."""
+        best = np.full(len(x), -np.inf)
+        for m, ic, ln in zip(self.means, self.inv_covs, self.log_norm):
+            d = x - m
+            best = np.maximum(best, ln - 0.5 * np.einsum("nd,de,ne->n", d, ic, d))
+        return best
+
+    def nearest(self, x: np.ndarray) -> np.ndarray:
+        """Index of the most likely component for each row of ``x``."""
+        scores = []
+        for m, ic, ln in zip(self.means, self.inv_covs, self.log_norm):
+            d = x - m
+            scores.append(ln - 0.5 * np.einsum("nd,de,ne->n", d, ic, d))
+        return np.argmax(np.stack(scores, 1), 1)
+
+
+def _fit_gmm(samples: np.ndarray, seed: int, iterations: int = 15) -> _Gmm:
+    # OpenCV 5 moved cv2.ml (its EM) to contrib and scikit-learn is not a dependency, so
+    # this is a small EM initialised by cv2.kmeans.
+    x = samples.astype(np.float64)
+    n, d = x.shape
+    k = _GMM_COMPONENTS if n >= 60 * _GMM_COMPONENTS else 1
+    cv2.setRNGSeed(seed)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-3)
+    _, lab, _ = cv2.kmeans(x.astype(np.float32), k, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+    resp = np.eye(k)[lab.ravel()]
+    # A floor on the covariance: a flat synthetic table would otherwise reject any noise.
+    floor = np.eye(d) * 4.0
+    for _ in range(iterations):
+        nk = resp.sum(0) + 1e-9
+        weights = nk / n
+        means = (resp.T @ x) / nk[:, None]
+        covs = np.stack([((resp[:, j, None] * (x - means[j])).T @ (x - means[j])) / nk[j] + floor
+                         for j in range(k)])
+        inv = np.linalg.inv(covs)
+        log_norm = np.log(weights) - 0.5 * np.linalg.slogdet(covs)[1]
+        dev = x[:, None, :] - means[None]
+        logp = log_norm[None] - 0.5 * np.einsum("nkd,kde,nke->nk", dev, inv, dev)
+        logp -= logp.max(1, keepdims=True)
+        resp = np.exp(logp)
+        resp /= resp.sum(1, keepdims=True)
+    return _Gmm(means=means, inv_covs=inv, log_norm=log_norm)
+
+
+def _seed_region(h: int, w: int) -> np.ndarray:
+    seed = np.zeros((h, w), bool)
+    seed[int(h * 0.94):, :] = True
+    bw = max(2, int(w * 0.02))
+    seed[int(h * 0.6):, :bw] = True
+    seed[int(h * 0.6):, w - bw:] = True
+    return seed
+
+
+def _sample(mask: np.ndarray, rng: np.random.Generator, n: int = 4000) -> np.ndarray:
+    idx = np.flatnonzero(mask)
+    if len(idx) > n:
+        idx = rng.choice(idx, n, replace=False)
+    return idx
+
+
+def _support_model(feat: np.ndarray, seed: np.ndarray, rng: np.random.Generator, seed_int: int
+                   ) -> tuple[_Gmm, np.ndarray, float]:
+    """Fit, threshold, grow to the connected support, refit. Returns (gmm, loglik map, thr)."""
+    h, w, d = feat.shape
+    flat = feat.reshape(-1, d)
+    idx = _sample(seed, rng)
+    gmm = _fit_gmm(flat[idx], seed_int)
+    for _ in range(2):
+        ll = gmm.loglik(flat).reshape(h, w)
+        thr = float(np.percentile(ll[seed], 2.0)) - 6.0
+        like = ll > thr
+        lab, _ = ndimage.label(like)
+        touching = np.unique(lab[seed & like])
+        support = np.isin(lab, touching[touching > 0])
+        idx = _sample(support, rng)
+        if len(idx) < 100:
+            break
+        gmm = _fit_gmm(flat[idx], seed_int)
+    ll = gmm.loglik(flat).reshape(h, w)
+    thr = float(np.percentile(ll[support] if support.any() else ll[seed], 1.0)) - 6.0
+    return gmm, ll, thr
+
+
+def _shadow_highlight(support: np.ndarray, chroma: np.ndarray, intensity: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels with the support's chromaticity that are darker (shadow) or brighter (highlight)."""
+    if not support.any():
+        z = np.zeros(support.shape, bool)
+        return z, z
+    ref_c = np.median(chroma[support], axis=0)
+    ref_i = float(np.median(intensity[support]))
+    same = np.linalg.norm(chroma - ref_c, axis=-1) < _SHADOW_CHROMA
+    ratio = intensity / max(ref_i, 1.0)
+    return same & (ratio > 0.3) & (ratio < 0.9), same & (ratio > 1.1) & (ratio < 1.8)
+
+
+def _clean(mask: np.ndarray) -> np.ndarray:
+    m = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    return ndimage.binary_fill_holes(m > 0)
+
+
+def _grabcut(photo: np.ndarray, comp: np.ndarray, support: np.ndarray, pad: int = 12) -> np.ndarray:
+    """Refine one component by GrabCut from its (padded) box; returns the refined mask."""
+    h, w = comp.shape
+    ys, xs = np.nonzero(comp)
+    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
+    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
+    c = comp[y0:y1, x0:x1]
+    gc = np.full(c.shape, cv2.GC_PR_BGD, np.uint8)
+    gc[c] = cv2.GC_PR_FGD
+    core = cv2.erode(c.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    gc[core] = cv2.GC_FGD
+    far = support[y0:y1, x0:x1] & ~(cv2.dilate(c.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+    gc[far] = cv2.GC_BGD
+    if not (gc == cv2.GC_BGD).any() and not (gc == cv2.GC_PR_BGD).any():
+        return comp
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(np.ascontiguousarray(photo[y0:y1, x0:x1]), gc, None, bgd, fgd, 2,
+                    cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return comp
+    out = np.zeros_like(comp)
+    out[y0:y1, x0:x1] = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+    out = _clean(out)
+    inter = (out & comp).sum()
+    union = (out | comp).sum()
+    # GrabCut can run away on low-contrast edges: only trust it when it stays close.
+    return out if union and inter / union > 0.6 else comp
+
+
+def _touches_support_below(part: np.ndarray, support: np.ndarray) -> bool:
+    below = np.zeros_like(part)
+    below[1:] = part[:-1]
+    edge = below & ~part
+    edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    edge &= ~part
+    return bool(edge.any()) and float(support[edge].mean()) > 0.5
+
+
+def _nested(inner: np.ndarray, outer: np.ndarray) -> bool:
+    """True when ``inner`` stands on ``outer`` (a cup on a saucer), not printed on it (a logo).
+
+    Inner's columns lie inside outer's and its bottom above outer's bottom, and outer
+    does not close over inner's top (a logo has the mug's body above it).
+    """
+    yi, xi = np.nonzero(inner)
+    yo, xo = np.nonzero(outer)
+    width = xo.max() - xo.min() + 1
+    margin = 0.05 * width
+    if not (xi.min() > xo.min() + margin and xi.max() < xo.max() - margin and yi.max() < yo.max()):
+        return False
+    cols = np.unique(xi)
+    top_inner = np.full(outer.shape[1], outer.shape[0])
+    np.minimum.at(top_inner, xi, yi)
+    top_outer = np.full(outer.shape[1], outer.shape[0])
+    np.minimum.at(top_outer, xo, yo)
+    covered = top_outer[cols] < top_inner[cols] - 2
+    return bool(covered.mean() < 0.5)
+
+
+def _split_by_colour(comp: np.ndarray, chroma: np.ndarray, intensity: np.ndarray,
+                     support: np.ndarray, min_pixels: int, seed: int, depth: int = 2
+                     ) -> list[np.ndarray]:
+    """Split a component into objects of clearly different colour, recursively (``depth`` levels)."""
+    if comp.sum() < 2 * min_pixels:
+        return [comp]
+    # Chromaticity is invariant to shading, so a cylinder's lit and dark sides stay together.
+    x = np.column_stack([chroma[comp], 0.002 * np.log(intensity[comp])]).astype(np.float32)
+    cv2.setRNGSeed(seed)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-4)
+    _, lab, centres = cv2.kmeans(x, 2, None, crit, 3, cv2.KMEANS_PP_CENTERS)
+    if np.linalg.norm(centres[0, :2] - centres[1, :2]) < _SPLIT_CHROMA:
+        return [comp]
+    parts = []
+    for k in range(2):
+        m = np.zeros_like(comp)
+        m[comp] = lab.ravel() == k
+        m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)) > 0
+        cc, n = ndimage.label(m)
+        if n == 0:
+            return [comp]
+        sizes = ndimage.sum(m, cc, range(1, n + 1))
+        big = int(np.argmax(sizes)) + 1
+        parts.append(ndimage.binary_fill_holes(cc == big))
+    if min(p.sum() for p in parts) < min_pixels:
+        return [comp]
+    a, b = parts
+    if _nested(a, b) or _nested(b, a):
+        inner = a if _nested(a, b) else b
+        # The outer object (saucer, plate) keeps every pixel that is not the inner blob.
+        split = [inner, comp & ~inner]
+    else:
+        # Side by side or one in front of the other: each pixel goes to the nearer part.
+        da = ndimage.distance_transform_edt(~a)
+        db = ndimage.distance_transform_edt(~b)
+        split = [comp & (da <= db), comp & (da > db)]
+    if depth <= 0:
+        return split
+    out: list[np.ndarray] = []
+    for part in split:
+        out.extend(_split_by_colour(part, chroma, intensity, support, min_pixels, seed, depth - 1))
+    return out
+
+
+def _split_touching(comp: np.ndarray, min_pixels: int) -> list[np.ndarray]:
+    """Watershed on the distance transform, only where a clear neck separates two blobs."""
+    dist = ndimage.distance_transform_edt(comp)
+    peak = dist.max()
+    if peak < 4:
+        return [comp]
+    peaks = peak_local_max(dist, min_distance=max(3, int(peak * 0.8)), threshold_abs=0.6 * peak,
+                           labels=comp.astype(int), exclude_border=False)
+    if len(peaks) < 2:
+        return [comp]
+    markers = np.zeros(comp.shape, np.int32)
+    for k, (y, x) in enumerate(peaks, 1):
+        markers[y, x] = k
+    lab = watershed(-dist, markers, mask=comp)
+    parts = []
+    for k in range(1, len(peaks) + 1):
+        p = lab == k
+        if p.sum() < min_pixels:
+            return [comp]
+        parts.append(p)
+    # Require a neck: the boundary between parts must be much thinner than the blobs.
+    for i in range(len(parts)):
+        grown = cv2.dilate(parts[i].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        boundary = grown & comp & ~parts[i]
+        if boundary.any() and dist[boundary].max() > 0.55 * min(dist[parts[i]].max(), peak):
+            return [comp]
+    return parts
+
+
+def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Segmentation:
+    """Instance masks of the objects standing on the support surface of a photo.
+
+    Args:
+        photo: H x W x 3 uint8 RGB; the support surface fills the lower border.
+        min_pixels: Regions smaller than this are dropped.
+        seed: Seed of the mixture fit and k-means (results are deterministic).
+
+    Returns:
+        The :class:`Segmentation`.
+    """
+    h, w = photo.shape[:2]
+    rng = np.random.default_rng(seed)
+    warnings: list[str] = []
+    feat, chroma, intensity = _features(photo)
+    seed_mask = _seed_region(h, w)
+    textured = float(np.median(feat[..., 3][seed_mask])) > _TEXTURED_ENERGY
+    gmm, ll, thr = _support_model(feat, seed_mask, rng, seed)
+    if textured:
+        # Decide per graph-based region: texture makes single pixels unreliable.
+        regions = felzenszwalb(photo, scale=300, sigma=0.8, min_size=max(20, min_pixels // 4))
+        n = int(regions.max()) + 1
+        med = ndimage.median(ll, regions, np.arange(n))
+        cand = np.asarray(med)[regions] < thr
+    else:
+        cand = ll < thr
+    lab, _ = ndimage.label(~cand)
+    touching = np.unique(lab[seed_mask & ~cand])
+    support = np.isin(lab, touching[touching > 0])
+    shadow, highlight = _shadow_highlight(support, chroma, intensity)
+    # Shadows go pixel by pixel (they hug the object); a highlight only as a whole region,
+    # since a white object's lit top looks like a highlight on a beige table pixel by pixel.
+    cand &= ~shadow
+    cc, n = ndimage.label(cand)
+    if n:
+        frac = ndimage.mean(highlight, cc, np.arange(1, n + 1))
+        cand &= ~np.isin(cc, np.flatnonzero(np.asarray(frac) > 0.7) + 1)
+    like = ~cand & (ll > thr)
+    cand = _clean(cand) & ~like  # hole filling must not swallow table seen between objects
+
+    cc, n = ndimage.label(cand)
+    objects: list[np.ndarray] = []
+    for k in range(1, n + 1):
+        comp = cc == k
+        if comp.sum() < min_pixels:
+            continue
+        ys, _ = np.nonzero(comp)
+        if ys.min() == 0:
+            # Reaching the top border: the background beyond the table, not an object on it.
+            continue
+        comp = _grabcut(photo, comp, support) & ~like
+        for part in _split_by_colour(comp, chroma, intensity, support, min_pixels, seed):
+            objects.extend(_split_touching(part, min_pixels))
+    objects = [o for o in objects if o.sum() >= min_pixels]
+    if not objects:
+        msg = "photo-only segmentation found no object on the support surface"
+        log.warning(msg)
+        warnings.append(msg)
+    # Stable ids: left to right by centroid.
+    objects.sort(key=lambda m: float(np.nonzero(m)[1].mean()))
+    masks = np.zeros((h, w), np.uint16)
+    for k, m in enumerate(objects, 1):
+        masks[m & (masks == 0)] = k
+    support = support & (masks == 0)
+    return Segmentation(masks=masks, support=support, textured=textured, warnings=tuple(warnings))
