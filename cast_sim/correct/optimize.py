@@ -1,0 +1,609 @@
+"""Pose correction: the paper's contact, support and flat-support costs, plus stability.
+
+Poses are optimised level by level through the support graph (the plane first,
+then what rests on it, then what rests on that), each level with its supports
+held static, so a stack is solved from the bottom up. Each object's pose is a
+small rigid motion about its centre of mass (axis-angle ``omega`` and
+translation ``delta``) applied to the observed pose, which a quadratic prior
+keeps near zero: the reconstruction is pixel-aligned, so only the motion the
+constraints need is made.
+
+Beyond the paper (plausible at one instant), the result must stand still in a
+simulator, so for an object resting on a flat support (the plane, or a flat top
+of another object):
+
+- its resting facet (the convex-hull face it stands on, with the centre of mass
+  over it) is turned flush with the support, so it rests on a patch, not a point
+  or an edge, and does not rock;
+- the near-contact band is pulled flush (the paper's flat-support term);
+- the centre of mass is pulled inside the polygon of contact points when the
+  support is smaller than the object (overhang).
+
+A final snap translates each supported object along the support normal so its
+lowest point touches the support exactly (the optimiser stops within a fraction
+of a millimetre; the snap makes the contact exact, up to the sampling).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.spatial import ConvexHull, QhullError
+
+from cast_sim.correct.relations import (
+    RelationOptions,
+    infer_relations_from_shapes,
+    load_relations,
+    merge_relations,
+    pair_distances,
+    plane_normal,
+    resting_facet,
+    world_points,
+)
+from cast_sim.correct.report import motion, relation_distances, relation_key
+from cast_sim.correct.sdf import ObjectShape, object_shape
+from cast_sim.errors import CorrectError
+from cast_sim.scene import PLANE, Relation, Scene
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[float, str], None]
+"""Progress callback: ``(fraction done in [0, 1], message)``."""
+
+
+@dataclass(frozen=True)
+class CorrectOptions:
+    """Options of the pose correction.
+
+    Attributes:
+        iterations: Most optimiser steps per support level.
+        lr: Adam step size (metres for translations, radians for rotations).
+        lr_final: The step size decays exponentially to ``lr * lr_final`` at the last step.
+        contact_weight: Weight of the penetration terms (mean and deepest point) and of
+            the paper's contact term pulling apart objects together.
+        support_weight: Weight of the paper's support term ``|min D_parent(child)|``.
+        flat_weight: Weight of the flat-support term pulling the band
+            ``0 < D < flat_sigma`` of the child flush with a flat support.
+        prior_weight: Weight (1/m) of the quadratic pose prior
+            ``|delta|^2 + (radius * |omega|)^2`` keeping each pose near the observed one.
+        stability_weight: Weight of the stability terms: resting facet flush with the
+            support normal, centre of mass inside the contact polygon.
+        flat_sigma: Width (m) of the near-contact band of the flat-support term.
+        flush_max_tilt_deg: A resting facet tilted more than this from a flat support is
+            taken as intended (the object leans) and is not turned flush.
+        contact_band: Child points closer than this (m) to a flat support form its
+            contact polygon.
+        samples_per_object: Surface points sampled per object (plus its hull vertices).
+        tol: Early stop when the loss improved by less than this (m) over ``patience`` steps.
+        patience: Steps over which the improvement is measured for early stopping.
+        snap: Translate supported objects along the support normal to touch it exactly.
+        seed: Seed of the surface sampling and of torch.
+        relations_file: Optional user relations file (JSON list of ``{parent, child, kind}``)
+            overriding the inferred relations pair by pair.
+        relation_options: How relations are inferred from geometry.
+    """
+
+    iterations: int = 150
+    lr: float = 1.5e-3
+    lr_final: float = 0.03
+    contact_weight: float = 1.0
+    support_weight: float = 1.0
+    flat_weight: float = 0.5
+    prior_weight: float = 5.0
+    stability_weight: float = 1.0
+    flat_sigma: float = 0.005
+    flush_max_tilt_deg: float = 15.0
+    contact_band: float = 0.002
+    samples_per_object: int = 300
+    tol: float = 2e-6
+    patience: int = 8
+    snap: bool = True
+    seed: int = 0
+    relations_file: Path | None = None
+    relation_options: RelationOptions = field(default_factory=RelationOptions)
+
+
+def correct(scene: Scene, options: CorrectOptions = CorrectOptions(), progress: Progress | None = None) -> Scene:
+    """Correct the poses of ``scene`` so that nothing floats, sinks or interpenetrates.
+
+    The observed poses are the objects' ``initial_world_from_object`` (so re-running
+    the stage starts from the reconstruction again). Relations are inferred from the
+    geometry; relations already in the scene from a user or VLM source, then those of
+    ``options.relations_file``, override them pair by pair.
+
+    Args:
+        scene: The scene to correct.
+        options: Optimiser options.
+        progress: Optional callback ``(fraction, message)``.
+
+    Returns:
+        The scene with corrected ``world_from_object``, the relations used, the
+        correction report in ``correction`` and ``timings["correct"]``.
+
+    Raises:
+        InputError: The relations file is invalid.
+        CorrectError: The support relations form a cycle.
+    """
+    t_start = time.perf_counter()
+    torch.manual_seed(options.seed)
+    threads = torch.get_num_threads()
+    # The tensors here are tiny (a few hundred points): intra-op threads only add
+    # synchronisation, which costs 10-30x on a loaded 2-core machine.
+    torch.set_num_threads(1)
+    try:
+        return _correct(scene, options, progress, t_start)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _correct(scene: Scene, options: CorrectOptions, progress: Progress | None, t_start: float) -> Scene:
+    observed = scene.with_objects(
+        [replace(o, world_from_object=o.initial_world_from_object) for o in scene.objects]
+    )
+    shapes = {
+        o.name: object_shape(o, options.samples_per_object, options.seed + k)
+        for k, o in enumerate(observed.objects)
+    }
+    geometric, warnings = infer_relations_from_shapes(observed, shapes, options.relation_options)
+    other = [r for r in scene.relations if r.source != "geometry"]
+    messages: list[str] = []
+    relations, msgs = merge_relations(geometric, other)
+    messages += msgs
+    if options.relations_file is not None:
+        user = load_relations(Path(options.relations_file), scene)
+        relations, msgs = merge_relations(relations, user)
+        messages += msgs
+    for m in messages:
+        log.info("correct: %s", m)
+
+    poses0 = {o.name: o.initial_world_from_object.copy() for o in scene.objects}
+    poses, stats = optimize_poses(observed, shapes, relations, options, progress)
+    warnings += stats.pop("warnings")
+
+    rel_report = []
+    for r in relations:
+        pen0, gap0 = relation_distances(r, shapes, poses0, scene)
+        pen1, gap1 = relation_distances(r, shapes, poses, scene)
+        rel_report.append(
+            {
+                "relation": relation_key(r), "parent": r.parent, "child": r.child,
+                "kind": r.kind, "detail": r.detail, "source": r.source,
+                "penetration_mm_before": round(pen0 * 1e3, 3), "gap_mm_before": round(gap0 * 1e3, 3),
+                "penetration_mm_after": round(pen1 * 1e3, 3), "gap_mm_after": round(gap1 * 1e3, 3),
+            }
+        )  # fmt: skip
+    obj_report = {}
+    for name, shape in shapes.items():
+        moved, rotated = motion(poses0[name], poses[name], shape.com)
+        obj_report[name] = {
+            "moved_mm": round(moved * 1e3, 3),
+            "rotated_deg": round(rotated, 3),
+            "geometry": shape.source,
+            **stats["objects"].get(name, {}),
+        }
+    seconds = time.perf_counter() - t_start
+    report: dict[str, Any] = {
+        "relations": rel_report,
+        "objects": obj_report,
+        "levels": stats["levels"],
+        "iterations": stats["iterations"],
+        "seconds": round(seconds, 4),
+        "messages": messages,
+        "options": {
+            k: (str(v) if isinstance(v, Path) else v)
+            for k, v in vars(options).items()
+            if k != "relation_options"
+        },
+    }
+    objects = [
+        replace(o, world_from_object=poses[o.name], initial_world_from_object=poses0[o.name])
+        for o in scene.objects
+    ]
+    out = replace(scene, objects=tuple(objects), relations=relations, correction=report)
+    for w in warnings:
+        out = out.with_warning(w)
+    if progress is not None:
+        progress(1.0, "correction done")
+    return out.with_timing("correct", seconds)
+
+
+def support_levels(names: list[str], relations: tuple[Relation, ...]) -> dict[str, int]:
+    """Level of each object in the support graph (0 = on the plane or free; parents first).
+
+    Raises:
+        CorrectError: The support relations form a cycle.
+    """
+    parents: dict[str, set[str]] = {n: set() for n in names}
+    for r in relations:
+        if r.kind == "support" and r.parent != PLANE:
+            parents[r.child].add(r.parent)
+    level: dict[str, int] = {}
+    visiting: list[str] = []
+
+    def visit(n: str) -> int:
+        if n in level:
+            return level[n]
+        if n in visiting:
+            cycle = " -> ".join([*visiting[visiting.index(n) :], n])
+            raise CorrectError(
+                f"support relations form a cycle ({cycle}); make one of them a contact "
+                "(kinds: support, contact)"
+            )
+        visiting.append(n)
+        level[n] = 1 + max((visit(p) for p in parents[n]), default=-1)
+        visiting.pop()
+        return level[n]
+
+    for n in names:
+        visit(n)
+    return level
+
+
+def _rotation(w: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula for the axis-angle vector ``w``, smooth through ``w = 0``."""
+    theta2 = (w * w).sum()
+    theta = torch.sqrt(theta2 + 1e-30)
+    z = torch.zeros((), dtype=w.dtype)
+    k = torch.stack(
+        [torch.stack([z, -w[2], w[1]]), torch.stack([w[2], z, -w[0]]), torch.stack([-w[1], w[0], z])]
+    )
+    a = torch.sin(theta) / theta
+    b = 2.0 * torch.sin(theta / 2.0) ** 2 / (theta2 + 1e-30)  # (1 - cos) / theta^2 without cancellation
+    return torch.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
+
+
+@dataclass
+class _Body:
+    """One object during optimisation: observed pose, current pose, parameters, shape."""
+
+    shape: ObjectShape
+    observed: np.ndarray
+    pose0: np.ndarray
+    params: torch.Tensor | None = None
+
+    cached: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def rt(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The current rotation and translation as tensors (cached until :meth:`reset`)."""
+        if self.cached is None:
+            self.cached = self._rt()
+        return self.cached
+
+    def reset(self) -> None:
+        self.cached = None
+
+    def _rt(self) -> tuple[torch.Tensor, torch.Tensor]:
+        r0 = torch.tensor(self.pose0[:3, :3])
+        t0 = torch.tensor(self.pose0[:3, 3])
+        if self.params is None:
+            return r0, t0
+        c0 = r0 @ torch.as_tensor(self.shape.com) + t0
+        r = _rotation(self.params[:3])
+        # Rotate about the centre of mass so rotations do not drag the object sideways.
+        return r @ r0, r @ (t0 - c0) + c0 + self.params[3:]
+
+    def prior(self) -> torch.Tensor:
+        """``|COM shift|^2 + radius^2 * |R - R_observed|_F^2 / 2`` (~ radius^2 * angle^2)."""
+        r, t = self.rt()
+        com = torch.as_tensor(self.shape.com)
+        r_obs = torch.as_tensor(self.observed[:3, :3])
+        c_obs = r_obs @ com + torch.as_tensor(self.observed[:3, 3])
+        return ((r @ com + t - c_obs) ** 2).sum() + 0.5 * self.shape.radius**2 * ((r - r_obs) ** 2).sum()
+
+    def matrix(self) -> np.ndarray:
+        r, t = self.rt()
+        m = np.eye(4)
+        m[:3, :3] = r.detach().numpy()
+        m[:3, 3] = t.detach().numpy()
+        return m
+
+    def align(self, facet_normal: np.ndarray, support_normal: np.ndarray) -> float:
+        """Rotate about the COM so the facet's outward normal points down the support normal.
+
+        Returns:
+            The rotation angle in degrees.
+        """
+        v = self.pose0[:3, :3] @ facet_normal
+        axis = np.cross(v, -support_normal)
+        s, c = np.linalg.norm(axis), float(v @ -support_normal)
+        if s < 1e-12:
+            return 0.0
+        k = axis / s
+        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        rot = np.eye(3) + s * kx + (1 - c) * kx @ kx
+        com = self.pose0[:3, :3] @ self.shape.com + self.pose0[:3, 3]
+        self.pose0[:3, :3] = rot @ self.pose0[:3, :3]
+        self.pose0[:3, 3] = com - self.pose0[:3, :3] @ self.shape.com
+        self.reset()
+        return float(np.degrees(np.arctan2(s, c)))
+
+
+def _penetration(d: torch.Tensor) -> torch.Tensor:
+    depth = torch.relu(-d)
+    count = (d < 0).sum().clamp(min=1)
+    return depth.sum() / count + depth.max()
+
+
+def optimize_poses(
+    scene: Scene,
+    shapes: dict[str, ObjectShape],
+    relations: tuple[Relation, ...],
+    options: CorrectOptions,
+    progress: Progress | None = None,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Optimise the poses of the related objects, level by level from the bottom up.
+
+    Args:
+        scene: The scene at its observed poses (``world_from_object``).
+        shapes: The objects' shapes.
+        relations: The relation graph to satisfy.
+        options: Optimiser options.
+        progress: Optional callback ``(fraction, message)``.
+
+    Returns:
+        ``(poses, stats)``: corrected world_from_object per object, and per-level
+        iterations, per-object stability facts and warnings.
+    """
+    up = plane_normal(scene)
+    offset = float(scene.support_plane.offset)
+    names = scene.names
+    bodies = {
+        o.name: _Body(shapes[o.name], o.world_from_object.copy(), o.world_from_object.copy())
+        for o in scene.objects
+    }
+    levels = support_levels(names, relations)
+    related = {n for r in relations for n in (r.parent, r.child)} - {PLANE}
+    n_levels = 1 + max((levels[n] for n in related), default=-1)
+    up_t = torch.as_tensor(up)
+    warnings: list[str] = []
+    level_stats: list[dict[str, Any]] = []
+    obj_stats: dict[str, dict[str, Any]] = {}
+    total_iters = 0
+
+    def world(n: str) -> torch.Tensor:
+        r, t = bodies[n].rt()
+        return torch.as_tensor(shapes[n].points) @ r.T + t
+
+    def sdf_to(n: str, pts: torch.Tensor) -> torch.Tensor:
+        if n == PLANE:
+            return pts @ up_t - offset
+        r, t = bodies[n].rt()
+        return shapes[n].sdf.distance((pts - t) @ r)
+
+    for level in range(n_levels):
+        movers = [n for n in names if n in related and levels[n] == level]
+        if not movers:
+            continue
+        supports = [r for r in relations if r.kind == "support" and r.child in movers]
+        contacts = [
+            r
+            for r in relations
+            if r.kind == "contact"
+            and (r.parent in movers or r.child in movers)
+            and levels[r.parent] <= level
+            and levels[r.child] <= level
+        ]
+        flat = _flat_supports(supports, bodies, shapes, up, offset, options)
+        facets = {}
+        for child, normal in flat.items():
+            facet = resting_facet(shapes[child], bodies[child].pose0, normal)
+            if facet.tilt_deg <= options.flush_max_tilt_deg:
+                facets[child] = (torch.tensor(facet.normal), torch.tensor(normal))
+                # Start from the nearest stable rest: facet flush, touching the support.
+                obj_stats.setdefault(child, {})["aligned_deg"] = round(bodies[child].align(facet.normal, normal), 3)
+            if options.snap:
+                parents = [r.parent for r in supports if r.child == child]
+                _snap(child, parents, bodies, shapes, up, offset, None)
+        for n in movers:
+            bodies[n].params = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+        params = [bodies[n].params for n in movers]
+        opt = torch.optim.Adam(params, lr=options.lr)
+        decay = options.lr_final ** (1.0 / max(options.iterations - 1, 1))
+        sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=decay)
+        history: list[float] = []
+        best = (float("inf"), [p.detach().clone() for p in params])
+        it = 0
+        polygons: dict[str, Any] = {}
+        for it in range(1, options.iterations + 1):
+            for b in bodies.values():
+                b.reset()
+            opt.zero_grad()
+            if it % 10 == 1:
+                polygons = {
+                    c: _support_polygon(c, n, supports, bodies, shapes, up, offset, options)
+                    for c, n in flat.items()
+                }
+            loss = _level_loss(movers, supports, contacts, flat, facets, polygons, bodies, shapes, world, sdf_to, options)
+            loss.backward()
+            value = float(loss.detach())
+            if value < best[0]:
+                best = (value, [p.detach().clone() for p in params])
+            opt.step()
+            sched.step()
+            history.append(value)
+            if len(history) > options.patience and history[-options.patience - 1] - min(
+                history[-options.patience :]
+            ) < options.tol:
+                break
+        with torch.no_grad():
+            for p, b in zip(params, best[1]):
+                p.copy_(b)
+        for b in bodies.values():
+            b.reset()
+        for n in movers:
+            bodies[n].pose0 = bodies[n].matrix()
+            bodies[n].params = None
+            bodies[n].reset()
+        snapped = {}
+        if options.snap:
+            for child in movers:
+                parents = [r.parent for r in supports if r.child == child]
+                if parents:
+                    snapped[child] = _snap(child, parents, bodies, shapes, up, offset, warnings)
+        for child, normal in flat.items():
+            obj_stats.setdefault(child, {}).update(_stability(child, normal, supports, bodies, shapes, up, offset, options))
+            if child in snapped:
+                obj_stats[child]["snap_mm"] = round(snapped[child] * 1e3, 3)
+        total_iters += it
+        level_stats.append({"level": level, "objects": movers, "iterations": it, "loss": round(best[0], 8)})
+        if progress is not None:
+            progress((level + 1) / n_levels, f"corrected level {level} ({', '.join(movers)})")
+
+    poses = {n: b.pose0 for n, b in bodies.items()}
+    return poses, {"levels": level_stats, "iterations": total_iters, "objects": obj_stats, "warnings": warnings}
+
+
+def _level_loss(movers, supports, contacts, flat, facets, polygons, bodies, shapes, world, sdf_to, options) -> torch.Tensor:  # noqa: ANN001
+    loss = torch.zeros((), dtype=torch.float64)
+    pts = {n: world(n) for n in movers}
+
+    def points(n: str) -> torch.Tensor:
+        if n not in pts:
+            pts[n] = world(n)
+        return pts[n]
+
+    for r in supports:
+        d = sdf_to(r.parent, points(r.child))
+        loss = loss + options.support_weight * d.min().abs() + options.contact_weight * _penetration(d)
+        if r.parent != PLANE:
+            loss = loss + options.contact_weight * _penetration(sdf_to(r.child, points(r.parent)))
+        if r.child in flat:
+            band = d[(d > 0) & (d < options.flat_sigma)]
+            if len(band):
+                loss = loss + options.flat_weight * band.mean()
+    for r in contacts:
+        for a, b in ((r.parent, r.child), (r.child, r.parent)):
+            d = sdf_to(a, points(b))
+            loss = loss + options.contact_weight * (_penetration(d) + torch.relu(d.min()))
+    for child, (facet_n, support_n) in facets.items():
+        r, _ = bodies[child].rt()
+        cos = -(r @ facet_n) @ support_n
+        loss = loss + options.stability_weight * shapes[child].radius * torch.sqrt(2.0 * (1.0 - cos) + 1e-12)
+    for child, poly in polygons.items():
+        if poly is not None:
+            basis, a, b = poly
+            r, t = bodies[child].rt()
+            c2 = basis @ (r @ torch.as_tensor(shapes[child].com) + t)
+            loss = loss + options.stability_weight * torch.relu((a @ c2 - b).max())
+    for n in movers:
+        loss = loss + options.prior_weight * bodies[n].prior()
+    return loss
+
+
+def _plane_basis(normal: np.ndarray) -> np.ndarray:
+    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(normal, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(normal, e1)])
+
+
+def _contact_polygon(child_pts: np.ndarray, d: np.ndarray, normal: np.ndarray, band: float):  # noqa: ANN202
+    """Half-planes ``A x <= b`` (2-D, in the support plane's basis) of the contact polygon."""
+    basis = _plane_basis(normal)
+    near = child_pts[np.abs(d) < band] @ basis.T
+    if len(near) < 3:
+        return None
+    try:
+        hull = ConvexHull(near)
+    except QhullError:
+        return None
+    return basis, hull.equations[:, :2], -hull.equations[:, 2]
+
+
+def _support_polygon(child, normal, supports, bodies, shapes, up, offset, options):  # noqa: ANN001, ANN202
+    """The contact polygon of ``child`` on its flat supports, as torch half-planes (or None)."""
+    pose = bodies[child].pose0 if bodies[child].params is None else bodies[child].matrix()
+    pts = world_points(shapes[child], pose)
+    ds = []
+    for r in supports:
+        if r.child != child:
+            continue
+        if r.parent == PLANE:
+            ds.append(pts @ up - offset)
+        else:
+            ds.append(pair_distances(shapes[r.parent], bodies[r.parent].pose0, pts)[0])
+    poly = _contact_polygon(pts, np.min(ds, axis=0), normal, options.contact_band)
+    if poly is None:
+        return None
+    return tuple(torch.as_tensor(np.ascontiguousarray(x)) for x in poly)
+
+
+def _flat_supports(supports, bodies, shapes, up, offset, options) -> dict[str, np.ndarray]:  # noqa: ANN001
+    """Children resting on flat supports (stacks), with the support's world normal."""
+    out: dict[str, np.ndarray] = {}
+    cos_stack = np.cos(np.radians(options.relation_options.stack_angle_deg))
+    for r in supports:
+        if r.detail != "stack":
+            continue
+        if r.parent == PLANE:
+            out[r.child] = up
+            continue
+        child = world_points(shapes[r.child], bodies[r.child].pose0)
+        d, g = pair_distances(shapes[r.parent], bodies[r.parent].pose0, child)
+        near = d < min(d.min(), 0.0) + options.flat_sigma
+        upward = g[near][g[near] @ up >= cos_stack]
+        if len(upward) < 0.5 * near.sum():
+            continue  # mostly side contacts: not resting on a top surface
+        n = upward.mean(0)
+        n /= max(np.linalg.norm(n), 1e-12)
+        # Flat: the parent's upward normals under the child agree within ~10 deg.
+        if np.mean(upward @ n > np.cos(np.radians(10.0))) > 0.9:
+            out.setdefault(r.child, n)
+    return out
+
+
+def _snap(child, parents, bodies, shapes, up, offset, warnings) -> float:  # noqa: ANN001
+    """Translate ``child`` along ``up`` until its nearest support just touches; the shift (m)."""
+    total = 0.0
+    for _ in range(4):
+        pts = world_points(shapes[child], bodies[child].pose0)
+        dmin = min(
+            float((pts @ up - offset).min()) if p == PLANE else float(pair_distances(shapes[p], bodies[p].pose0, pts)[0].min())
+            for p in parents
+        )
+        if abs(dmin) < 2e-5:
+            break
+        bodies[child].pose0[:3, 3] -= dmin * up
+        bodies[child].reset()
+        total -= dmin
+    if warnings is not None and abs(total) > 0.005:
+        msg = f"correct: {child} was snapped {total * 1000:.1f} mm onto its support (optimiser had not converged)"
+        log.warning(msg)
+        warnings.append(msg)
+    return total
+
+
+def _stability(child, normal, supports, bodies, shapes, up, offset, options) -> dict[str, Any]:  # noqa: ANN001
+    """Resting-facet tilt and whether the COM projects inside the contact polygon."""
+    pose = bodies[child].pose0
+    facet = resting_facet(shapes[child], pose, normal)
+    pts = world_points(shapes[child], pose)
+    ds = []
+    for r in supports:
+        if r.child != child:
+            continue
+        if r.parent == PLANE:
+            ds.append(pts @ up - offset)
+        else:
+            ds.append(pair_distances(shapes[r.parent], bodies[r.parent].pose0, pts)[0])
+    d = np.min(ds, axis=0)
+    poly = _contact_polygon(pts, d, normal, options.contact_band)
+    inside = None
+    margin = None
+    if poly is not None:
+        basis, a, b = poly
+        com = pose[:3, :3] @ shapes[child].com + pose[:3, 3]
+        margin = float(-(a @ (basis @ com) - b).max())
+        inside = margin >= 0.0
+    return {
+        "facet_tilt_deg": round(facet.tilt_deg, 3),
+        "com_inside_support": inside,
+        "com_margin_mm": None if margin is None else round(margin * 1e3, 3),
+    }

@@ -1,0 +1,351 @@
+"""The scene relation graph: who supports whom, who touches whom.
+
+Inferred from the reconstructed geometry (the collision parts when export's
+decomposition has run, else the visual meshes) at ``world_from_object``, or
+read from a user file; a VLM backend adds its own through :func:`merge_relations`.
+The fine relations of PAPER.md map to :class:`~cast_sim.scene.Relation` kinds:
+stack, lean, hang, clamped and contained are ``support`` (directed, parent
+static); edge/point is ``contact``; edges in both directions fold into one
+``contact``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cast_sim.correct.sdf import ObjectShape, object_shape
+from cast_sim.errors import InputError
+from cast_sim.scene import PLANE, RELATION_DETAILS, RELATION_KINDS, Relation, Scene
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RelationOptions:
+    """How relations are inferred from geometry.
+
+    Attributes:
+        contact_tol: Surfaces closer than this (m) touch; penetrating ones always do.
+        stack_angle_deg: A contact whose mean normal is within this angle of the
+            support plane's normal is a stack (the lower object supports the upper).
+        contained_fraction: A child with at least this fraction of its surface
+            inside the parent's convex hull is contained in it (a spoon in a mug).
+        lean_tilt_deg: An object whose nearest resting facet is tilted more than this
+            from the support normal cannot stand alone: a lateral contact makes it lean.
+        max_support_gap: An object touching nothing below it is supported by the
+            nearest surface under it (an object or the plane) within this gap (m);
+            beyond it the object is left unsupported, with a warning.
+        samples_per_object: Surface points sampled per object for the distance tests.
+        seed: Seed of the surface sampling.
+    """
+
+    contact_tol: float = 0.01
+    stack_angle_deg: float = 35.0
+    contained_fraction: float = 0.6
+    lean_tilt_deg: float = 20.0
+    max_support_gap: float = 0.03
+    samples_per_object: int = 400
+    seed: int = 0
+
+
+def plane_normal(scene: Scene) -> np.ndarray:
+    """The support plane's unit normal (up)."""
+    n = np.asarray(scene.support_plane.normal, dtype=float)
+    return n / np.linalg.norm(n)
+
+
+def world_points(shape: ObjectShape, world_from_object: np.ndarray) -> np.ndarray:
+    """The shape's sample points in the world frame."""
+    return shape.points @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+
+
+def pair_distances(
+    target: ObjectShape, world_from_target: np.ndarray, query: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distances of world points to ``target`` and the world-frame gradients."""
+    r, t = world_from_target[:3, :3], world_from_target[:3, 3]
+    d, g = target.sdf.query((query - t) @ r)
+    return d, g @ r.T
+
+
+@dataclass(frozen=True)
+class RestingFacet:
+    """The convex-hull facet an object would rest on over a flat support.
+
+    Attributes:
+        normal: Outward facet normal in the object frame.
+        tilt_deg: Angle between the facet's outward normal and the downward support normal.
+        stable: The centre of mass projects inside the facet.
+    """
+
+    normal: np.ndarray
+    tilt_deg: float
+    stable: bool
+
+
+def resting_facet(shape: ObjectShape, world_from_object: np.ndarray, up: np.ndarray) -> RestingFacet:
+    """The hull facet nearest to facing down on which the object can stand (COM over it).
+
+    A rigid body on a flat surface rests on a face of its convex hull, and stands
+    still only if its centre of mass projects inside that face; this picks, among
+    such faces, the one closest to the current orientation.
+    """
+    hull = shape.hull
+    grouped = set()
+    groups: list[tuple[np.ndarray, np.ndarray]] = []
+    for faces, normal in zip(hull.facets, hull.facets_normal):
+        groups.append((np.asarray(faces), np.asarray(normal)))
+        grouped.update(int(f) for f in faces)
+    for f in range(len(hull.faces)):
+        if f not in grouped:
+            groups.append((np.array([f]), np.asarray(hull.face_normals[f])))
+    down_obj = -(world_from_object[:3, :3].T @ up)
+    best: RestingFacet | None = None
+    fallback: RestingFacet | None = None
+    for faces, normal in sorted(groups, key=lambda g: -float(g[1] @ down_obj)):
+        tilt = float(np.degrees(np.arccos(np.clip(normal @ down_obj, -1.0, 1.0))))
+        tris = hull.triangles[faces]
+        # Project the COM onto the facet plane along its normal, test each triangle.
+        foot = shape.com - ((shape.com - tris[0, 0]) @ normal) * normal
+        stable = bool(_inside_any_triangle(foot, tris, normal))
+        cand = RestingFacet(normal=normal, tilt_deg=tilt, stable=stable)
+        if fallback is None:
+            fallback = cand
+        if stable:
+            best = cand
+            break
+    return best or fallback  # type: ignore[return-value]
+
+
+def _inside_any_triangle(p: np.ndarray, tris: np.ndarray, normal: np.ndarray) -> bool:
+    a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
+    s1 = np.cross(b - a, p - a) @ normal
+    s2 = np.cross(c - b, p - b) @ normal
+    s3 = np.cross(a - c, p - c) @ normal
+    eps = -1e-9
+    return bool(np.any((s1 >= eps) & (s2 >= eps) & (s3 >= eps)))
+
+
+def _fraction_inside_hull(shape: ObjectShape, world_from_object: np.ndarray, query: np.ndarray) -> float:
+    r, t = world_from_object[:3, :3], world_from_object[:3, 3]
+    local = (query - t) @ r
+    hull = shape.hull
+    offsets = np.einsum("ij,ij->i", hull.face_normals, hull.triangles[:, 0])
+    inside = np.all(local @ hull.face_normals.T - offsets < 0.0, axis=1)
+    return float(inside.mean())
+
+
+def infer_relations(scene: Scene, options: RelationOptions = RelationOptions()) -> tuple[Relation, ...]:
+    """Infer support and contact relations from the scene's geometry.
+
+    Args:
+        scene: The scene (poses at ``world_from_object``).
+        options: Tolerances of the inference.
+
+    Returns:
+        The relations, ``source="geometry"``, at most one per pair.
+    """
+    shapes = {
+        o.name: object_shape(o, options.samples_per_object, options.seed + k)
+        for k, o in enumerate(scene.objects)
+    }
+    return infer_relations_from_shapes(scene, shapes, options)[0]
+
+
+def infer_relations_from_shapes(
+    scene: Scene, shapes: dict[str, ObjectShape], options: RelationOptions
+) -> tuple[tuple[Relation, ...], list[str]]:
+    """:func:`infer_relations` over prebuilt shapes; also returns warnings."""
+    up = plane_normal(scene)
+    offset = float(scene.support_plane.offset)
+    poses = {o.name: o.world_from_object for o in scene.objects}
+    pts = {n: world_points(s, poses[n]) for n, s in shapes.items()}
+    cos_stack = np.cos(np.radians(options.stack_angle_deg))
+    tilted = {n: resting_facet(s, poses[n], up).tilt_deg > options.lean_tilt_deg for n, s in shapes.items()}
+    names = scene.names
+    rels: list[Relation] = []
+    for ia, a in enumerate(names):
+        for b in names[ia + 1 :]:
+            lo = np.maximum(pts[a].min(0), pts[b].min(0))
+            hi = np.minimum(pts[a].max(0), pts[b].max(0))
+            if np.any(lo - hi > options.contact_tol):
+                continue  # bounding boxes too far apart to touch
+            d_ab, g_ab = pair_distances(shapes[a], poses[a], pts[b])
+            d_ba, _ = pair_distances(shapes[b], poses[b], pts[a])
+            if min(d_ab.min(), d_ba.min()) > options.contact_tol:
+                continue
+            in_a = _fraction_inside_hull(shapes[a], poses[a], pts[b])
+            in_b = _fraction_inside_hull(shapes[b], poses[b], pts[a])
+            if in_a >= options.contained_fraction and in_a >= in_b:
+                rels.append(Relation(a, b, "support", "contained"))
+                continue
+            if in_b >= options.contained_fraction:
+                rels.append(Relation(b, a, "support", "contained"))
+                continue
+            near = d_ab < options.contact_tol
+            normal = g_ab[near].mean(0)
+            normal /= max(np.linalg.norm(normal), 1e-12)
+            c = float(normal @ up)  # outward normal of a at the contact
+            if c >= cos_stack:
+                rels.append(Relation(a, b, "support", "stack"))
+            elif c <= -cos_stack:
+                rels.append(Relation(b, a, "support", "stack"))
+            elif tilted[b] and not tilted[a]:
+                rels.append(Relation(a, b, "support", "lean"))
+            elif tilted[a] and not tilted[b]:
+                rels.append(Relation(b, a, "support", "lean"))
+            else:
+                rels.append(Relation(a, b, "contact", "edge"))
+
+    heights = {n: float((p @ up).min() - offset) for n, p in pts.items()}
+    held = {r.child for r in rels if r.kind == "support" and r.detail in ("stack", "contained")}
+    for n in names:
+        # Something already holding it from below makes a near plane a coincidence
+        # (a mug on a plate is within contact_tol of the table) unless it really touches.
+        tol = options.contact_tol / 4.0 if n in held else options.contact_tol
+        if heights[n] < tol:
+            rels.append(Relation(PLANE, n, "support", "stack"))
+
+    warnings: list[str] = []
+    supported = {r.child for r in rels if r.kind == "support"}
+    for n in names:
+        if n in supported:
+            continue
+        parent, gap = _nearest_below(n, names, pts, up, heights[n])
+        if gap <= options.max_support_gap:
+            rels.append(Relation(parent, n, "support", "stack"))
+        else:
+            msg = (
+                f"correct: {n} has nothing below it within {options.max_support_gap * 1000:.0f} mm "
+                f"(nearest: {parent} at {gap * 1000:.0f} mm); left unsupported"
+            )
+            log.warning(msg)
+            warnings.append(msg)
+    return fold_directions(rels), warnings
+
+
+def _nearest_below(
+    name: str, names: Sequence[str], pts: dict[str, np.ndarray], up: np.ndarray, plane_gap: float
+) -> tuple[str, float]:
+    """The surface under ``name`` with the smallest vertical gap (an object or the plane)."""
+    me = pts[name]
+    bottom = float((me @ up).min())
+    best, gap = PLANE, plane_gap
+    lo, hi = me.min(0), me.max(0)
+    for other in names:
+        if other == name:
+            continue
+        p = pts[other]
+        # Only objects overlapping the footprint (in x-y) can hold it from below.
+        if np.any(p.min(0)[:2] > hi[:2]) or np.any(p.max(0)[:2] < lo[:2]):
+            continue
+        top = float((p @ up).max())
+        if top <= bottom + 1e-6 and bottom - top < gap:
+            best, gap = other, bottom - top
+    return best, gap
+
+
+def fold_directions(relations: Iterable[Relation]) -> tuple[Relation, ...]:
+    """One relation per pair; supports in both directions become one ``contact`` (PAPER.md)."""
+    out: dict[frozenset[str], Relation] = {}
+    for r in relations:
+        key = frozenset((r.parent, r.child))
+        prev = out.get(key)
+        if prev is None:
+            out[key] = r
+        elif prev.kind == "support" and r.kind == "support" and prev.parent != r.parent:
+            out[key] = Relation(prev.parent, prev.child, "contact", "edge", prev.source)
+    return tuple(out.values())
+
+
+def load_relations(path: Path, scene: Scene) -> tuple[Relation, ...]:
+    """Read a user relations file: a JSON list of ``{parent, child, kind[, detail]}``.
+
+    ``kind`` is ``support`` or ``contact``, or a fine relation (``stack``, ``lean``,
+    ``hang``, ``clamped``, ``contained``, ``edge``) which maps to its kind. The
+    support plane is called ``support_plane``.
+
+    Raises:
+        InputError: The file is missing, not JSON, or names an unknown object or kind.
+    """
+    path = Path(path)
+    valid_names = [*scene.names, PLANE]
+    valid_kinds = [*RELATION_KINDS, *RELATION_DETAILS]
+    hint = f"objects are: {', '.join(valid_names)}; kinds are: {', '.join(valid_kinds)}"
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(path, "relations file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(path, f"not valid JSON ({e})") from None
+    if not isinstance(doc, list):
+        raise InputError(path, f"expected a JSON list of {{parent, child, kind}} objects; {hint}")
+    out: list[Relation] = []
+    for k, item in enumerate(doc):
+        if not isinstance(item, dict) or not {"parent", "child", "kind"} <= item.keys():
+            raise InputError(path, f"entry {k}: expected {{parent, child, kind[, detail]}}; {hint}")
+        parent, child, kind = str(item["parent"]), str(item["child"]), str(item["kind"])
+        for role, n in (("parent", parent), ("child", child)):
+            if n not in valid_names:
+                raise InputError(path, f"entry {k}: unknown {role} {n!r}; {hint}")
+        if child == PLANE:
+            raise InputError(path, f"entry {k}: the support plane cannot be a child; {hint}")
+        if parent == child:
+            raise InputError(path, f"entry {k}: {parent!r} cannot relate to itself")
+        if kind in RELATION_DETAILS:
+            detail = kind
+            kind = "contact" if detail == "edge" else "support"
+        elif kind in RELATION_KINDS:
+            detail = str(item.get("detail", "edge" if kind == "contact" else "stack"))
+        else:
+            raise InputError(path, f"entry {k}: unknown kind {kind!r}; {hint}")
+        if detail not in RELATION_DETAILS:
+            raise InputError(
+                path, f"entry {k}: unknown detail {detail!r}; details are: {', '.join(RELATION_DETAILS)}"
+            )
+        if kind == "contact" and PLANE in (parent, child):
+            raise InputError(path, f"entry {k}: the support plane can only be a support parent")
+        out.append(Relation(parent, child, kind, detail, source="user"))
+    return fold_directions(out)
+
+
+def merge_relations(
+    geometric: Iterable[Relation], other: Iterable[Relation]
+) -> tuple[tuple[Relation, ...], list[str]]:
+    """Overlay ``other`` (user or VLM relations) on the geometric ones.
+
+    For every pair ``other`` mentions, its relation replaces the geometric one;
+    each disagreement is reported.
+
+    Returns:
+        ``(relations, messages)``: the merged relations (one per pair) and one
+        message per conflict.
+    """
+    other = fold_directions(other)
+    overridden = {frozenset((r.parent, r.child)): r for r in other}
+    messages: list[str] = []
+    kept: list[Relation] = []
+    for g in geometric:
+        o = overridden.get(frozenset((g.parent, g.child)))
+        if o is None:
+            kept.append(g)
+            continue
+        same = (o.kind, o.detail) == (g.kind, g.detail) and (
+            o.kind == "contact" or (o.parent, o.child) == (g.parent, g.child)
+        )
+        if not same:
+            messages.append(
+                f"{o.source} relation {_describe(o)} overrides geometric {_describe(g)}"
+            )
+    return fold_directions([*kept, *other]), messages
+
+
+def _describe(r: Relation) -> str:
+    arrow = "<->" if r.kind == "contact" else "->"
+    return f"{r.parent} {arrow} {r.child} ({r.kind}/{r.detail})"

@@ -1,0 +1,209 @@
+"""Signed distance to watertight meshes, differentiable for torch.
+
+Choice: exact queries with open3d's :class:`RaycastingScene` (closest point on the
+surface + ray-parity occupancy) wrapped in a custom :class:`torch.autograd.Function`,
+rather than a precomputed grid. The shapes corrected here have thin walls (a mug's
+6 mm wall, a plate's rim) and the targets are millimetric (< 1 mm penetration,
+< 2 mm gap): a grid fine enough for that costs ~10^6-10^7 voxels per object to
+build, while a BVH is built in milliseconds and answers the few thousand queries
+per iteration exactly. The gradient of an exact SDF is the unit vector from the
+closest surface point to the query, times the sign; on the surface itself (where
+that vector vanishes) the closest face's normal is used.
+
+An object is the union of its convex collision parts when it has them (that is
+what the simulators collide), else its visual mesh; the SDF of a union is the
+minimum over the parts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import torch
+import trimesh
+
+from cast_sim.scene import SceneObject
+
+_ON_SURFACE = 1e-7
+"""Below this distance (m) the query is on the surface and the face normal is the gradient."""
+
+
+class MeshSDF:
+    """Signed distance (negative inside) to a union of watertight meshes in one frame.
+
+    With ``convex=True`` (collision parts) one BVH over all parts gives the closest
+    surface point outside, and the parts' face planes give the exact inside
+    distance (for a convex polytope it is the largest face-plane value), so a
+    query costs one closest-point call however many parts there are. Otherwise
+    each mesh gets its own BVH and the sign comes from a ray-parity vote.
+
+    Args:
+        parts: Watertight triangle meshes; the represented solid is their union.
+        convex: The parts are convex (true for decomposed collision parts).
+    """
+
+    def __init__(self, parts: Sequence[trimesh.Trimesh], convex: bool = False) -> None:
+        if not parts:
+            raise ValueError("MeshSDF needs at least one mesh")
+        self.convex = convex
+        groups = [list(parts)] if convex else [[p] for p in parts]
+        self._scenes: list[o3d.t.geometry.RaycastingScene] = []
+        self._normals: list[np.ndarray] = []
+        for group in groups:
+            merged = trimesh.util.concatenate(group) if len(group) > 1 else group[0]
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(
+                o3d.core.Tensor(np.asarray(merged.vertices, dtype=np.float32)),
+                o3d.core.Tensor(np.asarray(merged.faces, dtype=np.uint32)),
+            )
+            self._scenes.append(scene)
+            self._normals.append(np.asarray(merged.face_normals, dtype=np.float64))
+        if convex:
+            self._plane_n = np.concatenate([p.face_normals for p in parts]).astype(np.float64)
+            self._plane_d = np.concatenate(
+                [np.einsum("ij,ij->i", p.face_normals, p.triangles[:, 0]) for p in parts]
+            )
+            counts = np.array([len(p.faces) for p in parts])
+            self._part_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances and their gradients (outward unit normals) at ``points``.
+
+        Args:
+            points: N x 3 query points in the meshes' frame.
+
+        Returns:
+            ``(distance, gradient)``: N signed distances (m, negative inside) and the
+            N x 3 gradient of the distance with respect to the points.
+        """
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        p32 = o3d.core.Tensor(p.astype(np.float32))
+        best_d = np.full(len(p), np.inf)
+        best_g = np.zeros((len(p), 3))
+        for scene, normals in zip(self._scenes, self._normals):
+            closest = scene.compute_closest_points(p32)
+            c = closest["points"].numpy().astype(np.float64)
+            prim = closest["primitive_ids"].numpy().astype(np.int64)
+            diff = p - c
+            dist = np.linalg.norm(diff, axis=1)
+            if self.convex:
+                inside = np.zeros(len(p), dtype=bool)
+            else:
+                # Odd ray counts make the parity vote robust to rays grazing edges.
+                inside = scene.compute_occupancy(p32, nsamples=3).numpy() > 0.5
+            sign = np.where(inside, -1.0, 1.0)
+            d = sign * dist
+            g = np.where(
+                (dist < _ON_SURFACE)[:, None],
+                normals[prim],
+                sign[:, None] * diff / np.maximum(dist, _ON_SURFACE)[:, None],
+            )
+            better = d < best_d
+            best_d = np.where(better, d, best_d)
+            best_g = np.where(better[:, None], g, best_g)
+        if self.convex:
+            values = p @ self._plane_n.T - self._plane_d  # N x F face-plane distances
+            part_max = np.maximum.reduceat(values, self._part_start, axis=1)
+            part = np.argmin(part_max, axis=1)
+            inner = part_max[np.arange(len(p)), part]
+            inside = inner < 0.0
+            if inside.any():
+                rows = np.nonzero(inside)[0]
+                starts = self._part_start[part[rows]]
+                stops = np.append(self._part_start[1:], values.shape[1])[part[rows]]
+                face = np.array(
+                    [s + np.argmax(values[r, s:e]) for r, s, e in zip(rows, starts, stops)]
+                )
+                best_d[rows] = inner[rows]
+                best_g[rows] = self._plane_n[face]
+        return best_d, best_g
+
+    def distance(self, points: torch.Tensor) -> torch.Tensor:
+        """Differentiable signed distance of N x 3 torch points (any float dtype)."""
+        return _SignedDistance.apply(points, self)
+
+
+class _SignedDistance(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, sdf: MeshSDF) -> torch.Tensor:  # type: ignore[override]
+        d, g = sdf.query(points.detach().cpu().numpy())
+        ctx.save_for_backward(torch.as_tensor(g, dtype=points.dtype, device=points.device))
+        return torch.as_tensor(d, dtype=points.dtype, device=points.device)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor) -> tuple[torch.Tensor, None]:  # type: ignore[override]
+        (g,) = ctx.saved_tensors
+        return grad_out[:, None] * g, None
+
+
+def plane_distance(points: torch.Tensor, normal: Sequence[float], offset: float) -> torch.Tensor:
+    """Signed distance of world points to the support plane ``normal . x = offset`` (up = positive)."""
+    n = torch.as_tensor(np.asarray(normal, dtype=np.float64), dtype=points.dtype)
+    n = n / torch.linalg.norm(n)
+    return points @ n - offset
+
+
+@dataclass(frozen=True)
+class ObjectShape:
+    """What correction needs of one object, all in the object frame.
+
+    Attributes:
+        name: The object's name.
+        sdf: Signed distance to the collision parts' union (or the visual mesh).
+        points: Surface samples plus the convex-hull vertices (where the deepest
+            penetration into a flat surface always lies).
+        hull: Convex hull of the geometry (what the object rests on when on a flat support).
+        com: Centre of mass.
+        radius: Largest distance of a sample from the centre of mass (scales rotations to metres).
+        source: ``collision`` or ``visual``: which geometry was used.
+    """
+
+    name: str
+    sdf: MeshSDF
+    points: np.ndarray
+    hull: trimesh.Trimesh
+    com: np.ndarray
+    radius: float
+    source: str
+
+
+def object_shape(obj: SceneObject, samples: int, seed: int = 0) -> ObjectShape:
+    """Build the :class:`ObjectShape` of ``obj`` (collision parts when present, else the mesh).
+
+    Args:
+        obj: The object.
+        samples: How many surface points to sample (area-weighted, seeded).
+        seed: Seed of the surface sampling.
+    """
+    parts = tuple(obj.collision) if obj.collision else (obj.mesh,)
+    convex = bool(obj.collision)
+    sdf = MeshSDF(parts, convex=convex)
+    rng = np.random.default_rng(seed)
+    areas = np.array([p.area for p in parts])
+    counts = np.maximum(1, np.round(samples * areas / max(areas.sum(), 1e-12))).astype(int)
+    surface = np.concatenate(
+        [trimesh.sample.sample_surface(p, int(k), seed=rng)[0] for p, k in zip(parts, counts)]
+    )
+    if len(parts) > 1:
+        # Points of one part buried inside another are not on the union's surface.
+        d, _ = sdf.query(surface)
+        surface = surface[d > -1e-5]
+    hull = trimesh.util.concatenate(parts).convex_hull if len(parts) > 1 else parts[0].convex_hull
+    points = np.concatenate([surface, np.asarray(hull.vertices)])
+    if obj.center_of_mass is not None:
+        com = np.asarray(obj.center_of_mass, dtype=float)
+    else:
+        vols = np.array([abs(p.volume) if p.is_watertight else 0.0 for p in parts])
+        if vols.sum() > 0:
+            centres = np.array([p.center_mass if v > 0 else np.zeros(3) for p, v in zip(parts, vols)])
+            com = (vols[:, None] * centres).sum(0) / vols.sum()
+        else:
+            com = np.asarray(hull.centroid, dtype=float)
+    radius = float(np.linalg.norm(points - com, axis=1).max())
+    return ObjectShape(
+        name=obj.name, sdf=sdf, points=points, hull=hull, com=com, radius=radius,
+        source="collision" if convex else "visual",
+    )
