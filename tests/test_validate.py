@@ -15,6 +15,7 @@ from rich.console import Console
 from scipy.spatial.transform import Rotation
 
 from cast_sim.errors import ValidationError
+from cast_sim.export import ExportOptions, export
 from cast_sim.scene import Camera, Scene, SceneObject, load, save
 from cast_sim.validate import (
     ENGINES,
@@ -31,9 +32,9 @@ from cast_sim.validate import (
 FAST = ValidateOptions(seconds=1.0)
 
 
-# ----------------------------------------------------------------------------- fixture writer
-# A minimal exporter following the output-folder contract (scene.json, scene.xml, urdf/),
-# so that these tests do not depend on cast_sim.export.
+# ----------------------------------------------------------------------------- fixtures
+# Tiny box scenes written by the real exporter (MJCF + URDF, no preview), so these tests also
+# check that the validator reads what cast_sim.export writes.
 
 
 def box_object(
@@ -64,78 +65,26 @@ def box_object(
     )
 
 
-def _mjcf(scene: Scene) -> str:
-    assets, bodies, qpos = [], [], []
-    for o in scene.objects:
-        assets.append(f'<mesh name="{o.name}_visual" file="{o.mesh_path()}"/>')
-        visual = (
-            f'<geom name="{o.name}_visual" type="mesh" mesh="{o.name}_visual" group="2" '
-            'contype="0" conaffinity="0" density="0"/>'
-        )
-        geoms = [visual]
-        for k, path in enumerate(o.collision_paths()):
-            assets.append(f'<mesh name="{o.name}_collision_{k}" file="{path}"/>')
-            geoms.append(
-                f'<geom name="{o.name}_collision_{k}" type="mesh" mesh="{o.name}_collision_{k}" '
-                f'group="3" friction="{o.friction} 0.005 0.0001"/>'
-            )
-        i = o.inertia
-        pos = o.world_from_object[:3, 3]
-        quat_xyzw = Rotation.from_matrix(o.world_from_object[:3, :3]).as_quat()
-        quat_wxyz = np.roll(quat_xyzw, 1)  # SciPy xyzw -> MuJoCo wxyz
-        qpos += [*pos, *quat_wxyz]
-        bodies.append(
-            f'<body name="{o.name}" pos="{" ".join(map(str, pos))}" quat="{" ".join(map(str, quat_wxyz))}">'
-            f'<freejoint name="{o.name}_joint"/>'
-            f'<inertial pos="{" ".join(map(str, o.center_of_mass))}" mass="{o.mass}" '
-            f'fullinertia="{i[0, 0]} {i[1, 1]} {i[2, 2]} {i[0, 1]} {i[0, 2]} {i[1, 2]}"/>'
-            + "".join(geoms)
-            + "</body>"
-        )
-    return (
-        '<mujoco model="scene"><compiler angle="radian" meshdir="."/>'
-        '<option timestep="0.002"/>'
-        f"<asset>{''.join(assets)}</asset>"
-        '<worldbody><geom name="floor" type="plane" size="0 0 0.05" friction="1 0.005 0.0001"/>'
-        f"{''.join(bodies)}</worldbody>"
-        f'<keyframe><key name="initial" qpos="{" ".join(map(str, qpos))}"/></keyframe></mujoco>'
-    )
-
-
-def _urdf(o: SceneObject) -> str:
-    i, c = o.inertia, o.center_of_mass
-    geometry = f'<geometry><mesh filename="../{o.mesh_path()}"/></geometry>'
-    collisions = "".join(
-        f'<collision name="{o.name}_collision_{k}"><geometry><mesh filename="../{p}"/></geometry></collision>'
-        for k, p in enumerate(o.collision_paths())
-    )
-    return (
-        f'<?xml version="1.0"?><robot name="{o.name}"><link name="{o.name}">'
-        f'<contact><lateral_friction value="{o.friction}"/></contact>'
-        f'<inertial><origin xyz="{c[0]} {c[1]} {c[2]}" rpy="0 0 0"/><mass value="{o.mass}"/>'
-        f'<inertia ixx="{i[0, 0]}" ixy="{i[0, 1]}" ixz="{i[0, 2]}" iyy="{i[1, 1]}" iyz="{i[1, 2]}" izz="{i[2, 2]}"/>'
-        f"</inertial><visual>{geometry}</visual>{collisions}</link></robot>"
-    )
-
-
 def write_scene(out: Path, objects: list[SceneObject], photo: bool = False) -> Path:
-    """Write a scene folder with scene.json, meshes, scene.xml and urdf/ for ``objects``."""
+    """Export ``objects`` (MJCF and URDF) into ``out``; ``photo`` adds a photo and masks."""
     camera = Camera(width=64, height=48, fx=60.0, fy=60.0, cx=32.0, cy=24.0)
-    rng = np.random.default_rng(0)
     scene = Scene(
-        camera=camera,
-        objects=tuple(replace(o, mask_id=k + 1) for k, o in enumerate(objects)),
-        files={"mjcf": "scene.xml"},
-        photo=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) if photo else None,
-        masks=np.repeat(np.arange(64, dtype=np.uint16)[None] % (len(objects) + 1), 48, 0)
-        if photo
-        else None,
+        camera=camera, objects=tuple(replace(o, mask_id=k + 1) for k, o in enumerate(objects))
     )
-    save(scene, out)
-    (out / "scene.xml").write_text(_mjcf(scene))
-    (out / "urdf").mkdir(exist_ok=True)
-    for o in scene.objects:
-        (out / "urdf" / f"{o.name}.urdf").write_text(_urdf(o))
+    export(scene, out, formats=("mjcf", "urdf"), options=ExportOptions(preview=False))
+    if photo:
+        # Added after export: baking textures from a photo is slow and irrelevant here.
+        rng = np.random.default_rng(0)
+        ids = np.arange(64, dtype=np.uint16) % (len(objects) + 1)
+        save(
+            replace(
+                load(out),
+                photo=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                masks=np.repeat(ids[None], 48, axis=0),
+            ),
+            out,
+            meshes=False,
+        )
     return out
 
 

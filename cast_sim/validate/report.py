@@ -34,6 +34,8 @@ class ValidateOptions:
             (the engines step much faster; this keeps the file small).
         pybullet_margin: PyBullet's collision margin, m: resting objects float about this
             high and initial contacts within it are touching, not penetrating.
+        preview: Re-render ``preview.png`` with the MuJoCo-settled poses as its last panel,
+            when the folder has a preview (rendering costs a few seconds on a CPU).
     """
 
     engines: tuple[str, ...] = ENGINES
@@ -44,6 +46,7 @@ class ValidateOptions:
     rest_speed: float = 0.005
     log_every: float = 0.02
     pybullet_margin: float = 0.0015
+    preview: bool = True
 
 
 DEFAULT_OPTIONS = ValidateOptions()

@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 
 REPORT_FILE = "report.json"
 RECORDING_FILE = "settle.rrd"
+PREVIEW_FILE = "preview.png"
 
 _SETTLE = {"mujoco": settle_mujoco, "pybullet": settle_pybullet}
 
@@ -52,8 +53,8 @@ def validate(
 
     Writes ``report.json``, updates ``scene.json`` (``validation`` and
     ``timings["validate"]``), writes the Rerun recording when ``options.rerun`` is set,
-    and refreshes ``preview.png`` with the MuJoCo-settled poses when the exporter
-    provides ``write_preview``.
+    and re-renders ``preview.png`` (when the folder has one and ``options.preview``) with
+    the MuJoCo-settled poses.
 
     Args:
         scene_dir: A folder written by ``cast-sim export``.
@@ -135,7 +136,7 @@ def validate(
     )
     save(scene, scene_dir, meshes=False)
 
-    if "mujoco" in reports:
+    if options.preview and "mujoco" in reports and (scene_dir / PREVIEW_FILE).is_file():
         _refresh_preview(scene_dir, scene, reports["mujoco"])
     return result
 
