@@ -26,13 +26,20 @@ def cylinder(radius: float, height: float, xy: tuple[float, float], z0: float = 
 
 
 def bowl(xy: tuple[float, float], radius: float = 0.07, wall: float = 0.007) -> trimesh.Trimesh:
-    """A spherical shell cut below its equator: flat foot, open top."""
-    outer = trimesh.creation.icosphere(subdivisions=3, radius=radius)
-    inner = trimesh.creation.icosphere(subdivisions=3, radius=radius - wall)
-    slab = trimesh.creation.box((3 * radius, 3 * radius, 0.6 * radius))
-    slab.apply_translation((0, 0, -0.3 * radius))
-    shell = outer.difference(inner, engine="manifold").intersection(slab, engine="manifold")
-    shell.apply_translation((xy[0], xy[1], 0.6 * radius))
+    """The lower half of a spherical shell with a flat foot: a bowl, open at the top."""
+    foot = -0.8 * radius
+
+    def slab(z0: float, z1: float) -> trimesh.Trimesh:
+        s = trimesh.creation.box((3 * radius, 3 * radius, z1 - z0))
+        s.apply_translation((0, 0, (z0 + z1) / 2))
+        return s
+
+    solid = trimesh.creation.icosphere(subdivisions=3, radius=radius).intersection(
+        slab(foot, 0.0), engine="manifold")
+    cavity = trimesh.creation.icosphere(subdivisions=3, radius=radius - wall).intersection(
+        slab(foot + wall, radius), engine="manifold")
+    shell = solid.difference(cavity, engine="manifold")
+    shell.apply_translation((xy[0], xy[1], -foot))
     return shell
 
 
@@ -140,9 +147,13 @@ def test_tiny_speck_is_dropped_with_a_warning() -> None:
     assert any("pixels" in w and "min_pixels" in w for w in seg.warnings), seg.warnings
 
 
-@pytest.mark.parametrize("azimuth", [200.0, 120.0, 330.0])
-def test_single_mug_is_not_split(azimuth: float) -> None:
-    seg, r = run([synth.mug()], [(200, 60, 50)], noise=0.001, azimuth=azimuth)
+@pytest.mark.parametrize(("azimuth", "min_pixels"), [(200.0, 150), (200.0, 40), (120.0, 40),
+                                                     (330.0, 150), (30.0, 40)])
+def test_single_mug_is_not_split(azimuth: float, min_pixels: int) -> None:
+    # min_pixels=40 at 320 x 240 is the default's share of a 640 x 480 image: the handle
+    # seen past the body is then a piece of its own that must rejoin the mug.
+    seg, r = run([synth.mug()], [(200, 60, 50)], noise=0.001, azimuth=azimuth,
+                 options=SegmentOptions(min_pixels=min_pixels))
     assert len(np.unique(seg.masks)) - 1 == 1, seg.warnings
     assert best_ious(seg.masks, r.masks, [[1]])[0] > 0.85
 

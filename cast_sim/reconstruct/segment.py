@@ -36,7 +36,7 @@ from scipy import ndimage
 from scipy.cluster.vq import kmeans2
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cast_sim.errors import InputError
 
@@ -402,12 +402,10 @@ def _split_depth(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
     return _assign_rest(ctx, idx, majors)
 
 
-def _in_hull(hull_pts: np.ndarray, query: np.ndarray) -> np.ndarray:
-    try:
-        tri = Delaunay(hull_pts)
-    except QhullError:
-        return np.zeros(len(query), bool)
-    return tri.find_simplex(query) >= 0
+def _in_hull(hull: ConvexHull, query: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """Points inside the 2D convex hull (its facet half-planes), grown by ``margin``."""
+    eq = hull.equations
+    return (query @ eq[:, :2].T + eq[:, 2] <= margin).all(axis=1)
 
 
 def _split_height(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
@@ -443,7 +441,7 @@ def _split_height(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
         except QhullError:
             continue
         hull_area = float(hull.volume)
-        in_column = _in_hull(up_xy[hull.vertices], p[:, :2])
+        in_column = _in_hull(hull, p[:, :2])
         ring = surface & ~in_column
         if ring.sum() < opts.min_pixels / 2:
             continue
@@ -572,22 +570,26 @@ def _clean(ctx: _Context, labels: np.ndarray) -> np.ndarray:
     kernel = np.ones((3, 3), np.uint8)
     sizes = np.bincount(out.ravel(), minlength=int(out.max()) + 1)
     for k in np.argsort(sizes):
-        if k == 0 or sizes[k] == 0 or sizes[k] >= opts.min_pixels:
+        if k == 0 or sizes[k] == 0 or 10 * sizes[k] > sizes[1:].max() and sizes[k] >= opts.min_pixels:
             continue
         # A small piece touching an object in the image and in 3D (a thin rim, a mug's
         # floor seen through its opening) belongs to it; an isolated speck stays alone.
+        # A sliver much smaller than its neighbour (the tip of a handle seen past the
+        # body) may be a little farther away in 3D.
         m = out == k
         ring = cv2.dilate(m.astype(np.uint8), kernel, iterations=2).astype(bool) & ~m
         flat_pts = ctx.points.reshape(*ctx.shape, 3)
         mine = flat_pts[m]
-        best, best_d = 0, 2.0 * ctx.eps
+        best, best_d = 0, np.inf
         for j in np.unique(out[ring]):
             if j in (0, k):
                 continue
             window = cv2.dilate(m.astype(np.uint8), kernel, iterations=8).astype(bool)
             theirs = flat_pts[window & (out == j)]
             d = float(cKDTree(theirs).query(mine)[0].min())
-            if d < best_d:
+            sliver = 10 * sizes[k] <= sizes[j]
+            reach = 4.0 * ctx.eps if sliver else 2.0 * ctx.eps if sizes[k] < opts.min_pixels else 0.0
+            if d < min(best_d, reach):
                 best, best_d = int(j), d
         if best:
             out[m] = best
@@ -610,7 +612,12 @@ def _clean(ctx: _Context, labels: np.ndarray) -> np.ndarray:
                 out[frag] = np.bincount(neigh).argmax() if neigh.size else k
         # Fill holes made of missing depth or unlabelled points, never of visible plane.
         m = out == k
-        holes = ndimage.binary_fill_holes(m) & ~m
+        vs, us = np.nonzero(m)
+        if vs.size == 0:
+            continue
+        box = (slice(vs.min(), vs.max() + 1), slice(us.min(), us.max() + 1))
+        holes = np.zeros_like(m)
+        holes[box] = ndimage.binary_fill_holes(m[box]) & ~m[box]
         if holes.any():
             hn, hcomp = cv2.connectedComponents(holes.astype(np.uint8), connectivity=4)
             for c in range(1, hn):
