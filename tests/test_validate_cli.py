@@ -4,20 +4,23 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
+from test_validate import CUBE, box_object, pose, resting, write_scene
 from typer.testing import CliRunner
 
 from cast_sim.cli import app
-from test_validate import CUBE, box_object, pose, resting, write_scene
 
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("validate_cli")
     return {
-        "stable": write_scene(root / "stable", [box_object("cube", CUBE, resting(CUBE, (0.0, 0.0)))]),
-        "unstable": write_scene(root / "unstable", [box_object("cube", CUBE, pose((0.0, 0.0, 0.1)))]),
+        "stable": write_scene(
+            root / "stable", [box_object("cube", CUBE, resting(CUBE, (0.0, 0.0)))]
+        ),
+        "unstable": write_scene(
+            root / "unstable", [box_object("cube", CUBE, pose((0.0, 0.0, 0.1)))]
+        ),
     }
 
 
@@ -54,4 +57,4 @@ def test_view_without_display(scenes: dict[str, Path], monkeypatch: pytest.Monke
     result = CliRunner().invoke(app, ["view", str(out)], catch_exceptions=False)
     assert result.exit_code == 2
     assert "rerun" in result.output and "settle.rrd" in result.output
-    np.testing.assert_equal((out / "report.json").is_file(), True)
+    assert (out / "report.json").is_file()
