@@ -36,7 +36,6 @@ from cast_sim.reconstruct.voxels import (
     column_field,
     column_tops,
     free_space,
-    height_field,
     surface_distance,
     to_mesh,
 )
@@ -198,9 +197,8 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     # Gaps between depth samples on the object, in sub-columns: one pixel's footprint at its range.
     pixel = float(np.median(depth[own])) / float(K[0, 0])
     sub_tops = column_tops(grid, points, int(np.ceil(1.5 * pixel / (voxel / 2))), sub=2)
-    field = column_field(grid, sub_tops)
-    cavities = _open_cavities(grid, sub_tops, empty, field)
-    field = cavities.field * (1.0 - seen)
+    cavities = _open_cavities(grid, sub_tops, empty)
+    field = column_field(grid, cavities.sub_tops) * (1.0 - seen)
     return _View(grid=grid, points=points, seen=seen, empty=empty, field=field, carve=field >= 0.5,
                  top_z=top_z, wall=cavities.wall)
 
@@ -244,11 +242,11 @@ def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, vo
 
 @dataclass(frozen=True)
 class _Cavities:
-    field: np.ndarray
+    sub_tops: np.ndarray  # column tops with cavity floors and filled gaps
     wall: float  # median wall thickness around the cavities, metres (0 = none)
 
 
-def _open_cavities(grid: Grid, sub_tops: np.ndarray, empty: np.ndarray, field: np.ndarray) -> _Cavities:
+def _open_cavities(grid: Grid, sub_tops: np.ndarray, empty: np.ndarray) -> _Cavities:
     """Holes in the top view: cavities get a floor, occlusion gaps get filled.
 
     A hole in the footprint through which free space was seen below the rim is a
@@ -256,31 +254,38 @@ def _open_cavities(grid: Grid, sub_tops: np.ndarray, empty: np.ndarray, field: n
     floor as thick as the thinnest wall around it. A hole with no free space seen
     (something lay across the top) is filled to the height of its rim.
     """
-    nx, ny, _ = grid.shape
-    sub = sub_tops.shape[0] // nx
-    blocks = sub_tops.reshape(nx, sub, ny, sub)
-    foot = np.isfinite(blocks).mean(axis=(1, 3)) >= 0.5
-    tops = blocks.max(axis=(1, 3))
+    sub = sub_tops.shape[0] // grid.shape[0]
+    cell = grid.voxel / sub
+    foot = np.isfinite(sub_tops)
     solid = ndimage.binary_fill_holes(foot)
     labels, n = ndimage.label(solid & ~foot)
     if n == 0:
-        return _Cavities(field, 0.0)
-    inward = ndimage.distance_transform_edt(solid) * grid.voxel
+        return _Cavities(sub_tops, 0.0)
+    inward = ndimage.distance_transform_edt(solid) * cell
     z = grid.axis(2)
     walls = []
-    field = field.copy()
+    sub_tops = sub_tops.copy()
+    min_cells = (2 * sub) ** 2  # smaller holes are gaps between depth samples
     for k in range(1, n + 1):
         hole = labels == k
         ring = ndimage.binary_dilation(hole) & foot
-        rim = float(np.median(tops[ring])) if ring.any() else float(z[-1])
-        seen = empty[hole][:, z < rim - grid.voxel].any(axis=1)
+        if hole.sum() < min_cells:
+            sub_tops[hole] = np.median(sub_tops[ring]) if ring.any() else -np.inf
+            continue
+        rim = float(np.median(sub_tops[ring])) if ring.any() else float(z[-1])
+        hx, hy = np.nonzero(hole)
+        columns = np.unique(np.stack([hx // sub, hy // sub], 1), axis=0)
+        seen = empty[columns[:, 0], columns[:, 1]][:, z < rim - grid.voxel].any(axis=1)
         if seen.mean() > 0.5:
-            wall = float(max(inward[hole].min() - 0.5 * grid.voxel, grid.voxel))
+            # Wall thickness all along the cavity's edge (median: robust to a handle's root);
+            # distances are from sub-cell centres, so the wall ends half a cell earlier.
+            edge = hole & ~ndimage.binary_erosion(hole)
+            wall = float(max(np.median(inward[edge]) - 0.5 * cell, cell))
             walls.append(wall)
-            field[hole] = height_field(grid, grid.origin[2] + wall)[hole]
+            sub_tops[hole] = grid.origin[2] + wall
         else:
-            field[hole] = height_field(grid, rim)[hole]
-    return _Cavities(field, float(np.median(walls)) if walls else 0.0)
+            sub_tops[hole] = rim
+    return _Cavities(sub_tops, float(np.median(walls)) if walls else 0.0)
 
 
 # ----------------------------------------------------------------------------- priors

@@ -1,0 +1,146 @@
+"""Single-view shape completion on ray-cast RGB-D views of known meshes."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import trimesh
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from cast_sim.errors import InputError, ReconstructError
+from cast_sim.reconstruct.shape import Completion, CompletionOptions, complete_object
+from cast_sim.reconstruct.voxels import project
+from synth import Rendered, mug, orbit_camera, render
+
+TARGET = np.array([0.0, 0.0, 0.04])
+
+
+def _box(size: tuple[float, float, float], at: tuple[float, float] = (0.0, 0.0), z0: float = 0.0) -> trimesh.Trimesh:
+    m = trimesh.creation.box(size)
+    m.apply_translation((at[0], at[1], z0 + size[2] / 2))
+    return m
+
+
+def _cylinder() -> trimesh.Trimesh:
+    m = trimesh.creation.cylinder(radius=0.035, height=0.1, sections=64)
+    m.apply_translation((0, 0, 0.05))
+    return m
+
+
+def _view(meshes: list[trimesh.Trimesh], azimuth: float = 30.0, elevation: float = 40.0) -> Rendered:
+    cam = orbit_camera(elevation, azimuth, 0.6, TARGET)
+    return render(meshes, [(200, 60, 50)] * len(meshes), cam, width=320, height=240)
+
+
+def _complete(r: Rendered, mask_id: int = 1, **kw: object) -> tuple[Completion, float]:
+    t0 = time.perf_counter()
+    c = complete_object(mask_id, r.masks, r.depth, r.K, r.world_from_camera, CompletionOptions(**kw))
+    return c, time.perf_counter() - t0
+
+
+def _chamfer(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 20000) -> float:
+    """Symmetric mean surface distance (metres): the mean of both one-sided means."""
+    pa, _ = trimesh.sample.sample_surface(a, n, seed=0)
+    pb, _ = trimesh.sample.sample_surface(b, n, seed=1)
+    return 0.5 * (cKDTree(pb).query(pa)[0].mean() + cKDTree(pa).query(pb)[0].mean())
+
+
+def _check(name: str, truth: trimesh.Trimesh, r: Rendered, mask_id: int = 1) -> Completion:
+    c, seconds = _complete(r, mask_id)
+    m = c.mesh_world
+    vol_err = (m.volume - truth.volume) / truth.volume
+    chamfer = _chamfer(m, truth)
+    print(f"\n{name}: method={c.method} score={c.score:.3f} points={c.visible_points} faces={len(m.faces)} "
+          f"volume error={vol_err * 100:+.1f}% chamfer={chamfer * 1000:.2f} mm time={seconds:.2f} s")
+    assert m.is_watertight and m.is_volume
+    assert len(m.faces) <= 4000
+    assert abs(vol_err) < 0.15
+    assert chamfer < 0.003
+    assert 0.0 <= c.score <= 1.0
+    assert c.method == "carve" or c.method.startswith("carve+")
+    assert c.visible_points == int(((r.masks == mask_id) & np.isfinite(r.depth)).sum())
+    return c
+
+
+def test_box_completion() -> None:
+    box = _box((0.08, 0.06, 0.05))
+    c = _check("box", box, _view([box]))
+    lo, hi = c.mesh_world.bounds
+    assert lo[2] == pytest.approx(0.0, abs=1e-6)  # sits on the support, not below it
+    np.testing.assert_allclose(hi - lo, box.extents, atol=0.004)
+
+
+def test_cylinder_completion() -> None:
+    cyl = _cylinder()
+    c = _check("cylinder", cyl, _view([cyl]))
+    assert c.mesh_world.bounds[0, 2] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_mug_stays_concave() -> None:
+    true_mug = mug()
+    c = _check("mug", true_mug, _view([true_mug]))
+    m = c.mesh_world
+    # The centre of the cavity (above the 8 mm base) is open, and so is the handle's hole.
+    assert not m.contains([[0.0, 0.0, 0.05], [0.0, 0.0, 0.08]]).any()
+    assert m.contains([[0.0, 0.0, 0.003]]).all()  # the hidden base is filled
+    assert m.volume < 0.5 * m.convex_hull.volume
+
+
+def test_completion_respects_free_space() -> None:
+    """No surface of the completion lies in front of what the camera saw."""
+    true_mug = mug()
+    r = _view([true_mug])
+    c, _ = _complete(r)
+    pts, _ = trimesh.sample.sample_surface(c.mesh_world, 5000, seed=0)
+    rows, cols, z, valid = project(pts, r.K, r.world_from_camera, r.depth.shape[1], r.depth.shape[0])
+    # Nearest observed depth within a pixel: silhouettes are only known to a pixel.
+    nearest = ndimage.minimum_filter(np.nan_to_num(r.depth, nan=np.inf), size=3)[rows, cols]
+    ok = valid & np.isfinite(nearest)
+    in_front = z[ok] < nearest[ok] - 0.004  # two voxels: discretisation and smoothing
+    print(f"\nsurface in observed free space: {in_front.mean() * 100:.2f}%")
+    assert in_front.mean() < 0.002
+
+
+def test_stacked_box_stops_at_lower_top() -> None:
+    lower = _box((0.2, 0.16, 0.03))
+    upper = _box((0.06, 0.05, 0.05), at=(0.01, 0.0), z0=0.03)
+    r = _view([lower, upper])
+    c = _check("stacked upper box", upper, r, mask_id=2)
+    assert c.mesh_world.bounds[0, 2] == pytest.approx(0.03, abs=0.001)
+    c_lower, _ = _complete(r, mask_id=1)
+    assert c_lower.mesh_world.bounds[1, 2] == pytest.approx(0.03, abs=0.003)
+
+
+def test_box_prior_fills_occluded_part() -> None:
+    """Half of a box hidden behind a wall: the box prior completes what carving cannot."""
+    box = _box((0.08, 0.06, 0.05))
+    wall = _box((0.03, 0.12, 0.09), at=(0.08, 0.085))
+    r = _view([box, wall], azimuth=10.0)
+    with_priors, _ = _complete(r)
+    carve_only, _ = _complete(r, priors=())
+    err = abs(with_priors.mesh_world.volume - box.volume) / box.volume
+    err_carve = abs(carve_only.mesh_world.volume - box.volume) / box.volume
+    print(f"\noccluded box: {with_priors.method} volume error {err * 100:.1f}% (carve only {err_carve * 100:.1f}%)")
+    assert carve_only.method == "carve"
+    assert with_priors.method != "carve"
+    assert err < 0.5 * err_carve
+
+
+def test_fixed_voxel_size_and_face_budget() -> None:
+    cyl = _cylinder()
+    c, _ = _complete(_view([cyl]), voxel_size=0.004, max_faces=800)
+    assert c.mesh_world.is_watertight
+    assert len(c.mesh_world.faces) <= 800
+    assert abs(c.mesh_world.volume - cyl.volume) / cyl.volume < 0.2
+
+
+def test_bad_inputs_raise() -> None:
+    box = _box((0.08, 0.06, 0.05))
+    r = _view([box])
+    with pytest.raises(InputError, match="rotational"):
+        _complete(r, priors=("sphere",))
+    with pytest.raises(ReconstructError, match="pixels with depth"):
+        _complete(r, mask_id=7)
