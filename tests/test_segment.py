@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import synth
 import trimesh
 
 from cast_sim.errors import InputError
-from cast_sim.reconstruct.segment import SegmentOptions, Segmentation, segment_rgbd
-import synth
+from cast_sim.reconstruct.segment import Segmentation, SegmentOptions, segment_rgbd
+
+DEFAULTS = SegmentOptions()
 
 
 def box(extents: tuple[float, float, float], xy: tuple[float, float], z0: float = 0.0,
@@ -81,7 +83,7 @@ def camera(elevation: float = 45.0, azimuth: float = 200.0, distance: float = 0.
 
 
 def run(meshes: list[trimesh.Trimesh], colours: list[tuple[int, int, int]], noise: float = 0.0,
-        options: SegmentOptions = SegmentOptions(), **cam: float) -> tuple[Segmentation, synth.Rendered]:
+        options: SegmentOptions = DEFAULTS, **cam: float) -> tuple[Segmentation, synth.Rendered]:
     r = synth.render(meshes, colours, camera(**cam))
     return segment_rgbd(world_points(r, noise), r.rgb, options=options), r
 

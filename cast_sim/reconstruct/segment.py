@@ -394,9 +394,9 @@ def _split_depth(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
         ring = cv2.dilate(region.astype(np.uint8), kernel).astype(bool) & ~region
         # A region enclosed by the rest of the cluster is seen through a hole (the
         # body behind a mug handle), not a separate object.
-        if ring.any() and (ring & outside).sum() >= 0.2 * ring.sum():
-            if np.max(_extent(ctx.points[pix])) >= opts.min_extent:
-                majors.append(pix)
+        open_ = ring.any() and (ring & outside).sum() >= 0.2 * ring.sum()
+        if open_ and np.max(_extent(ctx.points[pix])) >= opts.min_extent:
+            majors.append(pix)
     if len(majors) < 2:
         return None
     return _assign_rest(ctx, idx, majors)
@@ -570,7 +570,8 @@ def _clean(ctx: _Context, labels: np.ndarray) -> np.ndarray:
     kernel = np.ones((3, 3), np.uint8)
     sizes = np.bincount(out.ravel(), minlength=int(out.max()) + 1)
     for k in np.argsort(sizes):
-        if k == 0 or sizes[k] == 0 or 10 * sizes[k] > sizes[1:].max() and sizes[k] >= opts.min_pixels:
+        sliver_possible = 10 * sizes[k] <= sizes[1:].max()
+        if k == 0 or sizes[k] == 0 or (sizes[k] >= opts.min_pixels and not sliver_possible):
             continue
         # A small piece touching an object in the image and in 3D (a thin rim, a mug's
         # floor seen through its opening) belongs to it; an isolated speck stays alone.
