@@ -167,7 +167,6 @@ def test_bowl_and_two_tone_cylinder_are_not_split() -> None:
     normal = np.array([np.cos(np.radians(70)), np.sin(np.radians(70)), 0.0])
     left = whole.slice_plane((0, 0, 0), normal, cap=True)
     right = whole.slice_plane((0, 0, 0), -normal, cap=True)
-    right.apply_translation((0, 0, 0))
     meshes = [left, right, bowl((0.05, 0.2))]
     seg, r = run(meshes, [(200, 50, 40), (40, 70, 200), (90, 160, 80)], noise=0.0005,
                  azimuth=180.0)
