@@ -1,0 +1,170 @@
+"""Pose correction: interpenetration, hovering, sinking, tilt, stacks, stillness, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from cast_sim.correct import CorrectOptions, correct, support_levels
+from cast_sim.correct.relations import pair_distances, world_points
+from cast_sim.correct.sdf import object_shape
+from cast_sim.errors import CorrectError
+from cast_sim.scene import PLANE, Camera, Relation, Scene, SceneObject
+import synth
+
+
+def box(ext: tuple[float, float, float]) -> trimesh.Trimesh:
+    """A box with its bottom centre at the origin (the object-frame convention)."""
+    b = trimesh.creation.box(ext)
+    b.apply_translation((0, 0, ext[2] / 2))
+    return b
+
+
+def pose(xyz: tuple[float, float, float], rpy_deg: tuple[float, float, float] = (0, 0, 0)) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
+    m[:3, 3] = xyz
+    return m
+
+
+def obj(name: str, mesh: trimesh.Trimesh, world_from_object: np.ndarray, **kw) -> SceneObject:
+    return SceneObject(name=name, label=name, mask_id=1, mesh=mesh, world_from_object=world_from_object,
+                       initial_world_from_object=world_from_object, **kw)
+
+
+def scene(*objects: SceneObject, relations: tuple[Relation, ...] = ()) -> Scene:
+    return Scene(camera=Camera(64, 48, 50.0, 50.0, 32.0, 24.0), objects=objects, relations=relations)
+
+
+def lowest(o: SceneObject) -> float:
+    return float(o.world_mesh.vertices[:, 2].min())
+
+
+def pair_gap(a: SceneObject, b: SceneObject) -> tuple[float, float]:
+    """(penetration, gap) in metres between two objects, measured on dense fresh samples."""
+    sa, sb = object_shape(a, 2000, seed=7), object_shape(b, 2000, seed=8)
+    d1, _ = pair_distances(sa, a.world_from_object, world_points(sb, b.world_from_object))
+    d2, _ = pair_distances(sb, b.world_from_object, world_points(sa, a.world_from_object))
+    m = min(d1.min(), d2.min())
+    return max(0.0, -m), max(0.0, m)
+
+
+def tilt_deg(o: SceneObject) -> float:
+    return float(np.degrees(np.arccos(np.clip(o.world_from_object[2, 2], -1, 1))))
+
+
+def test_interpenetrating_boxes_come_apart_and_touch() -> None:
+    a = obj("a", box((0.05, 0.05, 0.05)), pose((0.0, 0.0, 0.0)))
+    b = obj("b", box((0.05, 0.05, 0.05)), pose((0.046, 0.0, 0.0)))  # 4 mm overlap in x
+    out = correct(scene(a, b))
+    kinds = {(r.parent, r.child): (r.kind, r.detail) for r in out.relations}
+    assert kinds[("a", "b")] == ("contact", "edge")
+    pen, gap = pair_gap(out.object("a"), out.object("b"))
+    assert pen < 1e-3 and gap < 2e-3
+    for o in out.objects:
+        assert abs(lowest(o)) < 1e-3 and tilt_deg(o) < 0.5
+    # Both move, symmetrically, mostly along x.
+    da = out.object("a").world_from_object[:3, 3]
+    db = out.object("b").world_from_object[:3, 3] - np.array([0.046, 0, 0])
+    assert da[0] < 0 < db[0]
+    assert abs(da[1]) < 1e-3 and abs(db[1]) < 1e-3
+    report = {r["relation"]: r for r in out.correction["relations"]}
+    assert report["a<->b"]["penetration_mm_before"] == pytest.approx(4.0, abs=0.3)
+    assert report["a<->b"]["penetration_mm_after"] < 1.0
+
+
+@pytest.mark.parametrize("z", [0.005, -0.004])
+def test_box_hovering_or_sunk_lands_on_the_plane(z: float) -> None:
+    out = correct(scene(obj("a", box((0.04, 0.06, 0.03)), pose((0.01, 0.02, z), (0, 0, 25)))))
+    a = out.object("a")
+    assert abs(lowest(a)) < 5e-4
+    assert np.allclose(a.world_from_object[:2, 3], (0.01, 0.02), atol=1e-3)
+    assert np.allclose(a.initial_world_from_object, pose((0.01, 0.02, z), (0, 0, 25)))
+    rel = out.correction["relations"][0]
+    assert rel["relation"] == f"{PLANE}->a"
+    assert max(rel["gap_mm_before"], rel["penetration_mm_before"]) == pytest.approx(abs(z) * 1e3, abs=0.1)
+    assert rel["gap_mm_after"] < 2.0 and rel["penetration_mm_after"] < 1.0
+    assert out.correction["objects"]["a"]["moved_mm"] == pytest.approx(abs(z) * 1e3, abs=0.5)
+    assert out.timings["correct"] > 0
+
+
+def test_slightly_tilted_box_ends_flush() -> None:
+    t = pose((0.0, 0.0, 0.0015), (3.0, 0.0, 0.0))
+    out = correct(scene(obj("a", box((0.05, 0.05, 0.05)), t)))
+    a = out.object("a")
+    assert tilt_deg(a) < 0.2
+    z = a.world_mesh.vertices[:, 2]
+    bottom = z[z < 0.01]
+    assert np.ptp(bottom) < 5e-4 and abs(bottom.min()) < 5e-4  # a contact patch, not an edge
+    stats = out.correction["objects"]["a"]
+    assert stats["com_inside_support"] is True and stats["facet_tilt_deg"] < 0.2
+
+
+def test_mug_yawed_on_plate_stays_put() -> None:
+    plate = trimesh.creation.cylinder(radius=0.1, height=0.01, sections=48)
+    plate.apply_translation((0, 0, 0.005))
+    t_mug = pose((0.01, 0.02, 0.0085), (0, 0, 40))  # 1.5 mm into the plate
+    out = correct(scene(obj("plate", plate, pose((0, 0, 0))), obj("mug", synth.mug(), t_mug)))
+    rels = {(r.parent, r.child): r.detail for r in out.relations}
+    assert rels == {("plate", "mug"): "stack", (PLANE, "plate"): "stack"}
+    mug = out.object("mug").world_from_object
+    yaw = Rotation.from_matrix(mug[:3, :3]).as_euler("xyz", degrees=True)[2]
+    assert yaw == pytest.approx(40.0, abs=1.0)
+    assert np.allclose(mug[:2, 3], t_mug[:2, 3], atol=2e-3)
+    pen, gap = pair_gap(out.object("plate"), out.object("mug"))
+    assert pen < 1e-3 and gap < 2e-3
+
+
+def test_stack_of_three_is_solved_bottom_up() -> None:
+    a = obj("a", box((0.08, 0.08, 0.03)), pose((0, 0, 0.002)))
+    b = obj("b", box((0.06, 0.06, 0.03)), pose((0.002, 0, 0.029)))  # sunk 3 mm into a
+    c = obj("c", box((0.04, 0.04, 0.03)), pose((0, 0.003, 0.063)))  # 4 mm above b
+    out = correct(scene(c, b, a))
+    rels = {(r.parent, r.child) for r in out.relations}
+    assert rels == {(PLANE, "a"), ("a", "b"), ("b", "c")}
+    assert support_levels(out.names, out.relations) == {"a": 0, "b": 1, "c": 2}
+    assert [lv["objects"] for lv in out.correction["levels"]] == [["a"], ["b"], ["c"]]
+    oa, ob, oc = out.object("a"), out.object("b"), out.object("c")
+    assert abs(lowest(oa)) < 5e-4
+    for lower, upper in ((oa, ob), (ob, oc)):
+        pen, gap = pair_gap(lower, upper)
+        assert pen < 1e-3 and gap < 2e-3
+    assert np.allclose(oc.world_from_object[:2, 3], (0, 0.003), atol=1e-3)
+
+
+def test_unrelated_object_does_not_move() -> None:
+    far = obj("far", box((0.03, 0.03, 0.03)), pose((0.5, 0.0, 0.2), (10, 0, 0)))
+    near = obj("near", box((0.03, 0.03, 0.03)), pose((0.0, 0.0, 0.003)))
+    out = correct(scene(far, near))
+    assert np.array_equal(out.object("far").world_from_object, far.world_from_object)
+    assert all("far" not in (r.parent, r.child) for r in out.relations)
+    assert any("far" in w and "unsupported" in w for w in out.warnings)
+    assert abs(lowest(out.object("near"))) < 5e-4
+
+
+def test_collision_parts_are_what_is_corrected() -> None:
+    # Visual mesh sits on the plane, but its collision part sticks out 3 mm below.
+    part = trimesh.creation.box((0.04, 0.04, 0.043))
+    part.apply_translation((0, 0, 0.0185))
+    o = obj("a", box((0.04, 0.04, 0.04)), pose((0, 0, 0)), collision=(part,))
+    out = correct(scene(o))
+    assert out.correction["objects"]["a"]["geometry"] == "collision"
+    assert out.object("a").world_from_object[2, 3] == pytest.approx(0.003, abs=3e-4)
+
+
+def test_seed_determinism() -> None:
+    a = obj("a", box((0.05, 0.05, 0.05)), pose((0.0, 0.0, 0.002), (2, 1, 0)))
+    b = obj("b", box((0.05, 0.05, 0.05)), pose((0.047, 0.004, -0.001), (0, 0, 5)))
+    s = scene(a, b)
+    r1, r2 = correct(s, CorrectOptions(seed=3)), correct(s, CorrectOptions(seed=3))
+    for o1, o2 in zip(r1.objects, r2.objects):
+        assert np.array_equal(o1.world_from_object, o2.world_from_object)
+    assert r1.correction["relations"] == r2.correction["relations"]
+
+
+def test_support_cycle_is_an_error() -> None:
+    rels = (Relation("a", "b"), Relation("b", "a", detail="lean"))
+    with pytest.raises(CorrectError, match="cycle"):
+        support_levels(["a", "b"], rels)
