@@ -317,3 +317,18 @@ def test_mujoco_kinetic_energy_matches_mujoco() -> None:
     mujoco.mj_forward(model, data)
     mujoco.mj_energyVel(model, data)
     assert kinetic_energy(model, data, 1) == pytest.approx(data.energy[1], rel=1e-9)
+
+
+def test_missing_keyframe_degrades_loudly(tmp_path: Path) -> None:
+    import re
+
+    out = write_scene(tmp_path / "s", [box_object("a", CUBE, resting(CUBE, (0.0, 0.0)))])
+    xml = out / "scene.xml"
+    xml.write_text(re.sub(r"<keyframe>.*?</keyframe>", "", xml.read_text(), flags=re.DOTALL))
+    report = validate(out, replace(FAST, engines=("mujoco",), seconds=0.2))
+    notes = report.engines["mujoco"].notes
+    assert len(notes) == 1 and "keyframe 'initial'" in notes[0]
+    assert any("keyframe 'initial'" in w for w in load(out).warnings)
+    assert report.engines["mujoco"].objects[0].stable  # bodies default to the manifest pose
+    validate(out, replace(FAST, engines=("mujoco",), seconds=0.2))
+    assert sum("keyframe" in w for w in load(out).warnings) == 1  # not repeated on re-runs

@@ -102,14 +102,19 @@ def settle_mujoco(
         )
     body_ids = [model.body(n).id for n in names]
 
+    notes: list[str] = []
+
+    def note(message: str) -> None:
+        log.warning("mujoco: %s", message)
+        notes.append(f"mujoco: {message}")
+
     key_names = [model.key(i).name for i in range(model.nkey)]
     if KEYFRAME in key_names:
         mujoco.mj_resetDataKeyframe(model, data, model.key(KEYFRAME).id)
     else:
-        log.warning(
-            "scene.xml has no keyframe %r (keyframes: %s); starting from the default pose",
-            KEYFRAME,
-            ", ".join(key_names) or "none",
+        note(
+            f"scene.xml has no keyframe {KEYFRAME!r} (keyframes: {', '.join(key_names) or 'none'}); "
+            "started from the bodies' default poses"
         )
         mujoco.mj_resetData(model, data)
     mujoco.mj_forward(model, data)
@@ -119,7 +124,7 @@ def settle_mujoco(
     for name, bid in zip(names, body_ids):
         offset = np.linalg.norm(_world_from_body(data, bid)[:3, 3] - reference[name][:3, 3])
         if offset > 1e-3:
-            log.warning("mujoco: %s starts %.1f mm from its scene.json pose", name, offset * 1000)
+            note(f"{name} starts {offset * 1000:.1f} mm from its scene.json pose")
 
     dt = float(model.opt.timestep)
     steps = max(1, round(options.seconds / dt))
@@ -155,7 +160,7 @@ def settle_mujoco(
     for k in range(int(mujoco.mjtWarning.mjNWARNING)):
         count = int(data.warning[k].number)
         if count:
-            log.warning("mujoco: %s raised %d time(s)", mujoco.mjtWarning(k).name, count)
+            note(f"{mujoco.mjtWarning(k).name} raised {count} time(s)")
             warnings += count
     return EngineReport(
         engine="mujoco",
@@ -169,4 +174,5 @@ def settle_mujoco(
         final_world_from_object=final,
         translation_tol=options.translation_tol,
         rotation_tol_deg=options.rotation_tol_deg,
+        notes=tuple(notes),
     )

@@ -152,14 +152,15 @@ def settle_pybullet(
         final, raw = state()
         kinetic = np.zeros(len(names))
         issues = 0
+        notes: list[str] = []
         for i, (world_from_com, v, w_world) in enumerate(raw):
             w_com = world_from_com[:3, :3].T @ w_world  # inertia is diagonal in the COM frame
             kinetic[i] = 0.5 * masses[i] * v @ v + 0.5 * w_com @ (inertia_diag[i] * w_com)
             z = world_from_com[2, 3]
             if not np.all(np.isfinite(world_from_com)) or z < -FELL_THROUGH:
-                log.warning(
-                    "pybullet: %s left the simulation (centre of mass at z = %.3f m)", names[i], z
-                )
+                message = f"{names[i]} left the simulation (centre of mass at z = {z:.3f} m)"
+                log.warning("pybullet: %s", message)
+                notes.append(f"pybullet: {message}")
                 issues += 1
     finally:
         pybullet.disconnect(physicsClientId=cid)
@@ -183,4 +184,5 @@ def settle_pybullet(
         final_world_from_object=final,
         translation_tol=options.translation_tol,
         rotation_tol_deg=options.rotation_tol_deg,
+        notes=tuple(notes),
     )

@@ -125,6 +125,8 @@ class EngineReport:
         final_world_from_object: The poses at the end of the run (not serialised).
         translation_tol: The tolerance the objects were judged with, m.
         rotation_tol_deg: The tolerance the objects were judged with, deg.
+        notes: What went wrong in the run itself (a missing keyframe, solver warnings,
+            objects that left the simulation); also logged and added to the scene's warnings.
     """
 
     engine: str
@@ -140,6 +142,7 @@ class EngineReport:
     )
     translation_tol: float = ValidateOptions.translation_tol
     rotation_tol_deg: float = ValidateOptions.rotation_tol_deg
+    notes: tuple[str, ...] = ()
 
     @property
     def unstable(self) -> list[str]:
@@ -157,6 +160,7 @@ class EngineReport:
                 "translation": float(self.translation_tol),
                 "rotation_deg": float(self.rotation_tol_deg),
             },
+            "notes": list(self.notes),
             "contacts": [c.to_json() for c in self.contacts],
             "objects": [o.to_json() for o in self.objects],
         }

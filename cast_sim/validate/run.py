@@ -89,26 +89,34 @@ def validate(
         recording = SettleRecording(_recording_path(scene_dir, options.rerun), scene, engines)
 
     reports: dict[str, EngineReport] = {}
-    for engine in engines:
-        say(f"{engine}: settling {len(scene.objects)} object(s) for {options.seconds:g} s")
-        on_poses: PoseCallback | None = None
+    try:
+        for engine in engines:
+            say(f"{engine}: settling {len(scene.objects)} object(s) for {options.seconds:g} s")
+            on_poses: PoseCallback | None = None
+            if recording is not None:
+                on_poses = lambda t, poses, engine=engine: recording.record(engine, t, poses)
+            report = _SETTLE[engine](scene_dir, scene, options, on_poses=on_poses)
+            for name in report.unstable:
+                o = next(x for x in report.objects if x.name == name)
+                log.warning(
+                    "%s: %s is unstable (moved %.1f mm, turned %.1f deg)",
+                    engine,
+                    name,
+                    o.translation_drift * 1000,
+                    o.rotation_drift_deg,
+                )
+            if report.max_penetration > options.translation_tol:
+                log.warning(
+                    "%s: bodies start %.1f mm inside each other",
+                    engine,
+                    report.max_penetration * 1000,
+                )
+            reports[engine] = report
+
+    finally:
+        # Close even when an engine fails, so that what was recorded is a readable file.
         if recording is not None:
-            on_poses = lambda t, poses, engine=engine: recording.record(engine, t, poses)
-        report = _SETTLE[engine](scene_dir, scene, options, on_poses=on_poses)
-        for name in report.unstable:
-            o = next(x for x in report.objects if x.name == name)
-            log.warning(
-                "%s: %s is unstable (moved %.1f mm, turned %.1f deg)",
-                engine,
-                name,
-                o.translation_drift * 1000,
-                o.rotation_drift_deg,
-            )
-        if report.max_penetration > options.translation_tol:
-            log.warning(
-                "%s: bodies start %.1f mm inside each other", engine, report.max_penetration * 1000
-            )
-        reports[engine] = report
+            say(f"rerun recording: {recording.close()}")
 
     result = StabilityReport(
         engines=reports,
@@ -117,9 +125,9 @@ def validate(
             "rotation_deg": options.rotation_tol_deg,
         },
     )
-    if recording is not None:
-        path = recording.close()
-        say(f"rerun recording: {path}")
+    warnings = list(scene.warnings)
+    for report in reports.values():
+        warnings += [note for note in report.notes if note not in warnings]
 
     doc = result.to_json()
     tmp = scene_dir / (REPORT_FILE + ".tmp")
@@ -131,7 +139,7 @@ def validate(
             files["rerun"] = str(recording.path.resolve().relative_to(scene_dir.resolve()))
         except ValueError:
             pass  # written outside the scene folder: not one of its files
-    scene = replace(scene, validation=doc, files=files).with_timing(
+    scene = replace(scene, validation=doc, files=files, warnings=tuple(warnings)).with_timing(
         "validate", time.perf_counter() - start
     )
     save(scene, scene_dir, meshes=False)
