@@ -475,7 +475,11 @@ def _level_loss(movers, supports, contacts, flat, facets, polygons, bodies, shap
         if r.parent != PLANE:
             loss = loss + options.contact_weight * _penetration(sdf_to(r.child, points(r.parent)))
         if r.child in flat:
-            band = d[(d > 0) & (d < options.flat_sigma)]
+            # Only the child's underside: its side walls always lie in the band near a flush contact.
+            with torch.no_grad():
+                rot, _ = bodies[r.child].rt()
+                facing = (torch.as_tensor(shapes[r.child].normals) @ rot.T) @ torch.as_tensor(-flat[r.child])
+            band = d[(d > 0) & (d < options.flat_sigma) & (facing > 0.7)]
             if len(band):
                 loss = loss + options.flat_weight * band.mean()
     for r in contacts:

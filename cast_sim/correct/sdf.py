@@ -155,6 +155,7 @@ class ObjectShape:
         sdf: Signed distance to the collision parts' union (or the visual mesh).
         points: Surface samples plus the convex-hull vertices (where the deepest
             penetration into a flat surface always lies).
+        normals: Outward unit normal at each point (hull vertices: the hull's vertex normal).
         hull: Convex hull of the geometry (what the object rests on when on a flat support).
         com: Centre of mass.
         radius: Largest distance of a sample from the centre of mass (scales rotations to metres).
@@ -164,6 +165,7 @@ class ObjectShape:
     name: str
     sdf: MeshSDF
     points: np.ndarray
+    normals: np.ndarray
     hull: trimesh.Trimesh
     com: np.ndarray
     radius: float
@@ -184,15 +186,20 @@ def object_shape(obj: SceneObject, samples: int, seed: int = 0) -> ObjectShape:
     rng = np.random.default_rng(seed)
     areas = np.array([p.area for p in parts])
     counts = np.maximum(1, np.round(samples * areas / max(areas.sum(), 1e-12))).astype(int)
-    surface = np.concatenate(
-        [trimesh.sample.sample_surface(p, int(k), seed=rng)[0] for p, k in zip(parts, counts)]
-    )
+    surface, normals = [], []
+    for p, k in zip(parts, counts):
+        pts, faces = trimesh.sample.sample_surface(p, int(k), seed=rng)
+        surface.append(pts)
+        normals.append(p.face_normals[faces])
+    surface, normals = np.concatenate(surface), np.concatenate(normals)
     if len(parts) > 1:
         # Points of one part buried inside another are not on the union's surface.
         d, _ = sdf.query(surface)
-        surface = surface[d > -1e-5]
+        keep = d > -1e-5
+        surface, normals = surface[keep], normals[keep]
     hull = trimesh.util.concatenate(parts).convex_hull if len(parts) > 1 else parts[0].convex_hull
     points = np.concatenate([surface, np.asarray(hull.vertices)])
+    normals = np.concatenate([normals, np.asarray(hull.vertex_normals)])
     if obj.center_of_mass is not None:
         com = np.asarray(obj.center_of_mass, dtype=float)
     else:
@@ -204,6 +211,6 @@ def object_shape(obj: SceneObject, samples: int, seed: int = 0) -> ObjectShape:
             com = np.asarray(hull.centroid, dtype=float)
     radius = float(np.linalg.norm(points - com, axis=1).max())
     return ObjectShape(
-        name=obj.name, sdf=sdf, points=points, hull=hull, com=com, radius=radius,
+        name=obj.name, sdf=sdf, points=points, normals=normals, hull=hull, com=com, radius=radius,
         source="collision" if convex else "visual",
     )

@@ -1,0 +1,122 @@
+"""Relation graph: inference from geometry, user overrides, merging, bad files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from cast_sim.correct import (
+    CorrectOptions,
+    correct,
+    fold_directions,
+    infer_relations,
+    load_relations,
+    merge_relations,
+)
+from cast_sim.errors import InputError
+from cast_sim.scene import PLANE, Relation
+from test_correct import box, obj, pose, scene
+import synth
+
+
+def _kinds(rels: tuple[Relation, ...]) -> dict[tuple[str, str], tuple[str, str]]:
+    return {(r.parent, r.child): (r.kind, r.detail) for r in rels}
+
+
+def test_stack_plane_and_edge_contact() -> None:
+    s = scene(
+        obj("base", box((0.1, 0.1, 0.04)), pose((0, 0, 0))),
+        obj("top", box((0.04, 0.04, 0.04)), pose((0, 0, 0.041))),  # 1 mm above base
+        obj("side", box((0.04, 0.04, 0.04)), pose((0.0705, 0, 0))),  # touches base's +x face
+    )
+    k = _kinds(infer_relations(s))
+    assert k[("base", "top")] == ("support", "stack")
+    assert k[(PLANE, "base")] == ("support", "stack")
+    assert k[(PLANE, "side")] == ("support", "stack")
+    assert k[("base", "side")] == ("contact", "edge")
+    assert (PLANE, "top") not in k
+    assert all(r.source == "geometry" for r in infer_relations(s))
+
+
+def test_contained_spoon_in_mug() -> None:
+    spoon = trimesh.creation.box((0.01, 0.01, 0.07))
+    spoon.apply_translation((0, 0, 0.035))
+    s = scene(obj("mug", synth.mug(), pose((0, 0, 0))),
+              obj("spoon", spoon, pose((0.0, 0.0, 0.008), (12, 0, 0))))
+    k = _kinds(infer_relations(s))
+    assert k[("mug", "spoon")] == ("support", "contained")
+    assert k[(PLANE, "mug")] == ("support", "stack")
+
+
+def test_leaning_board() -> None:
+    board = box((0.01, 0.06, 0.12))
+    wall = box((0.05, 0.1, 0.15))
+    # Board tilted 20 deg about y, its top resting on the wall's -x face.
+    t = pose((-0.025 - 0.0465, 0, 0), (0, 20, 0))
+    s = scene(obj("wall", wall, pose((0, 0, 0))), obj("board", board, t))
+    k = _kinds(infer_relations(s))
+    assert k[("wall", "board")] == ("support", "lean")
+    assert k[(PLANE, "board")] == ("support", "stack")
+
+
+def test_both_directions_fold_into_contact() -> None:
+    rels = fold_directions([Relation("a", "b"), Relation("b", "a")])
+    assert rels == (Relation("a", "b", "contact", "edge"),)
+
+
+def test_merge_overrides_geometry_and_reports() -> None:
+    geo = (Relation("a", "b"), Relation(PLANE, "a"))
+    user = (Relation("b", "a", "support", "stack", "user"),)
+    merged, msgs = merge_relations(geo, user)
+    assert set(merged) == {Relation(PLANE, "a"), user[0]}
+    assert len(msgs) == 1 and "overrides" in msgs[0] and "a -> b" in msgs[0]
+    same, none = merge_relations(geo, (Relation("a", "b", source="vlm"),))
+    assert none == [] and Relation("a", "b", source="vlm") in same
+
+
+def test_user_file_overrides_geometry(tmp_path: Path) -> None:
+    a = obj("a", box((0.05, 0.05, 0.05)), pose((0, 0, 0)))
+    b = obj("b", box((0.05, 0.05, 0.05)), pose((0.046, 0, 0)))
+    f = tmp_path / "rel.json"
+    # The user says b is held by a from the side: a stays put, only b moves away.
+    f.write_text(json.dumps([{"parent": "a", "child": "b", "kind": "lean"}]))
+    loaded = load_relations(f, scene(a, b))
+    assert loaded == (Relation("a", "b", "support", "lean", "user"),)
+    out = correct(scene(a, b), CorrectOptions(relations_file=f))
+    k = _kinds(out.relations)
+    assert k[("a", "b")] == ("support", "lean")
+    assert [r.source for r in out.relations if r.child == "b" and r.parent == "a"] == ["user"]
+    assert out.correction["messages"] and "overrides" in out.correction["messages"][0]
+    assert np.allclose(out.object("a").world_from_object, a.world_from_object, atol=1e-6)
+    moved = out.object("b").world_from_object[0, 3] - 0.046
+    assert 0.003 < moved < 0.006
+
+
+@pytest.mark.parametrize(
+    ("content", "match"),
+    [
+        ("not json", "not valid JSON"),
+        ('{"parent": "a"}', "expected a JSON list"),
+        ('[{"parent": "a", "child": "zz", "kind": "stack"}]', "unknown child 'zz'.*objects are: a, b"),
+        ('[{"parent": "a", "child": "b", "kind": "glued"}]', "unknown kind 'glued'.*stack"),
+        ('[{"parent": "a", "child": "b"}]', "expected \\{parent, child, kind"),
+        ('[{"parent": "a", "child": "support_plane", "kind": "stack"}]', "cannot be a child"),
+    ],
+)
+def test_bad_relation_files_raise_input_error(tmp_path: Path, content: str, match: str) -> None:
+    f = tmp_path / "rel.json"
+    f.write_text(content)
+    s = scene(obj("a", box((0.05, 0.05, 0.05)), pose((0, 0, 0))), obj("b", box((0.05, 0.05, 0.05)), pose((1, 0, 0))))
+    with pytest.raises(InputError, match=match) as e:
+        load_relations(f, s)
+    assert str(f) in str(e.value)
+
+
+def test_missing_relation_file(tmp_path: Path) -> None:
+    s = scene(obj("a", box((0.05, 0.05, 0.05)), pose((0, 0, 0))))
+    with pytest.raises(InputError, match="not found"):
+        load_relations(tmp_path / "nope.json", s)
