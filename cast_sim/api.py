@@ -92,7 +92,10 @@ def export_scene(
         t_collision = time.perf_counter() - t0
         if correct:
             say("correcting poses")
-            scene = correct_stage(scene, correct_options or CorrectOptions(), progress=say)
+            # The correction reports (fraction, message); the pipeline shows the message.
+            scene = correct_stage(
+                scene, correct_options or CorrectOptions(), progress=lambda _f, msg: say(msg)
+            )
         t1 = time.perf_counter()
         say("writing " + ", ".join(formats))
         result = export(scene, tmp, formats=formats, options=export_options, progress=say)

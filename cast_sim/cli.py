@@ -138,12 +138,12 @@ def _summary(scene, out: Path) -> None:
     engines = list(scene.validation.keys()) if scene.validation else []
     for e in engines:
         table.add_column(f"{e}", justify="center")
-    moved = {o["name"]: o for o in scene.correction.get("objects", [])} if scene.correction else {}
+    moved = scene.correction.get("objects", {}) if scene.correction else {}
     for o in scene.objects:
         row = [
             o.name, o.label, o.completion or "-", str(len(o.collision) or "-"),
             f"{o.mass:.3f}" if o.mass else "-",
-            f"{moved[o.name].get('translation_mm', 0.0):.1f}" if o.name in moved else "-",
+            f"{moved[o.name].get('moved_mm', 0.0):.1f}" if o.name in moved else "-",
         ]
         for e in engines:
             objs = {x["name"]: x for x in scene.validation[e].get("objects", [])}
@@ -365,7 +365,8 @@ def correct_cmd(
         [replace(o, world_from_object=o.initial_world_from_object.copy()) for o in scene.objects]
     )
     scene = replace(scene, relations=tuple(r for r in scene.relations if r.source == "user"))
-    scene = correct(scene, CorrectOptions(seed=seed, relations_file=relations), progress=progress)
+    scene = correct(scene, CorrectOptions(seed=seed, relations_file=relations),
+                    progress=lambda _f, msg: progress(msg))
     formats = tuple(f for f, key in (("mjcf", "mjcf"), ("urdf", "urdf"), ("usd", "usd")) if key in scene.files) or None
     with atomic_dir(scene_dir, seed_from=scene_dir) as tmp:
         result = export(replace(scene, validation={}), tmp, formats=formats or ("mjcf", "urdf", "usd"),
@@ -376,8 +377,8 @@ def correct_cmd(
         rows.add_column(col)
     for r in result.scene.correction.get("relations", []):
         rows.add_row(r.get("parent", ""), r.get("child", ""), r.get("kind", ""),
-                     *(f"{r.get(k, 0.0):.2f}" for k in ("penetration_before_mm", "penetration_after_mm",
-                                                        "gap_before_mm", "gap_after_mm")))
+                     *(f"{r.get(k, 0.0):.2f}" for k in ("penetration_mm_before", "penetration_mm_after",
+                                                        "gap_mm_before", "gap_mm_after")))
     out_console.print(rows)
 
 
