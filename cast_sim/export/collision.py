@@ -65,7 +65,10 @@ def geometry_only(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 def _hull(points: np.ndarray) -> trimesh.Trimesh | None:
     try:
-        h = trimesh.convex.convex_hull(np.asarray(points, float))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            h = trimesh.convex.convex_hull(np.asarray(points, float))
+            if len(h.faces) < 4 or not h.is_volume or h.volume < _MIN_PART_VOLUME:
+                return None
     except Exception:  # noqa: BLE001 - qhull fails on flat/degenerate point sets
         return None
     if len(h.faces) < 4 or not h.is_volume or h.volume < _MIN_PART_VOLUME:

@@ -95,7 +95,6 @@ def build_spec(scene: Scene, out_dir: Path, options: ExportOptions = ExportOptio
     cam = scene.camera
     spec.visual.global_.offwidth = int(min(max(cam.width, 640), _MAX_OFFSCREEN))
     spec.visual.global_.offheight = int(min(max(cam.height, 480), _MAX_OFFSCREEN))
-    spec.visual.quality.shadowsize = 8192  # the default map speckles a 10 m floor
 
     main = spec.default
     visual = spec.add_default("visual", main)
@@ -120,7 +119,8 @@ def build_spec(scene: Scene, out_dir: Path, options: ExportOptions = ExportOptio
     world = spec.worldbody
     world.add_light(
         name="sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, pos=[0, 0, 3], dir=[0.2, 0.3, -1.0],
-        diffuse=[0.7, 0.7, 0.7], ambient=[0.3, 0.3, 0.3], castshadow=True,
+        diffuse=[0.7, 0.7, 0.7], ambient=[0.3, 0.3, 0.3],
+        castshadow=False,  # a directional shadow map over the floor speckles (shadow acne)
     )
     world.add_geom(
         name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[options.floor_size, options.floor_size, 0.05],

@@ -1,0 +1,140 @@
+"""Collision geometry: convex skip, CoACD parts, caps, cache hits, crash/timeout fallback."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import synth
+import trimesh
+
+from cast_sim.export import CoacdOptions, ExportOptions, compute_collision, decompose_meshes, export
+from cast_sim.export import collision
+from cast_sim.export.collision import cap_parts, capped_hull
+from cast_sim.scene import Camera, Scene, SceneObject, load
+
+
+# Lighter than the defaults (tests only); test_export.py uses the same values, so the
+# session-wide CoACD cache (CAST_SIM_CACHE, set by conftest) decomposes the mug once.
+FAST = CoacdOptions(threshold=0.1, resolution=500, mcts_iterations=30, mcts_nodes=8, mcts_max_depth=2)
+
+
+def _l_shape() -> trimesh.Trimesh:
+    """A small concave solid (two boxes), cheap for CoACD."""
+    a = trimesh.creation.box((0.10, 0.03, 0.03))
+    b = trimesh.creation.box((0.03, 0.03, 0.08))
+    a.apply_translation((0.05, 0.0, 0.015))
+    b.apply_translation((0.015, 0.0, 0.04))
+    return a.union(b, engine="manifold")
+
+
+def _scene(mesh: trimesh.Trimesh, name: str = "thing_0", label: str = "object") -> Scene:
+    cam = Camera(64, 48, 50.0, 50.0, 32.0, 24.0, synth.orbit_camera(30, 180, 0.5))
+    pose = np.eye(4)
+    return Scene(camera=cam, objects=(SceneObject(name, label, 1, mesh, pose, pose),))
+
+
+def test_box_is_one_convex_part() -> None:
+    box = trimesh.creation.box((0.1, 0.2, 0.05))
+    (d,) = decompose_meshes([box], use_cache=False)
+    assert d.method == "convex"
+    assert len(d.parts) == 1
+    assert d.parts[0].is_convex
+    assert np.isclose(d.parts[0].volume, box.volume)
+
+
+def test_mug_decomposes_into_several_capped_parts() -> None:
+    mug = synth.mug()
+    opts = FAST
+    (d,) = decompose_meshes([mug], opts)
+    assert d.method == "coacd"
+    assert 3 <= len(d.parts) <= opts.max_hulls
+    for p in d.parts:
+        assert len(p.vertices) <= opts.max_hull_vertices
+        assert p.is_convex and p.volume > 0
+    # Parts hug the mug: their total volume is far below the mug's convex hull's.
+    total = sum(p.volume for p in d.parts)
+    assert mug.volume * 0.8 < total < 0.8 * mug.convex_hull.volume
+
+
+def test_cap_parts_limits_count_and_vertices(rng: np.random.Generator) -> None:
+    parts = [trimesh.convex.convex_hull(rng.normal(size=(200, 3)) * 0.01 + c)
+             for c in rng.uniform(-0.05, 0.05, size=(10, 3))]
+    opts = CoacdOptions(max_hulls=3, max_hull_vertices=12)
+    capped = cap_parts(parts, opts)
+    assert len(capped) == 3
+    for p in capped:
+        assert len(p.vertices) <= 12 and p.is_convex
+    # The union of the merged hulls still covers every input hull's extreme vertex roughly:
+    # merging never drops geometry, it only joins.
+    assert sum(p.volume for p in capped) > 0.5 * sum(p.volume for p in parts)
+
+
+def test_capped_hull_keeps_a_valid_hull(rng: np.random.Generator) -> None:
+    pts = rng.normal(size=(2000, 3))
+    h = capped_hull(pts, 64)
+    assert h is not None and len(h.vertices) <= 64 and h.is_convex and h.is_volume
+    assert capped_hull(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]]), 64) is None
+
+
+def test_cache_hit_skips_coacd(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+    real = collision._run_one
+
+    def counting(*args, **kwargs):  # runs in the parent (a thread waiting on the worker)
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(collision, "_run_one", counting)
+    mesh = _l_shape()
+    (first,) = decompose_meshes([mesh], FAST, cache_dir=tmp_path)
+    assert len(calls) == 1 and not first.cached and first.method == "coacd"
+    assert len(list((tmp_path / "coacd").glob("*.npz"))) == 1
+    (second,) = decompose_meshes([mesh], FAST, cache_dir=tmp_path)
+    assert len(calls) == 1 and second.cached
+    assert second.method == "coacd" and len(second.parts) == len(first.parts)
+    for a, b in zip(first.parts, second.parts, strict=True):
+        assert np.allclose(a.vertices, b.vertices)
+    # Another parameter set is another key: CoACD runs again.
+    decompose_meshes([mesh], CoacdOptions(threshold=0.2, resolution=500), cache_dir=tmp_path)
+    assert len(calls) == 2
+
+
+def test_worker_crash_falls_back_to_hull_and_is_recorded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    crash = tmp_path / "crash.py"
+    crash.write_text("import os\nos.abort()\n")  # what a CoACD segfault looks like to the parent
+    monkeypatch.setattr(collision, "_WORKER", crash)
+    scene = _scene(synth.mug(), "mug_0", "mug")
+    out = tmp_path / "out"
+    result = export(scene, out, formats=("mjcf",), options=ExportOptions(cache=False, preview=False))
+    obj = result.scene.objects[0]
+    assert obj.collision_method == "hull-fallback" and len(obj.collision) == 1
+    assert len(obj.collision[0].vertices) <= 64
+    doc = json.loads((out / "scene.json").read_text())
+    assert doc["objects"][0]["collision_method"] == "hull-fallback"
+    assert any("mug_0" in w and "convex hull" in w for w in doc["warnings"])
+    assert load(out).objects[0].collision_method == "hull-fallback"
+
+
+def test_timeout_falls_back_to_hull(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A worker that never answers stands in for a CoACD run that hangs.
+    options = ExportOptions(cache=False, coacd=CoacdOptions(timeout_s=0.5))
+    hang = tmp_path / "hang.py"
+    hang.write_text("import time\ntime.sleep(30)\n")
+    monkeypatch.setattr(collision, "_WORKER", hang)
+    out = compute_collision(_scene(_l_shape()), options)
+    obj = out.objects[0]
+    assert obj.collision_method == "hull-fallback"
+    assert any("timeout" in w for w in out.warnings)
+
+
+def test_compute_collision_keeps_existing_parts() -> None:
+    part = trimesh.creation.box((0.01, 0.01, 0.01))
+    scene = _scene(_l_shape())
+    scene = scene.with_objects([SceneObject(
+        "thing_0", "object", 1, scene.objects[0].mesh, np.eye(4), np.eye(4), collision=(part,),
+        collision_method="coacd",
+    )])
+    assert compute_collision(scene).objects[0].collision == (part,)
