@@ -91,17 +91,22 @@ def _hit_height(dirs: np.ndarray, origin: np.ndarray, z: float) -> tuple[np.ndar
     return origin + t[..., None] * dirs, t
 
 
-def _bottom_contacts(m: np.ndarray, masks: np.ndarray, support: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _bottom_contacts(m: np.ndarray, masks: np.ndarray, support: np.ndarray,
+                     vertical_vp: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lowest pixel of each column and what lies just below it (0 = support, k = object, -1 other)."""
     h = m.shape[0]
     cols = np.flatnonzero(m.any(0))
     rows = h - 1 - np.argmax(m[::-1, cols], axis=0)
-    # Along a silhouette's side (a box's vertical edge leaning in perspective) the lowest
-    # pixel of a column is not a contact: trim the steep runs at both ends of the bottom.
-    if len(cols) >= 5:
+    # Along a silhouette's side (a box's vertical edge) the lowest pixel of a column is not a
+    # contact. Vertical edges point at the vertical vanishing point: trim such runs at both ends.
+    if len(cols) >= 5 and vertical_vp is not None:
         smooth = ndimage.uniform_filter1d(rows.astype(float), 5, mode="nearest")
-        steep = np.abs(np.gradient(smooth)) > 1.5
+        tangent = np.column_stack([np.ones(len(cols)), np.gradient(smooth)])
+        pts = np.column_stack([cols + 0.5, smooth + 1.0])
+        to_vp = vertical_vp[None, :2] - pts * vertical_vp[2]
+        cos = np.abs((tangent * to_vp).sum(1)) / (np.linalg.norm(tangent, axis=1)
+                                                   * np.maximum(np.linalg.norm(to_vp, axis=1), 1e-12))
+        steep = cos > np.cos(np.radians(12.0))
         if not steep.all():
             first = int(np.argmax(~steep))
             last = len(cols) - int(np.argmax(~steep[::-1]))
@@ -160,7 +165,28 @@ def _fit_footprint(q: np.ndarray, view: np.ndarray) -> tuple[str, np.ndarray]:
         d = np.linalg.norm(edge)  # one face seen: extrude it back by its own width
         return "box", np.array([a, b, b + back * d, a + back * d])
     a, corner, b = q[0], q[best[1]], q[-1]
+    la, lb = np.linalg.norm(corner - a), np.linalg.norm(b - corner)
+    if min(la, lb) < 0.35 * max(la, lb):
+        # The second face is barely seen: its length is unreliable, extrude the main face.
+        p0, p1 = (a, corner) if la >= lb else (corner, b)
+        edge = p1 - p0
+        back = view - (view @ edge) / (edge @ edge) * edge
+        back /= np.linalg.norm(back)
+        d = np.linalg.norm(edge)
+        return "box", np.array([p0, p1, p1 + back * d, p0 + back * d])
     return "box", np.array([a, corner, b, a + (b - corner)])
+
+
+def _visible_top(m: np.ndarray, mask_id: int, masks: np.ndarray | None = None) -> float:
+    """Top row of the mask over the columns whose top is not hidden by another object."""
+    cols = np.flatnonzero(m.any(0))
+    tops = np.argmax(m[:, cols], axis=0)
+    if masks is not None:
+        above = masks[np.maximum(tops - 2, 0), cols]
+        free = (above == 0) | (above == mask_id)
+        if free.any():
+            return float(tops[free].min())
+    return float(tops.min())
 
 
 def _line_residual(p: np.ndarray) -> float:
@@ -247,7 +273,8 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
     depth[table] = t_plane[table]
 
     ids = [int(i) for i in np.unique(masks) if i != 0]
-    info = {i: _bottom_contacts(masks == i, masks, support) for i in ids}
+    vertical_vp = K @ n_up  # homogeneous image point of the vertical direction
+    info = {i: _bottom_contacts(masks == i, masks, support, vertical_vp) for i in ids}
     # Objects standing on the table first, then those standing on them (a cup on a saucer).
     done: dict[int, ObjectEstimate] = {}
     pending = list(ids)
@@ -259,14 +286,14 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
             parent = int(np.bincount(on_objects).argmax()) if len(on_objects) > (below == 0).sum() else 0
             if parent and parent not in done and parent in pending:
                 continue  # its supporter first
-            est = _estimate_object(i, masks == i, *info[i], parent if parent in done else 0, done,
+            est = _estimate_object(i, masks == i, masks, *info[i], parent if parent in done else 0, done,
                                    K, cam_from_plane, plane_from_cam, camera_height, warnings)
             if est is not None:
                 done[i] = est
             progressed.append(i)
         if not progressed:  # a cycle of "stands on": break it by putting the first on the table
             i = pending[0]
-            est = _estimate_object(i, masks == i, *info[i], 0, done, K, cam_from_plane,
+            est = _estimate_object(i, masks == i, masks, *info[i], 0, done, K, cam_from_plane,
                                    plane_from_cam, camera_height, warnings)
             if est is not None:
                 done[i] = est
@@ -307,7 +334,7 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
                      warnings=tuple(warnings))
 
 
-def _estimate_object(mask_id: int, m: np.ndarray, cols: np.ndarray, rows: np.ndarray,
+def _estimate_object(mask_id: int, m: np.ndarray, masks_all: np.ndarray, cols: np.ndarray, rows: np.ndarray,
                      below: np.ndarray, parent: int, done: dict[int, ObjectEstimate],
                      K: np.ndarray, cam_from_plane: np.ndarray, plane_from_cam: np.ndarray,  # noqa: N803
                      camera_height: float, warnings: list[str]) -> ObjectEstimate | None:
@@ -346,7 +373,7 @@ def _estimate_object(mask_id: int, m: np.ndarray, cols: np.ndarray, rows: np.nda
     view = q.mean(0) - origin[:2]
     view /= max(np.linalg.norm(view), 1e-9)
     shape, outline = _fit_footprint(q, view)
-    top = float(np.nonzero(m)[0].min())
+    top = _visible_top(m, mask_id, masks_all)
     if top <= 0:
         msg = f"photo-only: object {mask_id} is cut by the top of the photo; its height is a lower bound"
         log.warning(msg)

@@ -25,6 +25,7 @@ from skimage.segmentation import felzenszwalb, watershed
 log = logging.getLogger(__name__)
 
 _GMM_COMPONENTS = 3
+_CHI2_4_999 = 18.47  # chi-square 99.9 % quantile, 4 degrees of freedom: "looks like the support"
 _TEXTURED_ENERGY = 6.0  # median local std of L (0-255) above which the support counts as textured
 _SHADOW_CHROMA = 0.012  # chromaticity distance within which a darker/brighter pixel is the support
 _SPLIT_CHROMA = 0.06  # chromaticity distance between two colour clusters that makes them two objects
@@ -70,12 +71,16 @@ class _Gmm:
     log_norm: np.ndarray  # K
 
     def loglik(self, x: np.ndarray) -> np.ndarray:
-        """Max-component log-likelihood of rows of ``x`` (N x D)."""
-        best = np.full(len(x), -np.inf)
-        for m, ic, ln in zip(self.means, self.inv_covs, self.log_norm):
+        """Minus the smallest squared Mahalanobis distance to a component, rows of ``x`` (N x D).
+
+        A per-component test rather than the mixture density: a wide component (mixed
+        pixels of tile grout) must not make a bright object look like the table.
+        """
+        best = np.full(len(x), np.inf)
+        for m, ic in zip(self.means, self.inv_covs):
             d = x - m
-            best = np.maximum(best, ln - 0.5 * np.einsum("nd,de,ne->n", d, ic, d))
-        return best
+            best = np.minimum(best, np.einsum("nd,de,ne->n", d, ic, d))
+        return -best
 
     def nearest(self, x: np.ndarray) -> np.ndarray:
         """Index of the most likely component for each row of ``x``."""
@@ -139,7 +144,7 @@ def _support_model(feat: np.ndarray, seed: np.ndarray, rng: np.random.Generator,
     gmm = _fit_gmm(flat[idx], seed_int)
     for _ in range(2):
         ll = gmm.loglik(flat).reshape(h, w)
-        thr = float(np.percentile(ll[seed], 2.0)) - 6.0
+        thr = -_CHI2_4_999
         like = ll > thr
         lab, _ = ndimage.label(like)
         touching = np.unique(lab[seed & like])
@@ -149,7 +154,7 @@ def _support_model(feat: np.ndarray, seed: np.ndarray, rng: np.random.Generator,
             break
         gmm = _fit_gmm(flat[idx], seed_int)
     ll = gmm.loglik(flat).reshape(h, w)
-    thr = float(np.percentile(ll[support] if support.any() else ll[seed], 1.0)) - 6.0
+    thr = -_CHI2_4_999
     return gmm, ll, thr
 
 
@@ -261,8 +266,15 @@ def _split_by_colour(comp: np.ndarray, chroma: np.ndarray, intensity: np.ndarray
     a, b = parts
     if _nested(a, b) or _nested(b, a):
         inner = a if _nested(a, b) else b
-        # The outer object (saucer, plate) keeps every pixel that is not the inner blob.
-        split = [inner, comp & ~inner]
+        # The outer object (saucer, plate) is what is left, less thin fringes of the inner one.
+        outer = cv2.morphologyEx((comp & ~inner).astype(np.uint8), cv2.MORPH_OPEN,
+                                 np.ones((5, 5), np.uint8)) > 0
+        cc, n = ndimage.label(outer)
+        if n:
+            outer = cc == int(np.argmax(ndimage.sum(outer, cc, range(1, n + 1)))) + 1
+        rest = comp & ~outer & ~inner
+        to_inner = rest & (ndimage.distance_transform_edt(~inner) < ndimage.distance_transform_edt(~outer))
+        split = [inner | to_inner, comp & ~(inner | to_inner)]
     else:
         # Side by side or one in front of the other: each pixel goes to the nearer part.
         da = ndimage.distance_transform_edt(~a)
