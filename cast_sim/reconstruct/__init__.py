@@ -109,6 +109,7 @@ def reconstruct(
         known = None if intrinsics_source == "default" else (fx, fy, cx, cy)
         est = estimate_from_photo(
             inputs.photo, known_intrinsics=known, intrinsics_source=intrinsics_source,
+            labels=inputs.labels,
             options=options.photo_only or PhotoOnlyOptions(),  # type: ignore[arg-type]
         )
         fx, fy, cx, cy, intrinsics_source = est.fx, est.fy, est.cx, est.cy, est.intrinsics_source
