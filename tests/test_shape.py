@@ -9,11 +9,11 @@ import pytest
 import trimesh
 from scipy import ndimage
 from scipy.spatial import cKDTree
+from synth import Rendered, mug, orbit_camera, render
 
 from cast_sim.errors import InputError, ReconstructError
 from cast_sim.reconstruct.shape import Completion, CompletionOptions, complete_object
 from cast_sim.reconstruct.voxels import project
-from synth import Rendered, mug, orbit_camera, render
 
 TARGET = np.array([0.0, 0.0, 0.04])
 
@@ -112,6 +112,24 @@ def test_stacked_box_stops_at_lower_top() -> None:
     assert c.mesh_world.bounds[0, 2] == pytest.approx(0.03, abs=0.001)
     c_lower, _ = _complete(r, mask_id=1)
     assert c_lower.mesh_world.bounds[1, 2] == pytest.approx(0.03, abs=0.003)
+
+
+def test_mug_on_plate_stops_at_plate_top() -> None:
+    """The support below the mug is the plate's top, estimated from the plate seen around it."""
+    plate = trimesh.creation.cylinder(radius=0.1, height=0.012, sections=64)
+    plate.apply_translation((0, 0, 0.006))
+    on_plate = mug()
+    on_plate.apply_translation((0, 0, 0.012))
+    c = _check("mug on plate", on_plate, _view([plate, on_plate]), mask_id=2)
+    assert c.mesh_world.bounds[0, 2] == pytest.approx(0.012, abs=0.001)
+
+
+def test_low_object_in_front_is_not_a_support() -> None:
+    """A book hiding the mug's foot is in front of it, not under it: the mug still reaches z = 0."""
+    book = _box((0.08, 0.2, 0.04), at=(0.1, 0.0))
+    true_mug = mug()
+    c = _check("mug behind a book", true_mug, _view([book, true_mug], azimuth=0.0), mask_id=2)
+    assert c.mesh_world.bounds[0, 2] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_box_prior_fills_occluded_part() -> None:

@@ -84,12 +84,14 @@ class Completion:
             visible points within 1.5 voxels of the completed surface, times the fraction
             of the prior's raw (uncarved) volume that does not lie in observed free space.
             For plain carving the second factor is 1.
+        warnings: Problems met on the way (already logged), for the glue to record in the Scene.
     """
 
     mesh_world: trimesh.Trimesh
     method: str
     visible_points: int
     score: float
+    warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -159,8 +161,12 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
     field = np.where(occupied, np.where(view.carve, view.field, 1.0 - view.seen),
                      np.minimum(view.field, 0.49))
     field[~ndimage.binary_dilation(occupied)] = 0.0
-    mesh = _finish(to_mesh(field, view.grid), view.grid.origin[2], options.max_faces)
-    return Completion(mesh_world=mesh, method=method, visible_points=len(view.points), score=float(score))
+    warnings: list[str] = []
+    mesh = _finish(to_mesh(field, view.grid), view.grid.origin[2], options.max_faces, warnings)
+    if warnings:
+        warnings = [f"object {mask_id}: {w}" for w in warnings]
+    return Completion(mesh_world=mesh, method=method, visible_points=len(view.points), score=float(score),
+                      warnings=tuple(warnings))
 
 
 # ----------------------------------------------------------------------------- carving
@@ -234,10 +240,18 @@ def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, vo
     foot = ndimage.binary_dilation(ndimage.binary_fill_holes(ndimage.binary_closing(foot)), iterations=ring)
     oc = np.floor((others[near, :2] - lo) / voxel).astype(int)
     ok = np.all((oc >= 0) & (oc < foot.shape), axis=1)
-    zs = others[near][ok][foot[oc[ok, 0], oc[ok, 1]]][:, 2]
-    if len(zs) < 10:
+    below = others[near][ok][foot[oc[ok, 0], oc[ok, 1]]]
+    if len(below) < 10:
         return 0.0
-    return float(np.clip(np.percentile(zs, 90), 0.0, max(z_min_own, 0.0)))
+    # A support shows around the object; an object merely in front (hiding the bottom)
+    # shows on one side only. Ask for at least 7 of 16 directions around the footprint.
+    d = below[:, :2] - points[:, :2].mean(0)
+    sectors = np.floor((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * 16).astype(int) % 16
+    covered = int((np.bincount(sectors, minlength=16) >= 2).sum())
+    log.debug("support candidates: %d points in %d/16 directions", len(below), covered)
+    if covered < 7:
+        return 0.0
+    return float(np.clip(np.percentile(below[:, 2], 90), 0.0, max(z_min_own, 0.0)))
 
 
 @dataclass(frozen=True)
@@ -448,7 +462,7 @@ def _score(view: _View, occupied: np.ndarray, raw: np.ndarray | None, rng: np.ra
 # ----------------------------------------------------------------------------- meshing
 
 
-def _finish(mesh: trimesh.Trimesh, support: float, max_faces: int) -> trimesh.Trimesh:
+def _finish(mesh: trimesh.Trimesh, support: float, max_faces: int, warnings: list[str]) -> trimesh.Trimesh:
     """Smooth lightly, simplify to ``max_faces`` if that keeps it watertight, sit it on its support."""
     if not mesh.is_watertight:
         raise ReconstructError("marching cubes produced a mesh that is not watertight")
@@ -461,8 +475,10 @@ def _finish(mesh: trimesh.Trimesh, support: float, max_faces: int) -> trimesh.Tr
         if simplified is not None:
             mesh = simplified
         else:
-            log.warning("simplification to %d faces broke watertightness; keeping %d faces",
-                        max_faces, len(mesh.faces))
+            msg = (f"simplification to {max_faces} faces broke watertightness; "
+                   f"kept the unsimplified mesh ({len(mesh.faces)} faces)")
+            log.warning(msg)
+            warnings.append(msg)
     v = mesh.vertices.copy()
     v[:, 2] = np.maximum(v[:, 2], support)  # smoothing may push the bottom a hair below its support
     mesh = trimesh.Trimesh(v, mesh.faces, process=True)

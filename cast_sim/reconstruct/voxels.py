@@ -89,16 +89,24 @@ def free_space(grid: Grid, depth: np.ndarray, K: np.ndarray, world_from_camera: 
         Float grid in [0, 1], 1 = entirely observed free space.
     """
     h, w = depth.shape
-    centers = grid.centers().reshape(-1, 3)
-    offsets = (np.arange(samples) + 0.5) / samples - 0.5
+    camera_from_world = np.linalg.inv(world_from_camera)
+    rot = camera_from_world[:3, :3]
+    centers = grid.centers().reshape(-1, 3) @ rot.T + camera_from_world[:3, 3]
+    offsets = ((np.arange(samples) + 0.5) / samples - 0.5) * grid.voxel
     seen = np.zeros(len(centers), np.float32)
     d = np.nan_to_num(depth, nan=-np.inf, posinf=-np.inf, neginf=-np.inf)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + PIXEL_CENTER - 0.5, K[1, 2] + PIXEL_CENTER - 0.5
     for ox in offsets:
         for oy in offsets:
             for oz in offsets:
-                pts = centers + np.array([ox, oy, oz]) * grid.voxel
-                rows, cols, z, valid = project(pts, K, world_from_camera, w, h)
-                seen += valid & (z < d[rows, cols] - margin)
+                p = centers + rot @ np.array([ox, oy, oz])  # the offset is in world axes
+                z = p[:, 2]
+                safe = np.where(z > 1e-9, z, 1.0)
+                cols = np.floor(fx * p[:, 0] / safe + cx).astype(np.int64)
+                rows = np.floor(fy * p[:, 1] / safe + cy).astype(np.int64)
+                valid = (z > 1e-9) & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+                observed = d[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)]
+                seen += valid & (z < observed - margin)
     return (seen / samples**3).reshape(grid.shape)
 
 
@@ -161,18 +169,14 @@ def clean(occupied: np.ndarray) -> np.ndarray:
 
 
 def surface_distance(occupied: np.ndarray, grid: Grid, points: np.ndarray) -> np.ndarray:
-    """Distance (metres) from each point to the nearest boundary voxel of ``occupied``.
+    """Distance (metres) from each point to the nearest boundary voxel centre of ``occupied``."""
+    from scipy.spatial import cKDTree
 
-    Points outside the grid get ``inf``.
-    """
     boundary = occupied & ~ndimage.binary_erosion(occupied, border_value=0)
     if not boundary.any():
         return np.full(len(points), np.inf)
-    dist = ndimage.distance_transform_edt(~boundary) * grid.voxel
-    idx, inside = grid.index(points)
-    out = np.full(len(points), np.inf)
-    out[inside] = dist[idx[inside, 0], idx[inside, 1], idx[inside, 2]]
-    return out
+    centers = grid.origin + (np.argwhere(boundary) + 0.5) * grid.voxel
+    return cKDTree(centers).query(points)[0]
 
 
 def to_mesh(field: np.ndarray, grid: Grid, smooth_sigma: float = 0.5) -> trimesh.Trimesh:
