@@ -160,5 +160,7 @@ def test_bad_inputs_raise() -> None:
     r = _view([box])
     with pytest.raises(InputError, match="rotational"):
         _complete(r, priors=("sphere",))
+    with pytest.raises(InputError, match="voxel_size"):
+        _complete(r, voxel_size=0.0001)
     with pytest.raises(ReconstructError, match="pixels with depth"):
         _complete(r, mask_id=7)

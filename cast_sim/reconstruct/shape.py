@@ -45,6 +45,9 @@ log = logging.getLogger(__name__)
 PRIORS = ("rotational", "mirror", "box", "extrude")
 """Every shape prior :func:`complete_object` knows."""
 
+MAX_VOXELS = 8_000_000
+"""Largest voxel grid one object may use (memory and time stay bounded)."""
+
 MIN_POINTS = 30
 """Fewer visible depth points than this cannot be completed meaningfully."""
 
@@ -196,6 +199,9 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     origin = np.array([lo[0] - margin, lo[1] - margin, support])
     size = np.array([hi[0] + margin, hi[1] + margin, top_z + voxel]) - origin
     shape = tuple(int(s) for s in np.maximum(np.ceil(size / voxel), 1).astype(int))
+    if np.prod(shape) > MAX_VOXELS:
+        raise InputError(None, f"object {mask_id}: a {voxel * 1000:.2f} mm voxel gives a {shape} grid "
+                               f"(more than {MAX_VOXELS} voxels); set a larger completion voxel_size or None")
     grid = Grid(origin=origin, voxel=float(voxel), shape=shape)  # type: ignore[arg-type]
 
     seen = free_space(grid, depth, K, world_from_camera, margin=0.5 * voxel)
