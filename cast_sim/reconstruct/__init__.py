@@ -51,6 +51,9 @@ class ReconstructOptions:
     depth is given. Typed loosely so the RGB-D path never imports the photo-only code."""
     min_object_points: int = 60
     """Objects whose mask holds fewer valid depth points are dropped with a warning."""
+    min_thickness: float = 0.003
+    """Completed meshes thinner than this (m) in any direction are dropped with a warning:
+    a simulator cannot rest anything on a sheet."""
 
 
 def _unique_names(labels: list[str]) -> list[str]:
@@ -174,11 +177,20 @@ def reconstruct(
 
     labels = [inputs.labels.get(mid, "object") for mid, _ in kept]
     names = _unique_names(labels)
-    objects = []
+    objects: list[SceneObject] = []
     for i, ((mask_id, m), label, name) in enumerate(zip(kept, labels, names)):
         say(f"completing {name} ({i + 1}/{len(kept)})")
         comp = complete_object(mask_id, masks, depth, camera.K, world_from_camera, options.completion)
+        warnings.extend(f"{name}: {w}" for w in comp.warnings)
         mesh_world: trimesh.Trimesh = comp.mesh_world
+        extent = mesh_world.extents if len(mesh_world.vertices) else np.zeros(3)
+        if (not mesh_world.is_watertight or extent.min() < options.min_thickness
+                or abs(mesh_world.volume) < options.min_thickness**3):
+            msg = (f"{name}: completed mesh is too thin to simulate (extents "
+                   f"{', '.join(f'{e * 1000:.1f}' for e in extent)} mm); dropped")
+            log.warning(msg)
+            warnings.append(msg)
+            continue
         lo, hi = mesh_world.bounds
         # Object frame: bottom centre of the bounding box, axes parallel to the world's.
         world_from_object = np.eye(4)
@@ -195,6 +207,8 @@ def reconstruct(
             )
         )
 
+    if not objects:
+        raise ReconstructError("no object could be completed into a solid mesh")
     scene = Scene(
         camera=camera, objects=tuple(objects), photo=inputs.photo,
         masks=masks.astype(np.uint16), depth=depth.astype(np.float32),
