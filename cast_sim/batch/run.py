@@ -1,0 +1,385 @@
+"""Running the pipeline over many inputs: a local process pool or Ray tasks, resumable.
+
+Every scene is converted by :func:`cast_sim.api.export_photo` in a worker process, which also
+writes the scene folder ``ROOT/NAME/`` and its completion marker ``ROOT/NAME/.cast-sim-done.json``.
+With Ray on a cluster the output root must therefore be shared storage (NFS, a mounted bucket)
+visible under the same path from every node, and so must the inputs; cast-sim must be installed
+on every node.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import multiprocessing
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass, field, is_dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from cast_sim.batch.inputs import BatchItem
+from cast_sim.errors import CastSimError, InputError
+
+log = logging.getLogger(__name__)
+
+MARKER = ".cast-sim-done.json"
+STAGES = ("reconstruct", "correct", "export", "validate")
+ENGINES = ("mujoco", "pybullet")
+STATUSES = ("done", "skipped", "failed")
+
+Row = dict[str, Any]
+BatchProgress = Callable[[Row, int, int], None]
+"""Called in the driver after each input with (its row, inputs finished, inputs in total)."""
+
+
+@dataclass(frozen=True)
+class BatchOptions:
+    """Options of a batch run (the per-scene options are passed through to ``export_photo``)."""
+
+    jobs: int = 0
+    """Scenes converted at once: local pool workers, or the CPUs of a ``local`` Ray instance
+    (0 = cores // ``cpus_per_task``)."""
+    ray: str | None = None
+    """None: local process pool. ``"local"``: start a private Ray instance (shut down after);
+    ``"auto"`` or an address (``ray://host:10001``, ``host:6379``): join a running cluster."""
+    force: bool = False
+    """Convert every input again, even those with a valid completion marker."""
+    cpus_per_task: int = 1
+    """CPUs one scene may use: declared to Ray as the task's ``num_cpus`` and used as the CoACD
+    worker count of each scene (``export_options.jobs`` is replaced by it)."""
+    max_retries: int = 2
+    """Times a scene is retried when its worker process dies (not when the input is bad)."""
+    depth_scale: float = 0.001
+    """Metres per unit of PNG depth maps."""
+    fov: float | None = None
+    """Horizontal field of view (degrees) for inputs without an intrinsics file."""
+    formats: tuple[str, ...] | None = None
+    """Formats to write (None = all)."""
+    correct: bool = True
+    """Run the physics-aware pose correction."""
+    validate: bool = True
+    """Settle every scene in the simulators."""
+    reconstruct_options: Any = None
+    """``ReconstructOptions`` for every scene (None = defaults)."""
+    correct_options: Any = None
+    """``CorrectOptions`` for every scene (None = defaults)."""
+    export_options: Any = None
+    """``ExportOptions`` for every scene (None = defaults; ``jobs`` is set from ``cpus_per_task``)."""
+    validate_options: Any = None
+    """``ValidateOptions`` for every scene (None = defaults)."""
+
+    def __post_init__(self) -> None:
+        if self.jobs < 0:
+            raise InputError(None, f"jobs must be 0 (all cores) or positive, got {self.jobs}")
+        if self.cpus_per_task < 1:
+            raise InputError(None, f"cpus_per_task must be at least 1, got {self.cpus_per_task}")
+        if self.max_retries < 0:
+            raise InputError(None, f"max_retries must be >= 0, got {self.max_retries}")
+        if self.ray is not None and not self.ray.strip():
+            raise InputError(None, "ray must be 'local', 'auto' or a cluster address, got ''")
+
+    def resolved_jobs(self) -> int:
+        """Scenes at once: ``jobs``, or the cores divided by ``cpus_per_task``."""
+        if self.jobs > 0:
+            return self.jobs
+        return max(1, (os.cpu_count() or 1) // self.cpus_per_task)
+
+    def scene_export_options(self) -> Any:
+        """The ``ExportOptions`` each scene runs with (CoACD limited to ``cpus_per_task``)."""
+        from cast_sim.export import ExportOptions
+
+        # Each scene runs beside others: CoACD's own pool must not claim every core.
+        return replace(self.export_options or ExportOptions(), jobs=self.cpus_per_task)
+
+    def options_hash(self) -> str:
+        """SHA-256 of everything that changes a scene's output (not how the batch is run)."""
+        export = asdict(self.scene_export_options())
+        export.pop("jobs", None)
+        key = {
+            "depth_scale": self.depth_scale,
+            "fov": self.fov,
+            "formats": list(self.formats) if self.formats else None,
+            "correct": self.correct,
+            "validate": self.validate,
+            "reconstruct": _plain(self.reconstruct_options),
+            "correct_options": _plain(self.correct_options),
+            "export": export,
+            "validate_options": _plain(self.validate_options),
+        }
+        blob = json.dumps(key, sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """What a batch run did."""
+
+    rows: list[Row]
+    """One dict per input, in input order: ``name, status, objects, stable_mujoco,
+    stable_pybullet, seconds_<stage>..., seconds, error`` (see :func:`empty_row`)."""
+    seconds: float
+    """Wall time of the run."""
+    scenes_per_minute: float
+    """Scenes converted (status ``done``) per minute of wall time."""
+    failures: int
+    """Inputs that failed."""
+    out_root: Path = field(default=Path("."))
+    """The output root holding the scene folders and the summary."""
+
+    def count(self, status: str) -> int:
+        """Inputs with this status (``done``, ``skipped`` or ``failed``)."""
+        return sum(1 for r in self.rows if r["status"] == status)
+
+
+def empty_row(name: str) -> Row:
+    """The row layout of the summary, with nothing filled in."""
+    row: Row = {"name": name, "status": "failed", "objects": None}
+    row.update({f"stable_{e}": None for e in ENGINES})
+    row.update({f"seconds_{s}": None for s in STAGES})
+    row.update({"seconds": None, "warnings": None, "error": ""})
+    return row
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as one line: the message of a CastSimError, else ``Type: message``."""
+    text = str(exc).strip().splitlines()
+    msg = text[0] if text else ""
+    if isinstance(exc, CastSimError):
+        return msg or type(exc).__name__
+    return f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
+
+
+def convert_one(item: BatchItem, out_root: str | Path, options: BatchOptions) -> Row:
+    """Convert one input into ``out_root/NAME/`` and write its completion marker.
+
+    Runs in a worker (pool process or Ray task). Never raises for a bad input: the row's
+    ``status`` is ``failed`` and ``error`` holds the one-line message.
+    """
+    import open3d  # noqa: F401  - before anything that may import coacd (std::bad_cast otherwise)
+
+    from cast_sim.api import export_photo
+
+    t0 = time.perf_counter()
+    row = empty_row(item.name)
+    out_dir = Path(out_root) / item.name
+    try:
+        input_hash = item.input_hash()
+        scene = export_photo(
+            item.photo, out_dir, depth=item.depth, depth_scale=options.depth_scale,
+            intrinsics=item.intrinsics, fov=options.fov, masks=item.masks, labels=item.labels,
+            formats=options.formats, correct=options.correct, validate=options.validate,
+            reconstruct_options=options.reconstruct_options,
+            correct_options=options.correct_options,
+            export_options=options.scene_export_options(),
+            validate_options=options.validate_options,
+        )
+    except Exception as e:  # a bad input or a bug in one scene must not stop the batch
+        if isinstance(e, CastSimError):
+            log.warning("%s: %s", item.name, e)
+        else:
+            log.exception("%s: unexpected error", item.name)
+        row.update(error=one_line(e), seconds=round(time.perf_counter() - t0, 3))
+        return row
+    validation = scene.validation or {}
+    row.update(status="done", objects=len(scene.objects), warnings=len(scene.warnings))
+    for engine in ENGINES:
+        frac = (validation.get(engine) or {}).get("stable_fraction")
+        row[f"stable_{engine}"] = None if frac is None else float(frac)
+    for stage, secs in scene.timings.items():
+        row[f"seconds_{stage}"] = float(secs)
+    row["seconds"] = round(time.perf_counter() - t0, 3)
+    _write_marker(out_dir, input_hash, options.options_hash(), row)
+    return row
+
+
+def _write_marker(out_dir: Path, input_hash: str, options_hash: str, row: Row) -> None:
+    marker = {
+        "version": 1,
+        "inputs_sha256": input_hash,
+        "options_sha256": options_hash,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "row": row,
+    }
+    tmp = out_dir / (MARKER + ".tmp")
+    tmp.write_text(json.dumps(marker, indent=2))
+    os.replace(tmp, out_dir / MARKER)
+
+
+def finished_row(item: BatchItem, out_root: Path, options_hash: str) -> Row | None:
+    """The stored row of a scene already converted from the same inputs and options, else None."""
+    out_dir = out_root / item.name
+    path = out_dir / MARKER
+    if not path.is_file() or not (out_dir / "scene.json").is_file():
+        return None
+    try:
+        marker = json.loads(path.read_text())
+        if marker.get("options_sha256") != options_hash:
+            return None
+        if marker.get("inputs_sha256") != item.input_hash():
+            return None
+        row = {**empty_row(item.name), **marker["row"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        log.warning("%s: unreadable completion marker, converting again", path)
+        return None
+    return row
+
+
+def run_batch(
+    items: Sequence[BatchItem],
+    out_root: str | Path,
+    options: BatchOptions | None = None,
+    progress: BatchProgress | None = None,
+) -> BatchResult:
+    """Convert every input into ``out_root/NAME/``; write ``summary.csv`` and ``summary.json``.
+
+    Scenes with a completion marker matching their inputs' bytes and the options are skipped
+    (unless ``options.force``), so an interrupted batch resumes where it stopped. A failing input
+    is recorded with its one-line error and the batch goes on.
+
+    Args:
+        items: The inputs (see :func:`cast_sim.batch.discover_inputs`).
+        out_root: Output root; with Ray on a cluster it must be shared storage visible under
+            the same path on every worker node.
+        options: How to run and what to run per scene.
+        progress: Called after each input (see :data:`BatchProgress`).
+
+    Returns:
+        The per-input rows and the totals.
+
+    Raises:
+        InputError: Two items share a name, or Ray is asked for but not installed.
+    """
+    from cast_sim.batch.summary import write_summary
+
+    options = options or BatchOptions()
+    out_root = Path(out_root).resolve()
+    names = [it.name for it in items]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise InputError(None, f"duplicate scene names in the batch: {', '.join(dupes)}")
+    out_root.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows: dict[str, Row] = {}
+    total = len(items)
+
+    def record(row: Row) -> None:
+        rows[row["name"]] = row
+        if progress is not None:
+            progress(row, len(rows), total)
+
+    todo: list[BatchItem] = []
+    opt_hash = options.options_hash()
+    for item in items:
+        done = None if options.force else finished_row(item, out_root, opt_hash)
+        if done is None:
+            todo.append(item)
+        else:
+            record({**done, "status": "skipped", "error": ""})
+    if todo:
+        if options.ray is None:
+            _run_pool(todo, out_root, options, record)
+        else:
+            _run_ray(todo, out_root, options, record)
+    seconds = time.perf_counter() - t0
+    ordered = [rows[n] for n in names]
+    converted = sum(1 for r in ordered if r["status"] == "done")
+    result = BatchResult(
+        rows=ordered,
+        seconds=round(seconds, 3),
+        scenes_per_minute=round(60.0 * converted / seconds, 3) if seconds > 0 else 0.0,
+        failures=sum(1 for r in ordered if r["status"] == "failed"),
+        out_root=out_root,
+    )
+    write_summary(result, out_root, options)
+    return result
+
+
+def _died(item: BatchItem, attempts: int) -> Row:
+    row = empty_row(item.name)
+    row["error"] = f"worker process died {attempts} time(s) converting this input"
+    return row
+
+
+def _run_pool(
+    todo: list[BatchItem], out_root: Path, options: BatchOptions, record: Callable[[Row], None]
+) -> None:
+    # spawn: a fresh interpreter per worker (no inherited open3d/coacd/OpenGL state from the driver).
+    ctx = multiprocessing.get_context("spawn")
+    attempts = {it.name: 0 for it in todo}
+    pending = list(todo)
+    while pending:
+        workers = min(options.resolved_jobs(), len(pending))
+        broken: list[BatchItem] = []
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = {pool.submit(convert_one, it, out_root, options): it for it in pending}
+            waiting = set(futures)
+            while waiting:
+                finished, waiting = wait(waiting, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    item = futures[fut]
+                    try:
+                        record(fut.result())
+                    except BrokenProcessPool:
+                        broken.append(item)
+                    except Exception as e:  # e.g. an unpicklable result: keep going
+                        row = empty_row(item.name)
+                        row["error"] = one_line(e)
+                        record(row)
+        # A dead worker breaks the whole pool: retry everything that had not finished.
+        pending = []
+        for item in broken:
+            attempts[item.name] += 1
+            if attempts[item.name] > options.max_retries:
+                record(_died(item, attempts[item.name]))
+            else:
+                log.warning("%s: worker process died, retrying", item.name)
+                pending.append(item)
+
+
+def _run_ray(
+    todo: list[BatchItem], out_root: Path, options: BatchOptions, record: Callable[[Row], None]
+) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise InputError(
+            None, "Ray is not installed (pip install 'cast-sim[batch]'), or run without --ray"
+        ) from None
+    started = False
+    if not ray.is_initialized():
+        if options.ray == "local":
+            ray.init(
+                num_cpus=options.resolved_jobs() * options.cpus_per_task,
+                include_dashboard=False, log_to_driver=False,
+            )
+        else:
+            ray.init(address=options.ray, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(num_cpus=options.cpus_per_task, max_retries=options.max_retries)(
+            convert_one
+        )
+        refs = {task.remote(it, str(out_root), options): it for it in todo}
+        waiting = list(refs)
+        while waiting:
+            ready, waiting = ray.wait(waiting, num_returns=1)
+            for ref in ready:
+                item = refs[ref]
+                try:
+                    record(ray.get(ref))
+                except ray.exceptions.RayError as e:  # the worker died more than max_retries
+                    row = empty_row(item.name)
+                    row["error"] = one_line(e)
+                    record(row)
+    finally:
+        if started:  # for a cluster this only disconnects the driver
+            ray.shutdown()
+
+
+def _plain(obj: Any) -> Any:
+    return asdict(obj) if is_dataclass(obj) and not isinstance(obj, type) else obj
