@@ -55,7 +55,7 @@ def build_urdf(o: SceneObject, urdf_dir: Path, scene_dir: Path) -> yourdfpy.URDF
         ],
     )
     robot = yourdfpy.Robot(name=o.name, links=[link])
-    return yourdfpy.URDF(robot=robot, build_scene_graph=False, load_meshes=False)
+    return yourdfpy.URDF(robot=robot, build_scene_graph=False, load_meshes=False, mesh_dir=str(urdf_dir))
 
 
 def write_urdfs(scene: Scene, out_dir: Path) -> list[str]:
