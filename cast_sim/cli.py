@@ -83,14 +83,21 @@ def _root(
     """cast-sim: real-to-sim scenes from one photo."""
 
 
+class _ConsoleHandler(logging.Handler):
+    """One unwrapped line per record: ``warning: ...`` in yellow, ``error: ...`` in red."""
+
+    STYLES = {"WARNING": "yellow", "ERROR": "red", "CRITICAL": "red", "INFO": "dim", "DEBUG": "dim"}
+
+    def emit(self, record: logging.LogRecord) -> None:
+        style = self.STYLES.get(record.levelname, "")
+        level = record.levelname.lower()
+        console.print(f"[{style}]{level}:[/{style}] {record.getMessage()}", soft_wrap=True,
+                      markup=True, highlight=False)
+
+
 def _setup_logging(verbose: int) -> None:
     level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
-    from rich.logging import RichHandler
-
-    logging.basicConfig(
-        level=level, format="%(message)s", handlers=[RichHandler(console=console, show_path=False)],
-        force=True,
-    )
+    logging.basicConfig(level=level, handlers=[_ConsoleHandler()], force=True)
 
 
 def _formats(value: str) -> tuple[str, ...]:
@@ -156,8 +163,8 @@ def _summary(scene, out: Path) -> None:
             "time: " + ", ".join(f"{k} {v:.1f}s" for k, v in scene.timings.items())
             + f", total {sum(scene.timings.values()):.1f}s"
         )
-    for w in scene.warnings:
-        console.print(f"[yellow]warning:[/yellow] {w}")
+    if scene.warnings:
+        console.print(f"[yellow]{len(scene.warnings)} warning(s)[/yellow], kept in scene.json `warnings`")
 
 
 def _print_depth_honesty(scene) -> None:

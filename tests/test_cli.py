@@ -29,10 +29,12 @@ def _example_args() -> list[str]:
 
 
 def _error_line(result) -> str:
+    """The one ``error:`` line (warnings about earlier inputs may precede it)."""
     text = (result.stderr if hasattr(result, "stderr") and result.stderr else result.output).strip()
     lines = [ln for ln in text.splitlines() if ln.strip()]
-    assert len(lines) == 1, f"expected one error line, got: {text!r}"
-    return lines[0]
+    assert lines and lines[-1].startswith("error:"), f"expected an error line last, got: {text!r}"
+    assert all(ln.startswith("warning:") for ln in lines[:-1]), text
+    return lines[-1]
 
 
 def test_version_and_help():
@@ -154,4 +156,5 @@ def test_real_subprocess_reconstruct(tmp_path):
     p = subprocess.run([str(exe), "export", str(tmp_path / "missing.jpg")],
                        capture_output=True, text=True, env=env, timeout=120)
     assert p.returncode == 2
-    assert len(p.stderr.strip().splitlines()) == 1 and "missing.jpg" in p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "missing.jpg" in lines[0]

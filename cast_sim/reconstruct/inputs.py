@@ -414,7 +414,7 @@ def _resolve_intrinsics(
 ) -> tuple[float, float, float, float, str]:
     height, width = shape
     if intrinsics is not None and fov is not None:
-        raise InputError(None, "give either intrinsics or a field of view, not both")
+        raise InputError(None, "give either --intrinsics or --fov, not both")
     if intrinsics is not None:
         return (*_load_intrinsics(intrinsics, shape, warn), "file")
     if fov is not None:
@@ -424,7 +424,7 @@ def _resolve_intrinsics(
             fov_f = math.nan
         if not (math.isfinite(fov_f) and 1.0 < fov_f < 179.0):
             raise InputError(
-                None, f"field of view must be in (1, 179) degrees (horizontal), got {fov!r}"
+                None, f"--fov {fov!r}: the field of view must be in (1, 179) degrees (horizontal)"
             )
         f = width / 2.0 / math.tan(math.radians(fov_f) / 2.0)
         return f, f, width / 2.0, height / 2.0, "fov"

@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pybullet
 from scipy.spatial.transform import Rotation
 
 from cast_sim.errors import ValidationError
@@ -28,6 +27,25 @@ def _rigid(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     m[:3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
     m[:3, 3] = position
     return m
+
+
+def _import_pybullet():
+    """Import pybullet without its "build time" banner (printed on the C stdout)."""
+    import os
+    import sys
+
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            import pybullet
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+    return pybullet
 
 
 def settle_pybullet(
@@ -63,6 +81,7 @@ def settle_pybullet(
             f"{scene_dir}: missing URDF file(s) {', '.join(missing)}; export with --format urdf"
         )
     names = scene.names
+    pybullet = _import_pybullet()
     cid = pybullet.connect(pybullet.DIRECT)
     try:
         pybullet.setGravity(*scene.gravity, physicsClientId=cid)
