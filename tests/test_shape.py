@@ -164,3 +164,29 @@ def test_bad_inputs_raise() -> None:
         _complete(r, voxel_size=0.0001)
     with pytest.raises(ReconstructError, match="pixels with depth"):
         _complete(r, mask_id=7)
+
+
+def _rimmed_plate(radius: float = 0.1, floor: float = 0.01, rim: float = 0.022) -> trimesh.Trimesh:
+    """A solid plate: a flat floor ``floor`` high inside a rim rising to ``rim`` at the edge."""
+    profile = np.array([[0.0, 0.0], [radius, 0.0], [radius, rim], [radius - 0.006, rim],
+                        [radius - 0.015, floor], [0.0, floor]])
+    return trimesh.creation.revolve(profile, sections=64)
+
+
+def test_plate_is_filled_under_the_mug_resting_on_it() -> None:
+    """The plate's floor hidden under a mug standing on it is completed, flat and below the mug."""
+    plate = _rimmed_plate()
+    assert plate.is_watertight and plate.volume > 0
+    on_plate = mug()
+    on_plate.apply_translation((0.01, -0.01, 0.01))
+    r = _view([plate, on_plate])
+    c, _ = _complete(r, mask_id=1)
+    m = c.mesh_world
+    # Under the mug (radius 4 cm): solid floor half-way up, nothing above the mug's bottom.
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    xy = np.concatenate([[[0.01, -0.01]], np.c_[0.01 + 0.03 * np.cos(ang), -0.01 + 0.03 * np.sin(ang)]])
+    assert m.contains(np.c_[xy, np.full(len(xy), 0.005)]).all()
+    assert not m.contains(np.c_[xy, np.full(len(xy), 0.0125)]).any()
+    print(f"\nplate under a mug: method={c.method} volume {m.volume / plate.volume * 100:.0f}% of the truth")
+    c_mug = _check("mug on a rimmed plate", on_plate, r, mask_id=2)
+    assert c_mug.mesh_world.bounds[0, 2] == pytest.approx(0.01, abs=0.0015)

@@ -108,6 +108,7 @@ class _View:
     field: np.ndarray  # carving as an occupancy fraction (support below, cavities open, free space out)
     carve: np.ndarray  # field >= 0.5
     top_z: float  # robust top height of the object
+    hidden_tops: np.ndarray  # M x 3 tops given to columns hidden under objects resting on this one
     wall: float  # estimated wall/floor thickness of cavities, metres (0 = no cavity)
 
 
@@ -186,6 +187,7 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     points = _lift(own, depth, K, world_from_camera)
     other_pix = (masks != mask_id) & (masks != 0) & valid
     others = _lift(other_pix, depth, K, world_from_camera)
+    other_ids = masks[other_pix]  # boolean indexing visits pixels in _lift's (row-major) order
 
     lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
     extent_xy = float(max(hi[0] - lo[0], hi[1] - lo[1]))
@@ -208,11 +210,13 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     empty = seen > 0.5
     # Gaps between depth samples on the object, in sub-columns: one pixel's footprint at its range.
     pixel = float(np.median(depth[own])) / float(K[0, 0])
-    sub_tops = column_tops(grid, points, int(np.ceil(1.5 * pixel / (voxel / 2))), sub=2)
+    closing = int(np.ceil(1.5 * pixel / (voxel / 2)))
+    sub_tops = column_tops(grid, points, closing, sub=2)
+    sub_tops, hidden_tops = _fill_under_occluders(grid, sub_tops, others, other_ids, closing, support, top_z)
     cavities = _open_cavities(grid, sub_tops, empty)
     field = column_field(grid, cavities.sub_tops) * (1.0 - seen)
     return _View(grid=grid, points=points, seen=seen, empty=empty, field=field, carve=field >= 0.5,
-                 top_z=top_z, wall=cavities.wall)
+                 top_z=top_z, hidden_tops=hidden_tops, wall=cavities.wall)
 
 
 def _lift(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
@@ -258,6 +262,62 @@ def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, vo
     if covered < 7:
         return 0.0
     return float(np.clip(np.percentile(below[:, 2], 90), 0.0, max(z_min_own, 0.0)))
+
+
+def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, other_ids: np.ndarray,
+                          closing: int, support: float,
+                          top_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Extend the object under the objects resting on it (a mug on a plate), up to their bottom.
+
+    The view cannot see the part of this object under an object standing on it, so
+    those columns have no visible top; left empty they become a hole (or, when the
+    occluder's shadow reaches the object's edge, a notch no prior closes) and the
+    object on top rests on the hole's rim. They are filled to the object's own top
+    around the occluder, but never above the occluder's lowest visible point: the
+    occluder's bottom is there, so this object cannot reach higher.
+
+    Returns:
+        The sub-column tops with those columns filled, and the filled tops as
+        world points (sub-column centres), for the priors that read visible tops.
+    """
+    sub = sub_tops.shape[0] // grid.shape[0]
+    foot = np.isfinite(sub_tops)
+    none = np.zeros((0, 3))
+    if foot.sum() < 3 or len(others) == 0:
+        return sub_tops, none
+    from scipy.spatial import Delaunay, QhullError
+
+    own_cells = np.argwhere(foot)
+    try:
+        hull = Delaunay(own_cells)
+    except QhullError:
+        return sub_tops, none
+    sub_tops = sub_tops.copy()
+    filled = np.zeros_like(foot)
+    ring = max(2 * sub, 2)
+    for oid in np.unique(other_ids):
+        pts = others[other_ids == oid]
+        bottom = float(np.percentile(pts[:, 2], 1.0))
+        # Resting on this object: its bottom is above our support and not above our top.
+        if not (support + grid.voxel <= bottom <= top_z + grid.voxel):
+            continue
+        occ = ndimage.binary_fill_holes(np.isfinite(column_tops(grid, pts, closing, sub=sub)))
+        cells = np.argwhere(occ)
+        if len(cells) < 4 or np.mean(hull.find_simplex(cells) >= 0) < 0.5:
+            continue  # mostly beside this object, not on it
+        around = ndimage.binary_dilation(occ, iterations=ring) & ~occ & foot
+        hidden = occ & ~foot
+        if around.sum() < 4 or not hidden.any():
+            continue
+        height = min(float(np.median(sub_tops[around])), bottom)
+        sub_tops[hidden] = height
+        filled |= hidden
+        log.debug("filled %d sub-columns under object %d to z = %.1f mm (its bottom %.1f mm)",
+                  int(hidden.sum()), int(oid), height * 1e3, bottom * 1e3)
+    cx, cy = np.nonzero(filled)
+    cell = grid.voxel / sub
+    tops = np.stack([grid.origin[0] + (cx + 0.5) * cell, grid.origin[1] + (cy + 0.5) * cell, sub_tops[cx, cy]], 1)
+    return sub_tops, tops
 
 
 @dataclass(frozen=True)
@@ -339,11 +399,13 @@ def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     ring_count = np.bincount(flat, minlength=nr * nz).reshape(nr, nz)
     ring_empty = np.bincount(flat, weights=view.empty.ravel(), minlength=nr * nz).reshape(nr, nz)
     empty_frac = ring_empty / np.maximum(ring_count, 1)
-    # Visible radial profile: the highest visible point in each radial bin (from all angles).
-    pr = np.floor(np.hypot(view.points[:, 0] - center[0], view.points[:, 1] - center[1]) / g.voxel).astype(int)
+    # Visible radial profile: the highest visible point in each radial bin (from all angles),
+    # with the tops of columns hidden under objects resting on this one.
+    tops = np.concatenate([view.points, view.hidden_tops])
+    pr = np.floor(np.hypot(tops[:, 0] - center[0], tops[:, 1] - center[1]) / g.voxel).astype(int)
     keep = pr < nr
     prof_top = np.full(nr, -np.inf)
-    np.maximum.at(prof_top, pr[keep], view.points[keep, 2])
+    np.maximum.at(prof_top, pr[keep], tops[keep, 2])
     prof_top = ndimage.grey_closing(np.where(np.isfinite(prof_top), prof_top, g.origin[2] - 1.0), size=3)
     prof_top = np.where(prof_top > g.origin[2] - 0.5, prof_top, -np.inf)
     z = g.axis(2)
