@@ -25,11 +25,17 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "assets" / "example"
 def export_example(out_dir: Path) -> Path:
     """Export the bundled example (no validation) into ``out_dir``; returns the folder."""
     import open3d  # noqa: F401 - must be imported before coacd
+
     from cast_sim.api import export_photo
 
     export_photo(
-        EXAMPLE / "rgb.png", out_dir, depth=EXAMPLE / "depth.png", intrinsics=EXAMPLE / "intrinsics.json",
-        masks=EXAMPLE / "masks.png", labels=EXAMPLE / "labels.json", validate=False,
+        EXAMPLE / "rgb.png",
+        out_dir,
+        depth=EXAMPLE / "depth.png",
+        intrinsics=EXAMPLE / "intrinsics.json",
+        masks=EXAMPLE / "masks.png",
+        labels=EXAMPLE / "labels.json",
+        validate=False,
     )
     return out_dir
 
@@ -42,14 +48,14 @@ def rollout(env_id: str, scene: Path, steps: int, seed: int, **kwargs) -> tuple[
 
     env = gym.make(env_id, scene=str(scene), **kwargs)
     env.action_space.seed(seed)
-    obs, _ = env.reset(seed=seed)
+    env.reset(seed=seed)
     total, episodes = 0.0, 1
     t0 = time.perf_counter()
     for _ in range(steps):
-        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
         total += float(reward)
         if terminated or truncated:
-            obs, _ = env.reset()
+            env.reset()
             episodes += 1
     wall = time.perf_counter() - t0
     speed = steps * env.unwrapped.dt / wall
@@ -59,9 +65,13 @@ def rollout(env_id: str, scene: Path, steps: int, seed: int, **kwargs) -> tuple[
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("scene", nargs="?", type=Path, help="exported scene folder (default: export the example)")
+    parser.add_argument(
+        "scene", nargs="?", type=Path, help="exported scene folder (default: export the example)"
+    )
     parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--obs-mode", default="state", help="state, rgb, depth, segmentation or rgbd")
+    parser.add_argument(
+        "--obs-mode", default="state", help="state, rgb, depth, segmentation or rgbd"
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
@@ -70,8 +80,10 @@ def main(argv: list[str] | None = None) -> int:
             total, episodes, speed = rollout(
                 env_id, scene, args.steps, args.seed, obs_mode=args.obs_mode, reset_noise=0.01
             )
-            print(f"{env_id}: {args.steps} steps, {episodes} episode(s), return {total:.2f}, "
-                  f"{speed:.1f}x real time")
+            print(
+                f"{env_id}: {args.steps} steps, {episodes} episode(s), return {total:.2f}, "
+                f"{speed:.1f}x real time"
+            )
     return 0 if np.isfinite(total) else 1
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import mujoco
 import numpy as np
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "assets" / "example"
@@ -25,11 +26,17 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "assets" / "example"
 def export_example(out_dir: Path) -> Path:
     """Export the bundled example (no validation) into ``out_dir``; returns the folder."""
     import open3d  # noqa: F401 - must be imported before coacd
+
     from cast_sim.api import export_photo
 
     export_photo(
-        EXAMPLE / "rgb.png", out_dir, depth=EXAMPLE / "depth.png", intrinsics=EXAMPLE / "intrinsics.json",
-        masks=EXAMPLE / "masks.png", labels=EXAMPLE / "labels.json", validate=False,
+        EXAMPLE / "rgb.png",
+        out_dir,
+        depth=EXAMPLE / "depth.png",
+        intrinsics=EXAMPLE / "intrinsics.json",
+        masks=EXAMPLE / "masks.png",
+        labels=EXAMPLE / "labels.json",
+        validate=False,
     )
     return out_dir
 
@@ -42,14 +49,9 @@ def grasp_plan(env) -> tuple[np.ndarray, float, float, float]:
     obj = env.scene.object(env.target)
     # The live pose (after reset noise), not the one in scene.json.
     state = env.object_states()[env.object_names.index(env.target)]
-    world = np.eye(4)
-    world[:3, 3] = state[:3]
-    import mujoco
-
     rot = np.empty(9)
     mujoco.mju_quat2Mat(rot, state[3:7])
-    world[:3, :3] = rot.reshape(3, 3)
-    verts = obj.mesh.vertices @ world[:3, :3].T + world[:3, 3]
+    verts = obj.mesh.vertices @ rot.reshape(3, 3).T + state[:3]
     bottom, top = verts[:, 2].min(), verts[:, 2].max()
     # Pads are 4.4 cm tall and the palm sits 11 cm above the pinch point.
     grasp_z = max(bottom + min(0.5 * (top - bottom), 0.035), top - 0.09)
@@ -76,8 +78,12 @@ def run(scene_dir: Path, target: str | None = None, seed: int = 0) -> tuple[bool
     lifted = grasp + [0.0, 0.0, u.lift_height + 0.08]
     # (from, to, opening, steps): straight-line moves, the servos track the interpolation.
     phases = [
-        (start, above, 0.10, 60), (above, above, 0.10, 10), (above, grasp, 0.10, 50),
-        (grasp, grasp, 0.0, 25), (grasp, lifted, 0.0, 60), (lifted, lifted, 0.0, 40),
+        (start, above, 0.10, 60),
+        (above, above, 0.10, 10),
+        (above, grasp, 0.10, 50),
+        (grasp, grasp, 0.0, 25),
+        (grasp, lifted, 0.0, 60),
+        (lifted, lifted, 0.0, 40),
     ]
     best, success = 0.0, False
     for a, b, opening, steps in phases:
@@ -98,7 +104,9 @@ def run(scene_dir: Path, target: str | None = None, seed: int = 0) -> tuple[bool
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("scene", nargs="?", type=Path, help="exported scene folder (default: export the example)")
+    parser.add_argument(
+        "scene", nargs="?", type=Path, help="exported scene folder (default: export the example)"
+    )
     parser.add_argument("--target", help="object to lift (default: the smallest graspable one)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

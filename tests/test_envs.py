@@ -26,8 +26,13 @@ def scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("envs") / "scene"
     export_photo(
-        EXAMPLE / "rgb.png", out, depth=EXAMPLE / "depth.png", intrinsics=EXAMPLE / "intrinsics.json",
-        masks=EXAMPLE / "masks.png", labels=EXAMPLE / "labels.json", validate=False,
+        EXAMPLE / "rgb.png",
+        out,
+        depth=EXAMPLE / "depth.png",
+        intrinsics=EXAMPLE / "intrinsics.json",
+        masks=EXAMPLE / "masks.png",
+        labels=EXAMPLE / "labels.json",
+        validate=False,
     )
     return out
 
@@ -63,7 +68,9 @@ def test_scene_env_passes_check_env(scene_dir: Path) -> None:
 
 
 def test_pick_place_passes_check_env(scene_dir: Path) -> None:
-    env = gym.make("cast_sim/PickPlace-v0", scene=str(scene_dir), reward_type="sparse", render_mode="rgb_array")
+    env = gym.make(
+        "cast_sim/PickPlace-v0", scene=str(scene_dir), reward_type="sparse", render_mode="rgb_array"
+    )
     _check(env)
     u = env.unwrapped
     assert u.target == default_target(u.scene)
@@ -156,7 +163,7 @@ def test_robot_xml_attaches_any_mjcf(scene_dir: Path, tmp_path: Path) -> None:
     robot = tmp_path / "my_robot.xml"
     shutil.copy(BUILTIN_GRIPPER, robot)
     env = PickPlaceEnv(scene_dir, robot_xml=robot, ee_site="pinch")
-    obs, _ = env.reset(seed=0)
+    env.reset(seed=0)
     assert not env.robot.builtin and env.robot.ee_site == "robot/pinch"
     # The mount is outside the footprint, on the floor, facing the scene centre.
     centre = np.mean([o.world_from_object[:2, 3] for o in env.scene.objects], axis=0)

@@ -21,13 +21,24 @@ SCENE_ID = "cast_sim/Scene-v0"
 PICK_PLACE_ID = "cast_sim/PickPlace-v0"
 
 if SCENE_ID not in gymnasium.registry:
-    gymnasium.register(id=SCENE_ID, entry_point="cast_sim.envs.scene_env:SceneEnv", max_episode_steps=1000)
+    gymnasium.register(
+        id=SCENE_ID, entry_point="cast_sim.envs.scene_env:SceneEnv", max_episode_steps=1000
+    )
 if PICK_PLACE_ID not in gymnasium.registry:
     gymnasium.register(
         id=PICK_PLACE_ID, entry_point="cast_sim.envs.pick_place:PickPlaceEnv", max_episode_steps=300
     )
 
 __all__ = [
-    "BUILTIN_GRIPPER", "OBS_MODES", "PICK_PLACE_ID", "SCENE_ID", "PickPlaceEnv", "RobotInfo",
-    "SceneEnv", "attach_robot", "default_target", "grasp_width", "mount_pose",
+    "BUILTIN_GRIPPER",
+    "OBS_MODES",
+    "PICK_PLACE_ID",
+    "SCENE_ID",
+    "PickPlaceEnv",
+    "RobotInfo",
+    "SceneEnv",
+    "attach_robot",
+    "default_target",
+    "grasp_width",
+    "mount_pose",
 ]

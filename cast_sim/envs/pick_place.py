@@ -60,7 +60,11 @@ def default_target(scene: Scene, opening: float = BUILTIN_OPENING, margin: float
         width, _ = grasp_width(mesh.vertices[:, :2])
         height = float(mesh.extents[2])
         report.append(f"{o.name} ({width * 100:.1f} cm wide)")
-        if width <= opening - 2 * margin and height >= MIN_GRASP_HEIGHT and o.name not in supporting:
+        if (
+            width <= opening - 2 * margin
+            and height >= MIN_GRASP_HEIGHT
+            and o.name not in supporting
+        ):
             candidates.append((float(np.prod(mesh.extents)), o.name))
     if not candidates:
         raise CastSimError(
@@ -118,7 +122,9 @@ class PickPlaceEnv(SceneEnv):
         **kwargs: Any,
     ) -> None:
         if reward_type not in REWARD_TYPES:
-            raise InputError(None, f"reward_type {reward_type!r} is not one of {', '.join(REWARD_TYPES)}")
+            raise InputError(
+                None, f"reward_type {reward_type!r} is not one of {', '.join(REWARD_TYPES)}"
+            )
         self._robot_args = (robot_xml, ee_site, clearance)
         self.reward_type = reward_type
         self.lift_height = float(lift_height)
@@ -129,7 +135,10 @@ class PickPlaceEnv(SceneEnv):
         m = self.model
         self.target = target or default_target(self.scene, opening)
         if self.target not in self.object_names:
-            raise InputError(None, f"target {self.target!r} is not an object; objects are: {', '.join(self.object_names)}")
+            raise InputError(
+                None,
+                f"target {self.target!r} is not an object; objects are: {', '.join(self.object_names)}",
+            )
         self._target_index = self.object_names.index(self.target)
         self._target_body = m.body(self.target).id
         self._ee_site = m.site(self.robot.ee_site).id
@@ -156,7 +165,9 @@ class PickPlaceEnv(SceneEnv):
 
     def _customize_spec(self, spec: mujoco.MjSpec) -> None:
         robot_xml, ee_site, clearance = self._robot_args
-        self.robot: RobotInfo = attach_robot(spec, self.scene, robot_xml, ee_site=ee_site, clearance=clearance)
+        self.robot: RobotInfo = attach_robot(
+            spec, self.scene, robot_xml, ee_site=ee_site, clearance=clearance
+        )
 
     def _robot_body_ids(self) -> set[int]:
         m = self.model
@@ -171,7 +182,9 @@ class PickPlaceEnv(SceneEnv):
             opening: Full jaw opening, metres (0 closes on whatever is between them).
         """
         if not self.robot.builtin:
-            raise CastSimError("gripper_action() drives the built-in gripper only; this env has robot_xml")
+            raise CastSimError(
+                "gripper_action() drives the built-in gripper only; this env has robot_xml"
+            )
         p = self.robot.mount_from_world(np.asarray(pinch, float))
         # Jaws close along the hand's y axis; the jaws are symmetric, so yaw is taken mod pi.
         yaw = close_angle - self.robot.mount_yaw - np.pi / 2

@@ -145,20 +145,28 @@ def attach_robot(
         raise InputError(xml, f"MuJoCo cannot read this robot MJCF: {e}") from e
     pos, yaw = mount_pose(scene, clearance)
     if builtin:
-        centre, radius = scene_footprint(scene)
+        _, radius = scene_footprint(scene)
         _fit_builtin_reach(child, reach=2 * radius + clearance + 0.05, half_width=radius + 0.1)
     sites = [s.name for s in child.sites]
     site = ee_site or next((c for c in EE_SITE_CANDIDATES if c in sites), None)
     if site is None or site not in sites:
         raise InputError(
-            xml, f"no end-effector site {ee_site or ''!r}; pass ee_site= one of: {', '.join(sites) or '(none)'}"
+            xml,
+            f"no end-effector site {ee_site or ''!r}; pass ee_site= one of: {', '.join(sites) or '(none)'}",
         )
     home_qpos, home_ctrl = _home(child)
     for key in list(child.keys):
         child.delete(key)
-    frame = spec.worldbody.add_frame(pos=pos.tolist(), quat=[np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    frame = spec.worldbody.add_frame(
+        pos=pos.tolist(), quat=[np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+    )
     spec.attach(child, prefix=ROBOT_PREFIX, frame=frame)
     return RobotInfo(
-        xml=xml, builtin=builtin, ee_site=ROBOT_PREFIX + site, mount_pos=pos, mount_yaw=yaw,
-        home_qpos=home_qpos, home_ctrl=home_ctrl,
+        xml=xml,
+        builtin=builtin,
+        ee_site=ROBOT_PREFIX + site,
+        mount_pos=pos,
+        mount_yaw=yaw,
+        home_qpos=home_qpos,
+        home_ctrl=home_ctrl,
     )

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -29,7 +29,12 @@ OBJECT_STATE_SIZE = 13
 """Per object: pos (3), quat wxyz (4), linear velocity (3, world), angular velocity (3, body)."""
 ROBOT_SEGMENT = -1
 """Segmentation value of robot pixels (objects carry their ``mask_id``, background 0)."""
-_IMAGES = {"rgb": ("rgb",), "depth": ("depth",), "segmentation": ("segmentation",), "rgbd": ("rgb", "depth")}
+_IMAGES = {
+    "rgb": ("rgb",),
+    "depth": ("depth",),
+    "segmentation": ("segmentation",),
+    "rgbd": ("rgb", "depth"),
+}
 
 
 class SceneEnv(MujocoEnv):
@@ -64,7 +69,7 @@ class SceneEnv(MujocoEnv):
             for resting scenes; turn off for exact, always-integrated dynamics.
     """
 
-    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 50}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": list(RENDER_MODES), "render_fps": 50}
 
     def __init__(
         self,
@@ -83,7 +88,9 @@ class SceneEnv(MujocoEnv):
         if obs_mode not in OBS_MODES:
             raise InputError(None, f"obs_mode {obs_mode!r} is not one of {', '.join(OBS_MODES)}")
         if render_mode is not None and render_mode not in RENDER_MODES:
-            raise InputError(None, f"render_mode {render_mode!r} is not one of {', '.join(RENDER_MODES)}")
+            raise InputError(
+                None, f"render_mode {render_mode!r} is not one of {', '.join(RENDER_MODES)}"
+            )
         if reset_noise < 0 or (reset_yaw_noise is not None and reset_yaw_noise < 0):
             raise InputError(None, "reset_noise and reset_yaw_noise must be >= 0")
         self.scene_dir = Path(scene)
@@ -93,7 +100,9 @@ class SceneEnv(MujocoEnv):
         self.object_names = self.scene.names
         self.obs_mode = obs_mode
         self.reset_noise = float(reset_noise)
-        self.reset_yaw_noise = (0.1 if reset_noise > 0 else 0.0) if reset_yaw_noise is None else float(reset_yaw_noise)
+        self.reset_yaw_noise = (
+            (0.1 if reset_noise > 0 else 0.0) if reset_yaw_noise is None else float(reset_yaw_noise)
+        )
         width = int(width or self.scene.camera.width)
         height = int(height or self.scene.camera.height)
 
@@ -111,11 +120,19 @@ class SceneEnv(MujocoEnv):
             self._compiled = spec.compile()
         except ValueError as e:
             raise SceneFormatError(f"{xml}: MuJoCo could not compile the scene: {e}") from e
-        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (self._compiled.opt.timestep * frame_skip)))}
+        self.metadata = {
+            **self.metadata,
+            "render_fps": round(1.0 / (self._compiled.opt.timestep * frame_skip)),
+        }
 
         super().__init__(
-            str(xml), frame_skip, observation_space=None, render_mode=render_mode,
-            width=width, height=height, camera_name=camera,
+            str(xml),
+            frame_skip,
+            observation_space=None,
+            render_mode=render_mode,
+            width=width,
+            height=height,
+            camera_name=camera,
         )
         m = self.model
         if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "input") < 0:
@@ -176,7 +193,9 @@ class SceneEnv(MujocoEnv):
             elif kind == "depth":
                 parts["depth"] = spaces.Box(0.0, np.inf, shape=(h, w, 1), dtype=np.float32)
             else:
-                parts["segmentation"] = spaces.Box(ROBOT_SEGMENT, 65535, shape=(h, w, 1), dtype=np.int32)
+                parts["segmentation"] = spaces.Box(
+                    ROBOT_SEGMENT, 65535, shape=(h, w, 1), dtype=np.int32
+                )
         return spaces.Dict(parts)
 
     def _get_obs(self) -> np.ndarray | dict[str, np.ndarray]:
@@ -215,10 +234,16 @@ class SceneEnv(MujocoEnv):
                 ``segmentation`` (H x W int32, see the class docstring).
             camera: A camera name of the model.
         """
-        cam = self._camera_id if camera is None else mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        cam = (
+            self._camera_id
+            if camera is None
+            else mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        )
         renderer = self._renderers.get("main")
         if renderer is None:
-            renderer = self._renderers["main"] = mujoco.Renderer(self.model, self.height, self.width)
+            renderer = self._renderers["main"] = mujoco.Renderer(
+                self.model, self.height, self.width
+            )
         renderer.disable_depth_rendering()
         renderer.disable_segmentation_rendering()
         if kind == "depth":
@@ -276,7 +301,10 @@ class SceneEnv(MujocoEnv):
             for name in members:
                 a = self._qpos_adr[index[name]]
                 rel = qpos[a : a + 2] - pivot
-                qpos[a : a + 2] = pivot + [c * rel[0] - s * rel[1] + dx, s * rel[0] + c * rel[1] + dy]
+                qpos[a : a + 2] = pivot + [
+                    c * rel[0] - s * rel[1] + dx,
+                    s * rel[0] + c * rel[1] + dy,
+                ]
                 quat = np.empty(4)
                 mujoco.mju_mulQuat(quat, qz, qpos[a + 3 : a + 7].copy())
                 qpos[a + 3 : a + 7] = quat
@@ -313,7 +341,9 @@ def _keyframe_object_poses(spec: mujoco.MjSpec, names: list[str]) -> list[np.nda
 def _support_roots(scene: Scene) -> dict[str, list[str]]:
     """Objects grouped by the floor-resting object at the bottom of their support chain."""
     names = set(scene.names)
-    parent = {r.child: r.parent for r in scene.relations if r.kind == "support" and r.parent in names}
+    parent = {
+        r.child: r.parent for r in scene.relations if r.kind == "support" and r.parent in names
+    }
     groups: dict[str, list[str]] = {}
     for n in scene.names:
         root, seen = n, {n}
