@@ -21,6 +21,7 @@ from cast_sim.batch import (
     discover_inputs,
     render_summary,
     run_batch,
+    run_with_progress,
 )
 from cast_sim.batch.run import finished_row
 from cast_sim.errors import InputError
@@ -296,3 +297,12 @@ def test_bad_options():
         BatchOptions(cpus_per_task=0)
     with pytest.raises(InputError, match="duplicate scene names"):
         run_batch([BatchItem("a", Path("x.png")), BatchItem("a", Path("y.png"))], Path("unused"))
+
+
+def test_run_with_progress_prints_totals(pool_run, folder):
+    _, root, _ = pool_run
+    console = Console(record=True, width=200)
+    # Every good scene is finished already: only the broken input is tried again.
+    result = run_with_progress(folder, root, OPTIONS, console=console)
+    assert result.count("skipped") == 3 and result.failures == 1
+    assert "3 skipped, 1 failed" in console.export_text()

@@ -10,7 +10,12 @@ run skips it; ``ROOT/summary.csv`` and ``ROOT/summary.json`` list every input's 
 
 from cast_sim.batch.inputs import BatchItem, discover_inputs
 from cast_sim.batch.run import MARKER, BatchOptions, BatchResult, convert_one, run_batch
-from cast_sim.batch.summary import RichBatchProgress, render_summary, write_summary
+from cast_sim.batch.summary import (
+    RichBatchProgress,
+    render_summary,
+    run_with_progress,
+    write_summary,
+)
 
 __all__ = [
     "MARKER",
@@ -22,5 +27,6 @@ __all__ = [
     "discover_inputs",
     "render_summary",
     "run_batch",
+    "run_with_progress",
     "write_summary",
 ]

@@ -110,7 +110,7 @@ def _from_folder(folder: Path) -> list[BatchItem]:
         stem = p.stem
         if stem.endswith(_RESERVED_STEMS):
             continue  # a depth map or a mask image, picked up as a sibling below
-        name = stem[: -len("_rgb")] if stem.endswith("_rgb") else stem
+        name = stem.removesuffix("_rgb")
         if name in by_name:
             raise InputError(
                 p, f"photo name {name!r} is also used by {by_name[name].name} (rename one of them)"

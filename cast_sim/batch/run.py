@@ -326,7 +326,7 @@ def _run_pool(
                         record(fut.result())
                     except BrokenProcessPool:
                         broken.append(item)
-                    except Exception as e:  # e.g. an unpicklable result: keep going
+                    except Exception as e:  # noqa: BLE001  - e.g. an unpicklable result: keep going
                         row = empty_row(item.name)
                         row["error"] = one_line(e)
                         record(row)

@@ -7,7 +7,7 @@ import json
 import os
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Self
 
 from rich.console import Console
 from rich.progress import (
@@ -119,7 +119,7 @@ class RichBatchProgress:
         self._task = self._progress.add_task("batch", total=total, last="")
         self._failed = 0
 
-    def __enter__(self) -> RichBatchProgress:
+    def __enter__(self) -> Self:
         self._progress.start()
         return self
 
@@ -133,3 +133,28 @@ class RichBatchProgress:
         self._failed += row["status"] == "failed"
         last = f"{row['name']}: {row['status']}" + (f" ({self._failed} failed)" if self._failed else "")
         self._progress.update(self._task, completed=done, total=total, last=last)
+
+
+def run_with_progress(
+    input_path: str | Path,
+    out_root: str | Path,
+    options: BatchOptions | None = None,
+    *,
+    console: Console | None = None,
+) -> BatchResult:
+    """Discover the inputs, run the batch behind a progress bar, print the totals table.
+
+    What ``cast-sim batch`` does; see :func:`cast_sim.batch.run_batch` for the behaviour.
+
+    Raises:
+        InputError: Bad input folder or manifest, or Ray asked for but not installed.
+    """
+    from cast_sim.batch.inputs import discover_inputs
+    from cast_sim.batch.run import run_batch
+
+    console = console or Console()
+    items = discover_inputs(input_path)
+    with RichBatchProgress(len(items), console=console) as bar:
+        result = run_batch(items, out_root, options, progress=bar)
+    console.print(render_summary(result))
+    return result
