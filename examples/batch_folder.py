@@ -18,7 +18,13 @@ import numpy as np
 from PIL import Image
 from rich.console import Console
 
-from cast_sim.batch import BatchOptions, RichBatchProgress, discover_inputs, render_summary, run_batch
+from cast_sim.batch import (
+    BatchOptions,
+    RichBatchProgress,
+    discover_inputs,
+    render_summary,
+    run_batch,
+)
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "assets" / "example"
 
