@@ -559,8 +559,72 @@ def _flat_supports(supports, bodies, shapes, up, offset, options) -> dict[str, n
         n /= max(np.linalg.norm(n), 1e-12)
         # Flat: the parent's upward normals under the child agree within ~10 deg.
         if np.mean(upward @ n > np.cos(np.radians(10.0))) > 0.9:
-            out.setdefault(r.child, n)
+            rest = _resting_plane(shapes[r.child], bodies[r.child].pose0, shapes[r.parent], bodies[r.parent].pose0, n)
+            out.setdefault(r.child, n if rest is None else rest)
     return out
+
+
+def _resting_plane(child, child_pose, parent, parent_pose, normal, spacing=0.002, band=0.003):  # noqa: ANN001, ANN202
+    """Normal of the plane a flat-bottomed child settles on over the parent's actual top.
+
+    A support's collision parts (convex decomposition) are never exactly flat: the
+    top under the child undulates by a millimetre or two, so the mean normal there
+    is not what the child rests on. A rigid flat bottom rests on the upper convex
+    envelope of the support's top under its footprint, on the envelope face over
+    which its centre of mass lies. The support's top is sampled by rays cast down
+    along ``normal`` on a grid over the child's footprint (its hull points within
+    ``band`` of its lowest point). Returns None when the envelope is degenerate
+    (then the top is flat to the sampling and ``normal`` is right).
+    """
+    basis = _plane_basis(normal)
+    pts = world_points(child, child_pose)
+    h = pts @ normal
+    foot = (pts[h < h.min() + band] @ basis.T)
+    if len(foot) < 3:
+        return None
+    try:
+        foot_hull = ConvexHull(foot)
+    except QhullError:
+        return None
+    lo, hi = foot.min(0), foot.max(0)
+    u, v = np.meshgrid(np.arange(lo[0], hi[0] + spacing, spacing), np.arange(lo[1], hi[1] + spacing, spacing))
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    a, b = foot_hull.equations[:, :2], foot_hull.equations[:, 2]
+    uv = uv[np.all(uv @ a.T + b <= 1e-9, axis=1)]
+    if len(uv) < 3:
+        return None
+    start = h.min() + 2 * band  # above the support's top under the child, below the child's body
+    origins = uv @ basis + start * normal
+    r, t = parent_pose[:3, :3], parent_pose[:3, 3]
+    hit = parent.sdf.first_hit((origins - t) @ r, np.broadcast_to(-normal @ r, origins.shape).copy())
+    ok = np.isfinite(hit)
+    if ok.sum() < 3:
+        return None
+    top = np.column_stack([uv[ok], start - hit[ok]])  # (u, v, height along normal)
+    if np.ptp(top[:, 2]) < 1e-5:
+        return None
+    try:
+        env = ConvexHull(top)
+    except QhullError:
+        return None
+    com = child_pose[:3, :3] @ child.com + child_pose[:3, 3]
+    c2 = basis @ com
+    best = None
+    for eq, simplex in zip(env.equations, env.simplices):
+        if eq[2] <= 1e-6:
+            continue  # not an upper face
+        tri = top[simplex, :2]
+        m = np.column_stack([tri[1] - tri[0], tri[2] - tri[0]])
+        if abs(np.linalg.det(m)) < 1e-12:
+            continue
+        w = np.linalg.solve(m, c2 - tri[0])
+        if w.min() >= -1e-9 and w.sum() <= 1 + 1e-9:
+            best = eq[:3]
+            break
+    if best is None:
+        return None
+    n = best[0] * basis[0] + best[1] * basis[1] + best[2] * normal
+    return n / np.linalg.norm(n)
 
 
 def _snap(child, parents, bodies, shapes, up, offset, warnings) -> float:  # noqa: ANN001

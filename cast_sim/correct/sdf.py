@@ -121,6 +121,19 @@ class MeshSDF:
                 best_g[rows] = self._plane_n[face]
         return best_d, best_g
 
+    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Distance along each ray to the first surface it meets (``inf`` when it misses).
+
+        Args:
+            origins: N x 3 ray origins in the meshes' frame.
+            directions: N x 3 unit ray directions in the meshes' frame.
+        """
+        rays = o3d.core.Tensor(np.concatenate([origins, directions], axis=1).astype(np.float32))
+        hit = np.full(len(origins), np.inf)
+        for scene in self._scenes:
+            hit = np.minimum(hit, scene.cast_rays(rays)["t_hit"].numpy().astype(np.float64))
+        return hit
+
     def distance(self, points: torch.Tensor) -> torch.Tensor:
         """Differentiable signed distance of N x 3 torch points (any float dtype)."""
         return _SignedDistance.apply(points, self)
