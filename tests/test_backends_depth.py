@@ -9,9 +9,10 @@ import pytest
 
 pytest.importorskip("transformers")
 
-from cast_sim.backends.depth import DepthOptions, align_scale, estimate_depth  # noqa: E402
-from cast_sim.errors import BackendError  # noqa: E402
-import synth  # noqa: E402
+import synth
+
+from cast_sim.backends.depth import DepthOptions, align_scale, estimate_depth
+from cast_sim.errors import BackendError
 
 H, W = 48, 64
 F = 60.0
@@ -23,8 +24,12 @@ def _photo() -> np.ndarray:
 
 def _save_depth_anything(folder: Path, kind: str) -> Path:
     import torch
-    from transformers import (DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config,
-                              DPTImageProcessor)
+    from transformers import (
+        DepthAnythingConfig,
+        DepthAnythingForDepthEstimation,
+        Dinov2Config,
+        DPTImageProcessor,
+    )
 
     torch.manual_seed(0)
     backbone = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2,

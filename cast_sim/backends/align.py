@@ -1,0 +1,200 @@
+"""Alignment of a generated mesh (its own canonical frame) to the observed partial cloud.
+
+This replaces the paper's learned AlignGen (a point-cloud diffusion model) with a
+classical search: scale from extents, a closed-form Umeyama similarity inside a
+scaled ICP, and several rotation hypotheses about gravity because symmetric or
+partly seen objects have several plausible fits. The winner has the smallest
+Chamfer distance to the visible points, weighted by silhouette IoU in the photo
+when the camera and the mask are given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+
+@dataclass(frozen=True)
+class AlignOptions:
+    """How a generated mesh is fitted to the visible points."""
+
+    yaw_hypotheses: int = 12
+    """Start rotations about gravity, evenly spaced over 360 degrees."""
+    icp_iterations: int = 30
+    """Scaled-ICP iterations per hypothesis."""
+    refine_best: int = 3
+    """The hypotheses with the lowest Chamfer after the first pass are refined further."""
+    refine_iterations: int = 300
+    """Scaled-ICP iterations of that refinement (point-to-point ICP slides slowly along
+    near-symmetric surfaces)."""
+    trim_fraction: float = 0.9
+    """Fraction of the closest correspondences each first-pass ICP step uses (robust to
+    outliers). The refinement uses every point: trimming would drop exactly the few points
+    (a handle) that break a symmetry."""
+    tolerance: float = 1e-8
+    """ICP stops when the mean residual changes less than this (m)."""
+    silhouette_weight: float = 1.0
+    """Weight of (1 - silhouette IoU) against the normalised Chamfer distance."""
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """A similarity transform ``world = scale * R @ canonical + t``.
+
+    Attributes:
+        scale: Uniform scale.
+        rotation: 3x3 rotation.
+        translation: 3-vector, metres.
+        chamfer: Mean distance of the visible points to the aligned surface, metres.
+        silhouette_iou: IoU of the aligned mesh's silhouette with the mask (None if not given).
+        hypotheses: How many start rotations were tried.
+    """
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    chamfer: float
+    silhouette_iou: float | None
+    hypotheses: int
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 4x4 similarity (scale included, so not a ``world_from_object`` pose)."""
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+    def apply(self, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+        """A copy of ``mesh`` moved into the world by this similarity."""
+        out = mesh.copy()
+        out.apply_transform(self.matrix)
+        return out
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity ``dst ~ s R src + t`` (Umeyama 1991), N x 3 each."""
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / len(src)
+    u, sig, vt = np.linalg.svd(cov)
+    d = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2] = -1.0
+    r = u @ np.diag(d) @ vt
+    var = float((a**2).sum() / len(src))
+    s = float((sig * d).sum() / var) if with_scale and var > 0 else 1.0
+    return s, r, mu_d - s * r @ mu_s
+
+
+def _closest(scene: object, pts: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    ans = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))  # type: ignore[attr-defined]
+    return ans["points"].numpy().astype(np.float64)
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _scaled_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: np.ndarray,
+                options: AlignOptions, iterations: int, trim: float) -> tuple[float, np.ndarray, np.ndarray, float]:
+    prev = np.inf
+    keep = max(3, round(trim * len(visible)))
+    err = np.inf
+    for _ in range(iterations):
+        canon = (visible - t) @ r / s  # visible points in the mesh's canonical frame
+        near = _closest(scene, canon)
+        dist = np.linalg.norm(canon - near, axis=1) * s
+        idx = np.argsort(dist)[:keep]
+        err = float(dist[idx].mean())
+        s, r, t = umeyama(near[idx], visible[idx])
+        if abs(prev - err) < options.tolerance:
+            break
+        prev = err
+    canon = (visible - t) @ r / s
+    err = float((np.linalg.norm(canon - _closest(scene, canon), axis=1) * s).mean())
+    return s, r, t, err
+
+
+def silhouette_iou(mesh_world: trimesh.Trimesh, K: np.ndarray, world_from_camera: np.ndarray,
+                   mask: np.ndarray) -> float:
+    """IoU of the mesh's silhouette seen by the camera with ``mask`` (H x W bool)."""
+    import open3d as o3d
+
+    h, w = mask.shape
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh_world.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh_world.faces, np.uint32)))
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    dirs = dirs @ world_from_camera[:3, :3].T
+    origins = np.broadcast_to(world_from_camera[:3, 3], dirs.shape)
+    rays = np.concatenate([origins, dirs], -1).astype(np.float32)
+    hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    union = np.logical_or(hit, mask).sum()
+    return float(np.logical_and(hit, mask).sum() / union) if union else 0.0
+
+
+def align_to_points(
+    mesh: trimesh.Trimesh,
+    visible: np.ndarray,
+    options: AlignOptions = AlignOptions(),
+    camera: tuple[np.ndarray, np.ndarray] | None = None,
+    mask: np.ndarray | None = None,
+) -> Alignment:
+    """Fit a generated mesh (canonical frame, z up) to the visible world points.
+
+    Args:
+        mesh: The generator's mesh in its own canonical frame, z up.
+        visible: N x 3 world points of the object seen by the camera (z up, support z = 0).
+        options: See :class:`AlignOptions`.
+        camera: Optional ``(K, world_from_camera)`` for the silhouette term.
+        mask: Optional H x W bool object mask for the silhouette term.
+
+    Returns:
+        The best :class:`Alignment` over all hypotheses.
+    """
+    import open3d as o3d
+
+    visible = np.asarray(visible, dtype=np.float64)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    lo, hi = mesh.bounds
+    vlo, vhi = visible.min(axis=0), visible.max(axis=0)
+    # Objects on a table are usually seen over their whole height; horizontal extents
+    # of a partial view are only lower bounds.
+    s0 = float((vhi[2] - vlo[2]) / max(hi[2] - lo[2], 1e-9))
+    s0 = max(s0, float(np.max(vhi[:2] - vlo[:2]) / max(np.max(hi[:2] - lo[:2]), 1e-9)))
+    centre = (lo + hi) / 2
+    target = np.array([*visible[:, :2].mean(axis=0), vlo[2]])
+    results = []
+    for k in range(options.yaw_hypotheses):
+        r0 = _rot_z(2 * np.pi * k / options.yaw_hypotheses)
+        t0 = target - s0 * r0 @ np.array([centre[0], centre[1], lo[2]])
+        results.append(_scaled_icp(scene, visible, s0, r0, t0, options, options.icp_iterations,
+                                   options.trim_fraction))
+    results.sort(key=lambda res: res[3])
+    results = [_scaled_icp(scene, visible, s, r, t, options, options.refine_iterations, 1.0)
+               for s, r, t, _ in results[: options.refine_best]]
+    extent = float(np.linalg.norm(vhi - vlo)) or 1.0
+    best = None
+    for s, r, t, err in results:
+        iou = None
+        score = err / extent
+        if camera is not None and mask is not None:
+            moved = mesh.copy()
+            m = np.eye(4)
+            m[:3, :3], m[:3, 3] = s * r, t
+            moved.apply_transform(m)
+            iou = silhouette_iou(moved, camera[0], camera[1], mask)
+            score += options.silhouette_weight * (1.0 - iou)
+        if best is None or score < best[0]:
+            best = (score, Alignment(float(s), r, t, err, iou, options.yaw_hypotheses))
+    assert best is not None
+    return best[1]
