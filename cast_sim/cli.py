@@ -10,9 +10,9 @@ import functools
 import logging
 import os
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -86,7 +86,7 @@ def _root(
 class _ConsoleHandler(logging.Handler):
     """One unwrapped line per record: ``warning: ...`` in yellow, ``error: ...`` in red."""
 
-    STYLES = {"WARNING": "yellow", "ERROR": "red", "CRITICAL": "red", "INFO": "dim", "DEBUG": "dim"}
+    STYLES: ClassVar[dict[str, str]] = {"WARNING": "yellow", "ERROR": "red", "CRITICAL": "red", "INFO": "dim", "DEBUG": "dim"}
 
     def emit(self, record: logging.LogRecord) -> None:
         style = self.STYLES.get(record.levelname, "")
@@ -191,16 +191,16 @@ def _strict_exit(scene_validation: dict, strict: bool) -> None:
 
 
 PhotoArg = Annotated[Path, typer.Argument(help="Photo (PNG or JPEG).")]
-DepthOpt = Annotated[Optional[Path], typer.Option("--depth", help="Depth map: 16-bit PNG, .npy/.npz metres, .exr.")]
+DepthOpt = Annotated[Path | None, typer.Option("--depth", help="Depth map: 16-bit PNG, .npy/.npz metres, .exr.")]
 DepthScaleOpt = Annotated[float, typer.Option("--depth-scale", help="Metres per unit of a PNG depth map.")]
-IntrOpt = Annotated[Optional[Path], typer.Option("--intrinsics", help="JSON {fx, fy, cx, cy[, width, height]}.")]
-FovOpt = Annotated[Optional[float], typer.Option("--fov", help="Horizontal field of view, degrees.")]
-MasksOpt = Annotated[Optional[Path], typer.Option("--masks", help="Label PNG, folder of binary PNGs, or .npz.")]
-LabelsOpt = Annotated[Optional[Path], typer.Option("--labels", help='JSON {"1": "mug", ...}.')]
+IntrOpt = Annotated[Path | None, typer.Option("--intrinsics", help="JSON {fx, fy, cx, cy[, width, height]}.")]
+FovOpt = Annotated[float | None, typer.Option("--fov", help="Horizontal field of view, degrees.")]
+MasksOpt = Annotated[Path | None, typer.Option("--masks", help="Label PNG, folder of binary PNGs, or .npz.")]
+LabelsOpt = Annotated[Path | None, typer.Option("--labels", help='JSON {"1": "mug", ...}.')]
 VerboseOpt = Annotated[int, typer.Option("-v", "--verbose", count=True, help="More log output (-vv debug).")]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for every randomised step.")]
-CamHeightOpt = Annotated[Optional[float], typer.Option("--camera-height", help="Photo only: camera height above the support, m.")]
-ObjSizeOpt = Annotated[Optional[list[str]], typer.Option("--object-size", help="Photo only: NAME=METRES, a known object height.")]
+CamHeightOpt = Annotated[float | None, typer.Option("--camera-height", help="Photo only: camera height above the support, m.")]
+ObjSizeOpt = Annotated[list[str] | None, typer.Option("--object-size", help="Photo only: NAME=METRES, a known object height.")]
 
 
 def _reconstruct_options(seed: int, camera_height: float | None, object_size: list[str] | None):
@@ -226,40 +226,26 @@ def _reconstruct_options(seed: int, camera_height: float | None, object_size: li
     return opts
 
 
-@command()
-def export(
-    photo: PhotoArg,
-    depth: DepthOpt = None,
-    depth_scale: DepthScaleOpt = 0.001,
-    intrinsics: IntrOpt = None,
-    fov: FovOpt = None,
-    masks: MasksOpt = None,
-    labels: LabelsOpt = None,
-    relations: Annotated[Optional[Path], typer.Option("--relations", help="JSON list of {parent, child, kind} overriding the inferred relations.")] = None,
-    format: Annotated[str, typer.Option("--format", help="mjcf, urdf, usd or all (comma list allowed).")] = "all",
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default: <photo stem>_sim).")] = None,
-    jobs: Annotated[int, typer.Option("--jobs", "-j", help="CoACD worker processes (0 = all cores).")] = 0,
-    seed: SeedOpt = 0,
-    coacd_threshold: Annotated[float, typer.Option("--coacd-threshold", help="CoACD concavity threshold.")] = 0.05,
-    max_hulls: Annotated[int, typer.Option("--max-hulls", help="At most this many convex parts per object.")] = 16,
-    density: Annotated[Optional[float], typer.Option("--density", help="Density for every object, kg/m^3 (default: by label, else 500).")] = None,
-    friction: Annotated[float, typer.Option("--friction", help="Sliding friction coefficient.")] = 0.8,
-    no_correct: Annotated[bool, typer.Option("--no-correct", help="Skip the physics-aware pose correction.")] = False,
-    no_validate: Annotated[bool, typer.Option("--no-validate", help="Skip settling in the simulators.")] = False,
-    engine: Annotated[str, typer.Option("--engine", help="Validation engines: mujoco,pybullet.")] = "mujoco,pybullet",
-    seconds: Annotated[float, typer.Option("--seconds", help="Validation settle time, s.")] = 2.0,
-    rerun: Annotated[Optional[Path], typer.Option("--rerun", help="Write the settle runs as a Rerun .rrd (bare name: inside the output folder).")] = None,
-    strict: Annotated[bool, typer.Option("--strict", help="Exit 1 when any object is unstable.")] = False,
-    camera_height: CamHeightOpt = None,
-    object_size: ObjSizeOpt = None,
-    verbose: VerboseOpt = 0,
-) -> None:
-    """Photo (+ depth, + masks) -> scene folder with MJCF, URDF, USD, validated."""
-    from cast_sim.api import export_scene, reconstruct_photo
+@dataclass(frozen=True)
+class _PipelineOptions:
+    formats: tuple[str, ...]
+    reconstruct: object
+    correct: object
+    export: object
+    validate: object | None  # None: validation skipped
+
+
+def _pipeline_options(
+    *, format: str, engine: str, jobs: int, seed: int, coacd_threshold: float, max_hulls: int,
+    density: float | None, friction: float, seconds: float, relations: Path | None,
+    no_validate: bool, rerun: Path | None, camera_height: float | None,
+    object_size: list[str] | None,
+) -> _PipelineOptions:
+    """Check the shared export options and build each stage's options from them."""
     from cast_sim.correct import CorrectOptions
     from cast_sim.export import CoacdOptions, ExportOptions
+    from cast_sim.validate import ValidateOptions
 
-    _setup_logging(verbose)
     formats = _formats(format)
     engines = _engines(engine)
     if jobs < 0:
@@ -276,33 +262,79 @@ def export(
         raise InputError(None, f"--seconds {seconds}: expected > 0")
     if relations is not None and not relations.is_file():
         raise InputError(relations, "relations file not found")
-    out = out or Path(f"{photo.stem}_sim")
-    progress = StageProgress()
-    rec_opts = _reconstruct_options(seed, camera_height, object_size)
-    scene = reconstruct_photo(
-        photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov,
-        masks=masks, labels=labels, options=rec_opts, progress=progress,
-    )
-    _print_depth_honesty(scene)
-    validate_options = None
+    validate = None
     if not no_validate:
-        from cast_sim.validate import ValidateOptions
-
+        # Each engine loads its own format: MuJoCo the MJCF, PyBullet the URDFs.
         usable = tuple(
-            e for e in engines if (e == "mujoco" and "mjcf" in formats) or (e == "pybullet" and "urdf" in formats)
+            e for e in engines
+            if (e == "mujoco" and "mjcf" in formats) or (e == "pybullet" and "urdf" in formats)
         )
-        if not usable:
-            console.print("[yellow]note:[/yellow] validation skipped: the chosen formats hold no file the engines load")
-        validate_options = ValidateOptions(engines=usable, seconds=seconds, rerun=rerun)
-    scene = export_scene(
-        scene, out, formats=formats, correct=not no_correct,
-        validate=validate_options is not None and bool(validate_options.engines),
-        correct_options=CorrectOptions(seed=seed, relations_file=relations),
-        export_options=ExportOptions(
+        if usable:
+            validate = ValidateOptions(engines=usable, seconds=seconds, rerun=rerun)
+        else:
+            console.print("[yellow]note:[/yellow] validation skipped: the chosen formats hold no "
+                          "file the engines load (mjcf for mujoco, urdf for pybullet)")
+    return _PipelineOptions(
+        formats=formats,
+        reconstruct=_reconstruct_options(seed, camera_height, object_size),
+        correct=CorrectOptions(seed=seed, relations_file=relations),
+        export=ExportOptions(
             coacd=CoacdOptions(threshold=coacd_threshold, max_hulls=max_hulls, seed=seed),
             jobs=jobs, density=density, friction=friction,
         ),
-        validate_options=validate_options, progress=progress,
+        validate=validate,
+    )
+
+
+@command()
+def export(
+    photo: PhotoArg,
+    depth: DepthOpt = None,
+    depth_scale: DepthScaleOpt = 0.001,
+    intrinsics: IntrOpt = None,
+    fov: FovOpt = None,
+    masks: MasksOpt = None,
+    labels: LabelsOpt = None,
+    relations: Annotated[Path | None, typer.Option("--relations", help="JSON list of {parent, child, kind} overriding the inferred relations.")] = None,
+    format: Annotated[str, typer.Option("--format", help="mjcf, urdf, usd or all (comma list allowed).")] = "all",
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Output folder (default: <photo stem>_sim).")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="CoACD worker processes (0 = all cores).")] = 0,
+    seed: SeedOpt = 0,
+    coacd_threshold: Annotated[float, typer.Option("--coacd-threshold", help="CoACD concavity threshold.")] = 0.05,
+    max_hulls: Annotated[int, typer.Option("--max-hulls", help="At most this many convex parts per object.")] = 16,
+    density: Annotated[float | None, typer.Option("--density", help="Density for every object, kg/m^3 (default: by label, else 500).")] = None,
+    friction: Annotated[float, typer.Option("--friction", help="Sliding friction coefficient.")] = 0.8,
+    no_correct: Annotated[bool, typer.Option("--no-correct", help="Skip the physics-aware pose correction.")] = False,
+    no_validate: Annotated[bool, typer.Option("--no-validate", help="Skip settling in the simulators.")] = False,
+    engine: Annotated[str, typer.Option("--engine", help="Validation engines: mujoco,pybullet.")] = "mujoco,pybullet",
+    seconds: Annotated[float, typer.Option("--seconds", help="Validation settle time, s.")] = 2.0,
+    rerun: Annotated[Path | None, typer.Option("--rerun", help="Write the settle runs as a Rerun .rrd (bare name: inside the output folder).")] = None,
+    strict: Annotated[bool, typer.Option("--strict", help="Exit 1 when any object is unstable.")] = False,
+    camera_height: CamHeightOpt = None,
+    object_size: ObjSizeOpt = None,
+    verbose: VerboseOpt = 0,
+) -> None:
+    """Photo (+ depth, + masks) -> scene folder with MJCF, URDF, USD, validated."""
+    from cast_sim.api import export_scene, reconstruct_photo
+
+    _setup_logging(verbose)
+    opts = _pipeline_options(
+        format=format, engine=engine, jobs=jobs, seed=seed, coacd_threshold=coacd_threshold,
+        max_hulls=max_hulls, density=density, friction=friction, seconds=seconds,
+        relations=relations, no_validate=no_validate, rerun=rerun,
+        camera_height=camera_height, object_size=object_size,
+    )
+    out = out or Path(f"{photo.stem}_sim")
+    progress = StageProgress()
+    scene = reconstruct_photo(
+        photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov,
+        masks=masks, labels=labels, options=opts.reconstruct, progress=progress,
+    )
+    _print_depth_honesty(scene)
+    scene = export_scene(
+        scene, out, formats=opts.formats, correct=not no_correct,
+        validate=opts.validate is not None, correct_options=opts.correct,
+        export_options=opts.export, validate_options=opts.validate, progress=progress,
     )
     _summary(scene, out)
     out_console.print(f"scene written to [bold]{out}[/bold] (open {out / 'scene.xml'} in MuJoCo)")
@@ -318,7 +350,7 @@ def reconstruct_cmd(
     fov: FovOpt = None,
     masks: MasksOpt = None,
     labels: LabelsOpt = None,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default: <photo stem>_sim).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Output folder (default: <photo stem>_sim).")] = None,
     seed: SeedOpt = 0,
     camera_height: CamHeightOpt = None,
     object_size: ObjSizeOpt = None,
@@ -351,7 +383,7 @@ def _scene_dir(path: Path) -> Path:
 @command("correct")
 def correct_cmd(
     scene_dir: Annotated[Path, typer.Argument(help="A scene folder written by cast-sim.")],
-    relations: Annotated[Optional[Path], typer.Option("--relations", help="JSON list of {parent, child, kind}.")] = None,
+    relations: Annotated[Path | None, typer.Option("--relations", help="JSON list of {parent, child, kind}.")] = None,
     seed: SeedOpt = 0,
     verbose: VerboseOpt = 0,
 ) -> None:
@@ -396,7 +428,7 @@ def validate_cmd(
     seconds: Annotated[float, typer.Option("--seconds", help="Settle time, s.")] = 2.0,
     translation_tol: Annotated[float, typer.Option("--translation-tol", help="Stable when drift is under this, m.")] = 0.01,
     rotation_tol: Annotated[float, typer.Option("--rotation-tol", help="Stable when rotation is under this, deg.")] = 5.0,
-    rerun: Annotated[Optional[Path], typer.Option("--rerun", help="Write a Rerun .rrd (bare name: inside the folder).")] = None,
+    rerun: Annotated[Path | None, typer.Option("--rerun", help="Write a Rerun .rrd (bare name: inside the folder).")] = None,
     strict: Annotated[bool, typer.Option("--strict", help="Exit 1 when any object is unstable.")] = False,
     verbose: VerboseOpt = 0,
 ) -> None:
@@ -451,6 +483,59 @@ def decompose(
     )
     for p in written:
         out_console.print(str(p))
+
+
+@command("batch")
+def batch_cmd(
+    input: Annotated[Path, typer.Argument(help="A folder of photos (NAME.png + NAME_depth.png ...) or a .csv/.jsonl manifest.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output root: one scene folder per input.")] = Path("batch_out"),
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Scenes converted at once (0 = all cores).")] = 0,
+    ray: Annotated[str | None, typer.Option("--ray", help="Run on Ray: local, auto or a cluster ADDRESS.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Redo scenes that are already finished.")] = False,
+    cpus_per_task: Annotated[int, typer.Option("--cpus-per-task", help="CPUs per scene (CoACD workers).")] = 1,
+    max_retries: Annotated[int, typer.Option("--max-retries", help="Retries of a scene whose worker died.")] = 2,
+    depth_scale: DepthScaleOpt = 0.001,
+    fov: FovOpt = None,
+    format: Annotated[str, typer.Option("--format", help="mjcf, urdf, usd or all (comma list allowed).")] = "all",
+    seed: SeedOpt = 0,
+    coacd_threshold: Annotated[float, typer.Option("--coacd-threshold", help="CoACD concavity threshold.")] = 0.05,
+    max_hulls: Annotated[int, typer.Option("--max-hulls", help="At most this many convex parts per object.")] = 16,
+    density: Annotated[float | None, typer.Option("--density", help="Density for every object, kg/m^3.")] = None,
+    friction: Annotated[float, typer.Option("--friction", help="Sliding friction coefficient.")] = 0.8,
+    no_correct: Annotated[bool, typer.Option("--no-correct", help="Skip the pose correction.")] = False,
+    no_validate: Annotated[bool, typer.Option("--no-validate", help="Skip settling in the simulators.")] = False,
+    engine: Annotated[str, typer.Option("--engine", help="Validation engines: mujoco,pybullet.")] = "mujoco,pybullet",
+    seconds: Annotated[float, typer.Option("--seconds", help="Validation settle time, s.")] = 2.0,
+    camera_height: CamHeightOpt = None,
+    object_size: ObjSizeOpt = None,
+    verbose: VerboseOpt = 0,
+) -> None:
+    """Convert many inputs: a local process pool, or Ray; resumable, with a summary."""
+    from cast_sim.batch import BatchOptions
+    from cast_sim.batch.summary import run_with_progress
+
+    _setup_logging(verbose)
+    if cpus_per_task < 1 or max_retries < 0:
+        raise InputError(None, "--cpus-per-task must be >= 1 and --max-retries >= 0")
+    opts = _pipeline_options(
+        format=format, engine=engine, jobs=jobs, seed=seed, coacd_threshold=coacd_threshold,
+        max_hulls=max_hulls, density=density, friction=friction, seconds=seconds, relations=None,
+        no_validate=no_validate, rerun=None, camera_height=camera_height, object_size=object_size,
+    )
+    result = run_with_progress(
+        input, out,
+        BatchOptions(
+            jobs=jobs, ray=ray, force=force, cpus_per_task=cpus_per_task, max_retries=max_retries,
+            depth_scale=depth_scale, fov=fov, formats=opts.formats, correct=not no_correct,
+            validate=opts.validate is not None, reconstruct_options=opts.reconstruct,
+            correct_options=opts.correct, export_options=opts.export,
+            validate_options=opts.validate,
+        ),
+        console=out_console,
+    )
+    out_console.print(f"summary: {out / 'summary.csv'}, {out / 'summary.json'}")
+    if result.failures:
+        raise typer.Exit(1)
 
 
 @command()

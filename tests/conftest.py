@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -13,10 +14,11 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 
-@pytest.fixture(autouse=True, scope="session")
-def _private_cache(tmp_path_factory: pytest.TempPathFactory) -> None:
-    # One CoACD cache for the whole run (so repeated decompositions hit), never the user's.
-    os.environ.setdefault("CAST_SIM_CACHE", str(tmp_path_factory.mktemp("cast-sim-cache")))
+# One CoACD cache for the test runs of this checkout (repeated decompositions hit, across
+# runs too), never the user's ~/.cache/cast-sim. A fresh clone starts cold.
+os.environ.setdefault(
+    "CAST_SIM_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "cast-sim-tests")
+)
 
 
 @pytest.fixture

@@ -42,7 +42,7 @@ def test_version_and_help():
     assert r.exit_code == 0 and __version__ in r.output
     r = runner.invoke(app, ["-h"])
     assert r.exit_code == 0
-    for cmd in ("export", "reconstruct", "correct", "validate", "view", "demo", "decompose"):
+    for cmd in ("export", "reconstruct", "correct", "validate", "view", "demo", "decompose", "batch"):
         assert cmd in r.output
     r = runner.invoke(app, ["export", "-h"])
     assert r.exit_code == 0 and "--depth" in r.output and "--strict" in r.output
