@@ -24,3 +24,30 @@ os.environ.setdefault(
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "assets" / "example"
+
+
+def example_args() -> list[str]:
+    """CLI arguments of the bundled example: photo, depth, intrinsics, masks, labels."""
+    return [
+        str(EXAMPLE / "rgb.png"), "--depth", str(EXAMPLE / "depth.png"),
+        "--intrinsics", str(EXAMPLE / "intrinsics.json"), "--masks", str(EXAMPLE / "masks.png"),
+        "--labels", str(EXAMPLE / "labels.json"),
+    ]
+
+
+@pytest.fixture(scope="session")
+def exported_example(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The bundled example exported once per session through the real CLI (read-only: copy
+    it before changing it)."""
+    from typer.testing import CliRunner
+
+    from cast_sim.cli import app
+
+    out = tmp_path_factory.mktemp("example") / "example"
+    r = CliRunner().invoke(app, ["export", *example_args(), "--out", str(out), "--seconds", "1",
+                                 "--rerun", "settle.rrd"])
+    assert r.exit_code == 0, r.output
+    return out

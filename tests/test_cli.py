@@ -21,11 +21,9 @@ runner = CliRunner()
 
 
 def _example_args() -> list[str]:
-    return [
-        str(EXAMPLE / "rgb.png"), "--depth", str(EXAMPLE / "depth.png"),
-        "--intrinsics", str(EXAMPLE / "intrinsics.json"), "--masks", str(EXAMPLE / "masks.png"),
-        "--labels", str(EXAMPLE / "labels.json"),
-    ]
+    from conftest import example_args
+
+    return example_args()
 
 
 def _error_line(result) -> str:
@@ -100,13 +98,9 @@ def test_strict_and_engine_options_are_checked(tmp_path, photo):
     assert r.exit_code == 2 and "scene.json" in _error_line(r)
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("cli") / "example"
-    r = runner.invoke(app, ["export", *_example_args(), "--out", str(out), "--seconds", "1",
-                            "--rerun", "settle.rrd"])
-    assert r.exit_code == 0, r.output
-    return out
+@pytest.fixture
+def exported(exported_example) -> Path:
+    return exported_example
 
 
 def test_export_writes_the_contract(exported):
@@ -124,7 +118,10 @@ def test_export_writes_the_contract(exported):
     assert not [p for p in exported.parent.iterdir() if p.name.startswith(".")]
 
 
-def test_validate_and_strict_exit_codes(exported):
+def test_validate_and_strict_exit_codes(exported, tmp_path):
+    import shutil
+
+    exported = Path(shutil.copytree(exported, tmp_path / "copy"))
     r = runner.invoke(app, ["validate", str(exported), "--engine", "mujoco", "--seconds", "0.5"])
     assert r.exit_code == 0, r.output
     # A tolerance no real settle meets makes --strict fail with exit code 1.

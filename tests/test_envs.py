@@ -20,21 +20,10 @@ ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "assets" / "example"
 
 
-@pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from cast_sim.api import export_photo
-
-    out = tmp_path_factory.mktemp("envs") / "scene"
-    export_photo(
-        EXAMPLE / "rgb.png",
-        out,
-        depth=EXAMPLE / "depth.png",
-        intrinsics=EXAMPLE / "intrinsics.json",
-        masks=EXAMPLE / "masks.png",
-        labels=EXAMPLE / "labels.json",
-        validate=False,
-    )
-    return out
+@pytest.fixture
+def scene_dir(exported_example: Path) -> Path:
+    # The session's export of the bundled example (conftest); the envs only read it.
+    return exported_example
 
 
 def _example(name: str):
