@@ -1,24 +1,35 @@
 """Run the benchmark: generated scenes x tracks x methods, one table, ``results/latest.*``.
 
-    python -m benchmarks.run [--quick] [--scenes N] [--tracks rgbd_masks rgbd noisy rgb]
+    python -m benchmarks.run [--quick] [--scenes N] [--tracks ...] [--jobs N]
+                             [--no-throughput] [--no-decompose]
 
-Each (track, scene) runs in a fresh child process so that its peak RSS is its own.
-A method that fails on a scene (a missing capability included) is a failure with its
-error in the results, never a silent skip.
+Each ground-truth scene is generated once per seed (the tracks only differ in the
+inputs written from it). Each (track, scene) then runs in a fresh child process, so
+that its peak RSS is its own, with ``--jobs`` of them at once (default: one per core)
+and CoACD limited to one worker inside each, so the two levels do not oversubscribe
+the cores. A method that fails on a scene (a missing capability included) is a
+failure with its error in the results, never a silent skip. After the scenes, the
+batch throughput (:mod:`benchmarks.throughput`) and ``cast-sim decompose`` against
+obj2mjcf (:mod:`benchmarks.decompose`) run on the whole machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
+import multiprocessing.connection
 import os
+import pickle
 import platform
 import resource
 import subprocess
+import sys
 import tempfile
 import time
 import traceback
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -57,14 +68,18 @@ def _write_inputs(scene: Any, folder: Path, track: str, seed: int) -> dict[str, 
 
 def _run_cast_sim(folder: Path, out: Path, track: str) -> dict[str, Any]:
     from cast_sim.api import export_photo
+    from cast_sim.export import ExportOptions
 
     kwargs: dict[str, Any] = {"intrinsics": folder / "intrinsics.json", "labels": folder / "labels.json"}
     if track in ("rgbd_masks", "rgbd", "noisy"):
         kwargs["depth"] = folder / "depth.png"
     if track in ("rgbd_masks", "noisy"):
         kwargs["masks"] = folder / "masks.png"
+    # One CoACD worker: the harness already runs one scene per core. A cache of its own
+    # per scene, so every run is measured cold whatever the user's cache holds.
+    options = ExportOptions(jobs=1, cache_dir=out.parent / "coacd-cache")
     t0 = time.perf_counter()
-    scene = export_photo(folder / "rgb.png", out, validate=False, **kwargs)
+    scene = export_photo(folder / "rgb.png", out, validate=False, export_options=options, **kwargs)
     return {"timings": {**scene.timings, "total": time.perf_counter() - t0}}
 
 
@@ -74,30 +89,53 @@ def _measure(gt: Any, out: Path) -> dict[str, Any]:
     return {"fidelity": fidelity(gt, out), "physics": physics(out)}
 
 
-def run_one(track: str, seed: int, work: str) -> dict[str, Any]:
-    """Generate scene ``seed``, run every method on ``track``, measure; in a child process."""
-    import open3d  # noqa: F401  - before coacd, always
+def _peak_rss_mb() -> float:
+    """Peak RSS of this process or of its largest finished child (CoACD workers), MB."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, children) / 1024.0
 
-    from benchmarks import baselines
+
+def gt_path(work: str | Path, seed: int) -> Path:
+    """Where the generated ground-truth scene of ``seed`` is pickled for the track jobs."""
+    return Path(work) / "gt" / f"{seed}.pkl"
+
+
+def generate_one(seed: int, work: str) -> dict[str, Any]:
+    """Generate scene ``seed`` once and pickle it for every track; in a child process."""
     from benchmarks.scenes import generate_scene
 
     t0 = time.perf_counter()
     gt = generate_scene(seed)
-    gen_time = time.perf_counter() - t0
+    path = gt_path(work, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps(gt, protocol=pickle.HIGHEST_PROTOCOL))
+    tmp.replace(path)
+    return {"seed": seed, "objects": len(gt.objects), "generation_s": round(time.perf_counter() - t0, 3)}
+
+
+def run_one(track: str, seed: int, work: str) -> dict[str, Any]:
+    """Run every method on ``track`` of the generated scene ``seed``, measure; in a child process."""
+    import open3d  # noqa: F401  - before coacd, always
+
+    from benchmarks import baselines
+
+    path = gt_path(work, seed)
+    if not path.is_file():  # run on its own (tests, one-off): generate here
+        generate_one(seed, work)
+    gt = pickle.loads(path.read_bytes())
     folder = Path(work) / f"{track}_{seed}"
     info = _write_inputs(gt, folder / "inputs", track, seed)
-    record: dict[str, Any] = {"track": track, "seed": seed, "objects": len(gt.objects),
-                              "generation_s": round(gen_time, 3), "methods": {}}
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    record: dict[str, Any] = {"track": track, "seed": seed, "objects": len(gt.objects), "methods": {}}
     try:
         res = _run_cast_sim(folder / "inputs", folder / "cast-sim", track)
-        res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        res["peak_rss_mb"] = _peak_rss_mb()
         res.update(_measure(gt, folder / "cast-sim"))
         record["methods"]["cast-sim"] = res
     except Exception as e:  # noqa: BLE001 - recorded as a failure of this method
         record["methods"]["cast-sim"] = {"error": f"{type(e).__name__}: {e}",
                                          "traceback": traceback.format_exc(limit=4)}
-    record["rss_before_mb"] = rss0 / 1024.0
     if track not in ("rgbd_masks", "noisy"):
         for m in baselines.BASELINES:
             record["methods"][m] = {"error": f"the {m} baseline needs depth and masks; track {track} has "
@@ -110,12 +148,13 @@ def run_one(track: str, seed: int, work: str) -> dict[str, Any]:
         naive = baselines.naive_scene(gt.rgb, depth, gt.masks, gt.intrinsics, labels)
         naive = baselines.export_baseline(naive, folder / "naive")
         naive_time = time.perf_counter() - t
-        record["methods"]["naive"] = {"timings": {"total": naive_time}, **_measure(gt, folder / "naive")}
+        record["methods"]["naive"] = {"timings": {"total": naive_time}, "peak_rss_mb": _peak_rss_mb(),
+                                      **_measure(gt, folder / "naive")}
         try:
             t = time.perf_counter()
             baselines.simulation_only(naive, folder / "naive", folder / "simulation-only")
             total = naive_time + time.perf_counter() - t
-            record["methods"]["simulation-only"] = {"timings": {"total": total},
+            record["methods"]["simulation-only"] = {"timings": {"total": total}, "peak_rss_mb": _peak_rss_mb(),
                                                     **_measure(gt, folder / "simulation-only")}
         except Exception as e:  # noqa: BLE001
             record["methods"]["simulation-only"] = {"error": f"{type(e).__name__}: {e}"}
@@ -125,13 +164,100 @@ def run_one(track: str, seed: int, work: str) -> dict[str, Any]:
     return record
 
 
+def _child(fn: Callable[..., dict[str, Any]], args: tuple[Any, ...], result: str) -> None:
+    """Entry point of a job process: run ``fn`` and leave its record as JSON at ``result``."""
+    try:
+        rec = fn(*args)
+    except Exception as e:  # noqa: BLE001 - the parent turns this into a failure record
+        rec = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=6)}
+    tmp = Path(result + ".tmp")
+    tmp.write_text(json.dumps(rec, default=_json_default))
+    tmp.replace(result)
+
+
+@contextlib.contextmanager
+def _one_thread_env() -> Iterator[None]:
+    """Environment of a job process: one core per job, math-library threads included."""
+    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {k: os.environ.get(k) for k in keys}
+    os.environ.update({k: "1" for k in keys})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def run_jobs(jobs: list[tuple[str, Callable[..., dict[str, Any]], tuple[Any, ...]]], workers: int,
+             work: str | Path, on_done: Callable[[str, dict[str, Any]], None] | None = None,
+             ) -> dict[str, dict[str, Any]]:
+    """Run ``(key, fn, args)`` jobs, each in a fresh spawned process, ``workers`` at once.
+
+    A job whose process dies (a native crash in CoACD or a simulator) yields
+    ``{"error": ...}`` with its exit code; the others go on.
+
+    Returns:
+        ``{key: record}`` for every job.
+    """
+    ctx = mp.get_context("spawn")
+    results_dir = Path(work) / "records"
+    results_dir.mkdir(parents=True, exist_ok=True)
+    pending = list(jobs)
+    running: dict[str, tuple[Any, Path]] = {}
+    out: dict[str, dict[str, Any]] = {}
+    while pending or running:
+        while pending and len(running) < max(1, workers):
+            key, fn, args = pending.pop(0)
+            path = results_dir / f"{key}.json"
+            proc = ctx.Process(target=_child, args=(fn, args, str(path)), name=f"bench-{key}")
+            with _one_thread_env():
+                proc.start()
+            running[key] = (proc, path)
+        mp.connection.wait([p.sentinel for p, _ in running.values()])
+        for key, (proc, path) in list(running.items()):
+            if proc.is_alive():
+                continue
+            proc.join()
+            del running[key]
+            if path.is_file():
+                rec = json.loads(path.read_text())
+            else:
+                rec = {"error": f"child process died (exit code {proc.exitcode})"}
+            out[key] = rec
+            if on_done is not None:
+                on_done(key, rec)
+    return out
+
+
+def _finite(values: list[float | None]) -> list[float]:
+    return [float(x) for x in values if x is not None and np.isfinite(x)]
+
+
 def _mean(values: list[float | None]) -> float | None:
-    v = [x for x in values if x is not None and np.isfinite(x)]
+    v = _finite(values)
     return float(np.mean(v)) if v else None
 
 
+def _median(values: list[float | None]) -> float | None:
+    v = _finite(values)
+    return float(np.median(v)) if v else None
+
+
+def _max(values: list[float | None]) -> float | None:
+    v = _finite(values)
+    return float(np.max(v)) if v else None
+
+
 def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (track, method): means over the scenes that ran, and the failures."""
+    """One row per (track, method): means over the scenes that ran, and the failures.
+
+    Fidelity and stability are means over scenes; ``penetration_mm`` is the largest
+    penetration at t = 0 over the scenes (``mean_penetration_mm`` its mean), ``time_s``
+    the median wall time of a scene and ``peak_rss_mb`` the largest peak RSS.
+    """
     rows = []
     for track in dict.fromkeys(r["track"] for r in records):
         for method in METHODS:
@@ -140,6 +266,9 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
             errors = sorted({x["error"].splitlines()[0][:200] for x in runs if "error" in x})
             fid = [x["fidelity"] for x in ok]
             phy = [x["physics"] for x in ok]
+            engine_errors = sorted({f"{k}: {p[k]}"[:200] for p in phy for k in ("mujoco_error", "pybullet_error")
+                                    if p.get(k)})
+            penetration = [p.get("penetration", np.nan) * 1000 for p in phy]
             rows.append({
                 "track": track, "method": method, "scenes": len(runs), "failed": len(runs) - len(ok),
                 "scene_chamfer_mm": _mean([f["scene_chamfer"] * 1000 for f in fid]),
@@ -147,22 +276,24 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "object_fscore": _mean([f["object_fscore"] for f in fid]),
                 "box_iou": _mean([f["box_iou"] for f in fid]),
                 "found": _mean([f["found"] / f["objects"] for f in fid]),
-                "penetration_mm": _mean([p.get("penetration", np.nan) * 1000 for p in phy]),
+                "penetration_mm": _max(penetration),
+                "mean_penetration_mm": _mean(penetration),
                 "stable_mujoco": _mean([p.get("mujoco", {}).get("stable_fraction") for p in phy]),
                 "stable_pybullet": _mean([p.get("pybullet", {}).get("stable_fraction") for p in phy]),
                 "drift_mm": _mean([(p.get("mujoco", {}).get("mean_translation") or np.nan) * 1000 for p in phy]),
-                "time_s": _mean([x["timings"]["total"] for x in ok]),
-                "peak_rss_mb": _mean([x.get("peak_rss_mb") for x in ok]),
-                "errors": errors,
+                "time_s": _median([x["timings"]["total"] for x in ok]),
+                "mean_time_s": _mean([x["timings"]["total"] for x in ok]),
+                "peak_rss_mb": _max([x.get("peak_rss_mb") for x in ok]),
+                "errors": errors + [f"(in the metrics) {e}" for e in engine_errors],
             })
     return rows
 
 
 COLUMNS = [("track", "track"), ("method", "method"), ("ok", "ok/scenes"), ("scene_chamfer_mm", "Chamfer mm"),
            ("scene_fscore", "F@1cm"), ("object_fscore", "obj F@1cm"), ("box_iou", "box IoU"),
-           ("found", "found"), ("penetration_mm", "pen. mm"), ("stable_mujoco", "stable MJ"),
-           ("stable_pybullet", "stable PB"), ("drift_mm", "drift mm"), ("time_s", "time s"),
-           ("peak_rss_mb", "RSS MB")]
+           ("found", "found"), ("penetration_mm", "max pen. t=0 mm"), ("stable_mujoco", "stable MuJoCo"),
+           ("stable_pybullet", "stable PyBullet"), ("drift_mm", "drift mm"), ("time_s", "median s"),
+           ("peak_rss_mb", "peak RSS MB")]
 
 
 def _cell(row: dict[str, Any], key: str) -> str:
@@ -201,17 +332,51 @@ def _commit() -> str:
         root = Path(__file__).resolve().parent.parent
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True).stdout.strip()
+                               capture_output=True, text=True, check=False).stdout.strip()
         return sha.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
 
+def _scene_records(tracks: list[str], seeds: list[int], jobs: int, work: str, t0: float) -> list[dict[str, Any]]:
+    """Generate each seed once, then run every (track, seed) job; one record per job."""
+    gens = run_jobs([(f"gen_{s}", generate_one, (s, work)) for s in seeds], jobs, work)
+    generated = {s: gens[f"gen_{s}"] for s in seeds}
+    print(f"[{time.perf_counter() - t0:6.1f} s] generated {len(seeds)} scenes", flush=True)
+
+    def done(key: str, rec: dict[str, Any]) -> None:
+        status = ", ".join(f"{m}: {'ok' if 'error' not in r else 'FAIL'}" for m, r in rec.get("methods", {}).items())
+        print(f"[{time.perf_counter() - t0:6.1f} s] {key}: {status or rec.get('error', '?')}", flush=True)
+
+    todo = [(f"{t}_{s}", run_one, (t, s, work)) for s in seeds for t in tracks
+            if "error" not in generated[s]]
+    out = run_jobs(todo, jobs, work, on_done=done)
+    records = []
+    for track in tracks:
+        for seed in seeds:
+            gen = generated[seed]
+            rec = out.get(f"{track}_{seed}") or {"error": f"scene generation failed: {gen.get('error')}"}
+            if "methods" not in rec:  # the job (or the generation) died: every method failed
+                rec = {"track": track, "seed": seed,
+                       "methods": {m: {"error": rec.get("error", "no record")} for m in METHODS}}
+            rec["generation_s"] = gen.get("generation_s")
+            records.append(rec)
+    return records
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="cast-sim benchmark on generated ground-truth scenes")
-    parser.add_argument("--quick", action="store_true", help="2-scene smoke run")
+    parser.add_argument("--quick", action="store_true", help="2-scene smoke run (fewer throughput scenes and meshes)")
     parser.add_argument("--scenes", type=int, default=None, help="scenes per track (default 12, quick 2)")
     parser.add_argument("--tracks", nargs="+", default=list(TRACKS), choices=TRACKS)
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="(track, scene) jobs at once (default: one per core)")
+    parser.add_argument("--no-throughput", action="store_true", help="skip the batch throughput section")
+    parser.add_argument("--throughput-scenes", type=int, default=None,
+                        help="scenes of the throughput batch (default 4, quick 2)")
+    parser.add_argument("--no-decompose", action="store_true", help="skip cast-sim decompose vs obj2mjcf")
+    parser.add_argument("--decompose-meshes", type=int, default=None,
+                        help="concave meshes of the decompose comparison (default 6, quick 3)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="results folder")
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -219,34 +384,55 @@ def main(argv: list[str] | None = None) -> int:
     n = args.scenes or (2 if args.quick else 12)
     seeds = [FIRST_SEED + i for i in range(n)]
     t0 = time.perf_counter()
-    records = []
-    ctx = mp.get_context("spawn")
+    sections: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="cast-sim-bench-") as work:
-        for track in args.tracks:
-            for seed in seeds:
-                with ctx.Pool(1, maxtasksperchild=1) as pool:
-                    try:
-                        rec = pool.apply(run_one, (track, seed, work))
-                    except Exception as e:  # noqa: BLE001 - a crashed child is a failed scene
-                        rec = {"track": track, "seed": seed,
-                               "methods": {m: {"error": f"child crashed: {type(e).__name__}: {e}"} for m in METHODS}}
-                records.append(rec)
-                status = ", ".join(f"{m}: {'ok' if 'error' not in r else 'FAIL'}" for m, r in rec["methods"].items())
-                print(f"[{time.perf_counter() - t0:6.1f} s] {track} seed {seed}: {status}", flush=True)
+        records = _scene_records(args.tracks, seeds, args.jobs, work, t0)
+        scenes_s = time.perf_counter() - t0
+        if not args.no_throughput:
+            from benchmarks.throughput import throughput
+
+            n_tp = args.throughput_scenes or (2 if args.quick else 4)
+            sections["throughput"] = throughput(
+                [FIRST_SEED + 500 + i for i in range(n_tp)], Path(work) / "throughput", jobs=args.jobs)
+            print(f"[{time.perf_counter() - t0:6.1f} s] throughput done", flush=True)
+        if not args.no_decompose:
+            from benchmarks.decompose import compare_decompose
+
+            n_dec = args.decompose_meshes or (3 if args.quick else 6)
+            sections["decompose"] = compare_decompose(Path(work) / "decompose", n_dec, jobs=args.jobs)
+            print(f"[{time.perf_counter() - t0:6.1f} s] decompose vs obj2mjcf done", flush=True)
     rows = summarise(records)
     elapsed = time.perf_counter() - t0
     command = "make bench" + (" QUICK=1" if args.quick else "")
-    result = {"command": command, "argv": argv if argv is not None else [], "scenes_per_track": n,
-              "seeds": seeds, "tracks": args.tracks, "machine": _machine(), "commit": _commit(),
-              "wall_s": round(elapsed, 1), "summary": rows, "records": records}
+    result = {"command": command, "argv": argv if argv is not None else sys.argv[1:], "scenes_per_track": n,
+              "seeds": seeds, "tracks": args.tracks, "jobs": args.jobs, "machine": _machine(),
+              "commit": _commit(), "wall_s": round(elapsed, 1), "scenes_wall_s": round(scenes_s, 1),
+              "summary": rows, **sections, "records": records}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "latest.json").write_text(json.dumps(result, indent=1, default=_json_default) + "\n")
-    md = (f"Command: `{command}` ({n} scenes per track, {elapsed:.0f} s on {result['machine']['cores']} cores, "
-          f"{result['machine']['cpu']}, commit {result['commit'][:12]})\n\n" + markdown(rows))
-    (args.out / "latest.md").write_text(md)
+    (args.out / "latest.md").write_text(render_markdown(result))
     _print_table(rows)
+    _print_sections(sections)
     print(f"wrote {args.out / 'latest.json'} and latest.md in {elapsed:.0f} s")
     return 0
+
+
+def render_markdown(result: dict[str, Any]) -> str:
+    """``latest.md``: the run line, the tracks x methods table, then throughput and decompose."""
+    m = result["machine"]
+    head = (f"Command: `{result['command']}` ({result['scenes_per_track']} scenes per track, "
+            f"{result['jobs']} jobs; {result['wall_s']:.0f} s in total, scenes {result['scenes_wall_s']:.0f} s; "
+            f"{m['cores']} cores, {m['cpu']}; commit {result['commit'][:12]})\n\n")
+    parts = [head + markdown(result["summary"])]
+    if "throughput" in result:
+        from benchmarks.throughput import throughput_markdown
+
+        parts.append(throughput_markdown(result["throughput"]))
+    if "decompose" in result:
+        from benchmarks.decompose import decompose_markdown
+
+        parts.append(decompose_markdown(result["decompose"]))
+    return "\n".join(parts)
 
 
 def _json_default(o: Any) -> Any:
@@ -270,6 +456,40 @@ def _print_table(rows: list[dict[str, Any]]) -> None:
     for r in rows:
         for e in r["errors"]:
             Console().print(f"[red]{r['track']} / {r['method']}[/red]: {e}")
+
+
+def _print_sections(sections: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=220)
+    tp = sections.get("throughput")
+    if tp:
+        table = Table(title=f"batch throughput ({tp['scenes']} scenes, {tp['jobs']} at once)")
+        for title in ("engine", "run", "done/scenes", "failed", "seconds", "scenes/min"):
+            table.add_column(title)
+        for r in tp["rows"]:
+            if "seconds" not in r:
+                table.add_row(r["engine"], r["run"], "-", "-", "-", f"[red]{r.get('error')}[/red]")
+                continue
+            spm = "-" if r["scenes_per_minute"] is None else f"{r['scenes_per_minute']:.2f}"
+            table.add_row(r["engine"], r["run"], f"{r['done']}/{r['scenes']}", str(r["failed"]),
+                          f"{r['seconds']:.1f}", spm)
+        console.print(table)
+    dec = sections.get("decompose")
+    if dec:
+        ratio = dec.get("ratio")
+        table = Table(title=f"decompose vs obj2mjcf ({len(dec['meshes'])} meshes"
+                            + (f", ratio {ratio:.2f})" if ratio is not None else ")"))
+        for title in ("tool", "seconds", "hulls", "> 3 mm outside"):
+            table.add_column(title)
+        for name, t in dec["tools"].items():
+            if "error" in t:
+                table.add_row(name, "-", "-", f"[red]{t['error']}[/red]")
+                continue
+            share = "-" if t["outside_3mm"] is None else f"{100 * t['outside_3mm']:.1f} %"
+            table.add_row(name, f"{t['seconds']:.1f}", str(t["hulls"]), share)
+        console.print(table)
 
 
 if __name__ == "__main__":

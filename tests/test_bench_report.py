@@ -1,0 +1,134 @@
+"""Benchmark bookkeeping: job runner, summary rows, Markdown tables, README updater, hull hugging."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+# dash ships a top-level ``benchmarks`` package into site-packages; ours must win.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+
+import pytest
+import trimesh
+from update_readme_bench import END, START, MarkerError, replace_section, update
+
+from benchmarks.decompose import decompose_markdown, outside_share
+from benchmarks.run import markdown, render_markdown, run_jobs, summarise
+from benchmarks.throughput import batch_entry, throughput_markdown
+from cast_sim.batch import BatchResult
+
+
+def _method(chamfer: float, t: float, stable: float, pen: float) -> dict:
+    return {"timings": {"total": t}, "peak_rss_mb": 100.0 * t,
+            "fidelity": {"scene_chamfer": chamfer, "scene_fscore": 0.5, "object_fscore": 0.4,
+                         "box_iou": 0.3, "found": 3, "objects": 4},
+            "physics": {"penetration": pen, "mujoco": {"stable_fraction": stable, "mean_translation": 0.002},
+                        "pybullet": {"stable_fraction": stable}}}
+
+
+def _records() -> list[dict]:
+    return [
+        {"track": "rgbd_masks", "seed": 1, "methods": {
+            "cast-sim": _method(0.004, 10.0, 1.0, 0.001), "naive": _method(0.01, 1.0, 0.5, 0.0),
+            "simulation-only": {"error": "ValueError: boom\nmore"}}},
+        {"track": "rgbd_masks", "seed": 2, "methods": {
+            "cast-sim": _method(0.002, 30.0, 0.5, 0.003), "naive": _method(0.02, 2.0, 0.5, 0.0),
+            "simulation-only": _method(0.03, 3.0, 1.0, 0.0)}},
+    ]
+
+
+def test_summarise_means_medians_and_maxima() -> None:
+    rows = {r["method"]: r for r in summarise(_records())}
+    cs = rows["cast-sim"]
+    assert cs["scenes"] == 2 and cs["failed"] == 0
+    assert cs["scene_chamfer_mm"] == pytest.approx(3.0)
+    assert cs["found"] == pytest.approx(0.75)
+    assert cs["penetration_mm"] == pytest.approx(3.0)  # the worst scene
+    assert cs["mean_penetration_mm"] == pytest.approx(2.0)
+    assert cs["stable_mujoco"] == pytest.approx(0.75)
+    assert cs["time_s"] == pytest.approx(20.0)  # median of 10 and 30
+    assert cs["peak_rss_mb"] == pytest.approx(3000.0)
+    so = rows["simulation-only"]
+    assert so["failed"] == 1 and so["errors"] == ["ValueError: boom"]
+    md = markdown(list(rows.values()))
+    lines = md.splitlines()
+    assert lines[0].startswith("| track | method | ok/scenes | Chamfer mm")
+    assert "| rgbd_masks | simulation-only | 1/2 |" in md
+    assert "- rgbd_masks / simulation-only: ValueError: boom" in md
+
+
+def test_throughput_and_decompose_tables() -> None:
+    rows = [{"name": "a", "status": "done", "error": ""}, {"name": "b", "status": "failed", "error": "bad depth"},
+            {"name": "c", "status": "done", "error": ""}]
+    entry = batch_entry(BatchResult(rows=rows, seconds=60.0, scenes_per_minute=2.0, failures=1), "local pool", "cold")
+    assert entry["done"] == 2 and entry["failed"] == 1 and entry["skipped"] == 0
+    assert entry["scenes_per_minute"] == 2.0 and entry["errors"] == ["bad depth"]
+    resumed = batch_entry(BatchResult(rows=[{**r, "status": "skipped"} for r in rows[:1]], seconds=0.5,
+                                      scenes_per_minute=0.0, failures=0), "local pool", "resumed")
+    assert resumed["scenes_per_minute"] is None and resumed["skipped"] == 1
+    ray = {"engine": "local Ray", "run": "cold", "error": "ray is not installed"}
+    md = throughput_markdown({"scenes": 3, "jobs": 2, "rows": [entry, resumed, ray]})
+    assert "| local pool | cold | 2/3 | 0 | 1 | 60.0 | 2.00 |" in md
+    assert "| local pool | resumed | 0/1 | 1 | 0 | 0.5 | - |" in md
+    assert "- local Ray: ray is not installed" in md
+    dec = {"meshes": ["mug_0", "bowl_1"], "jobs": 2, "ratio": 0.25, "tools": {
+        "cast-sim": {"seconds": 5.0, "hulls": 7, "outside_3mm": 0.012,
+                     "per_mesh": [{"mesh": "mug_0", "hulls": 5}, {"mesh": "bowl_1", "hulls": 2}]},
+        "obj2mjcf": {"error": "obj2mjcf is not installed"}}}
+    md = decompose_markdown(dec)
+    assert "ratio cast-sim / obj2mjcf = 0.25" in md
+    assert "| cast-sim | 5.0 | 7 | 5 2 | 1.2 % |" in md and "- obj2mjcf: obj2mjcf is not installed" in md
+
+
+def test_render_markdown_and_readme_update(tmp_path: Path) -> None:
+    result = {"command": "make bench QUICK=1", "scenes_per_track": 2, "jobs": 2, "wall_s": 100.0,
+              "scenes_wall_s": 80.0, "machine": {"cores": 2, "cpu": "Test CPU"}, "commit": "abc123",
+              "summary": summarise(_records()),
+              "throughput": {"scenes": 1, "jobs": 2, "rows": [{"engine": "local Ray", "run": "cold", "error": "x"}]}}
+    md = render_markdown(result)
+    assert md.startswith("Command: `make bench QUICK=1` (2 scenes per track, 2 jobs; 100 s")
+    assert "Test CPU" in md and "Batch throughput" in md
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "latest.md").write_text(md)
+    (results / "latest.json").write_text(json.dumps(result))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# cast-sim\n\n## Benchmark\n\n{START}\nold table\n{END}\n\n## Licence\n")
+    assert update(readme, results)
+    text = readme.read_text()
+    inside = text.split(START)[1].split(END)[0]
+    assert "old table" not in text
+    assert "Produced by `make bench QUICK=1`" in inside
+    assert md.rstrip() in inside  # verbatim
+    assert text.startswith("# cast-sim\n\n## Benchmark\n\n") and text.endswith(f"{END}\n\n## Licence\n")
+    assert not update(readme, results)  # idempotent
+    with pytest.raises(MarkerError):
+        replace_section("no markers here", "x")
+    with pytest.raises(MarkerError):
+        replace_section(f"{END}\n{START}\n", "x")
+
+
+def test_run_jobs_records_results_and_dead_children(tmp_path: Path) -> None:
+    # Builtins as job functions: picklable by reference, nothing to import in the child.
+    jobs = [("ok", dict, ([("value", 7)],)), ("dies", os._exit, (3,))]
+    seen = []
+    out = run_jobs(jobs, 2, tmp_path, on_done=lambda key, rec: seen.append(key))
+    assert out["ok"] == {"value": 7}
+    assert out["dies"] == {"error": "child process died (exit code 3)"}
+    assert sorted(seen) == ["dies", "ok"]
+
+
+def test_outside_share_of_hulls() -> None:
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    assert outside_share(box, [box.convex_hull]) == pytest.approx(0.0, abs=1e-3)
+    # A hull 1 cm larger all round lies entirely more than 3 mm outside.
+    assert outside_share(box, [trimesh.creation.box((0.12, 0.12, 0.12))]) == pytest.approx(1.0)
+    # An L-shaped mesh covered by one box hull: only the filled-in notch sticks out.
+    ell = trimesh.boolean.union([trimesh.creation.box((0.1, 0.1, 0.02)).apply_translation((0, 0, 0.01)),
+                                 trimesh.creation.box((0.02, 0.1, 0.1)).apply_translation((-0.04, 0, 0.05))],
+                                engine="manifold")
+    share = outside_share(ell, [ell.convex_hull])
+    assert 0.05 < share < 0.6
