@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create .venv and install cast-sim with its test extras; install the Debian
+# Create .venv and install cast-sim with the extras the test suite exercises (dev, batch:
+# Ray, learned: transformers); install the Debian
 # libraries open3d and MuJoCo's offscreen rendering need when missing (as root).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,5 +25,5 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 # torch is pinned in pyproject (torch==2.13.0): pip takes the local CPU wheel.
-.venv/bin/python -m pip install -q -e ".[dev]"
+.venv/bin/python -m pip install -q -e ".[dev,batch,learned]"
 touch .venv/.installed

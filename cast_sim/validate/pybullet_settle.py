@@ -30,21 +30,24 @@ def _rigid(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
 
 
 def _import_pybullet():
-    """Import pybullet without its "build time" banner (printed on the C stdout)."""
+    """Import pybullet without its "build time" banner (printed by its C code on stderr)."""
     import os
     import sys
 
     if "pybullet" in sys.modules:
         return sys.modules["pybullet"]
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
     try:
         with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 1)
+            for fd in saved:
+                os.dup2(devnull.fileno(), fd)
             import pybullet
     finally:
-        os.dup2(saved, 1)
-        os.close(saved)
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
     return pybullet
 
 
