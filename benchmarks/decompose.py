@@ -35,6 +35,8 @@ CONCAVE = ("mug", "bowl", "bracket")
 """Builders of the compared meshes, cycled over."""
 OUTSIDE_TOL = 0.003
 """Hull surface farther than this outside the mesh counts as not hugging it, metres."""
+OBJ2MJCF_TIMEOUT_S = 1800.0
+"""obj2mjcf's run is abandoned (and reported) after this long."""
 
 
 def concave_meshes(count: int, folder: Path, seed: int = 0) -> list[Path]:
@@ -113,10 +115,16 @@ def compare_decompose(work: Path, count: int = 6, jobs: int | None = None) -> di
     tools: dict[str, dict[str, Any]] = {}
 
     out = work / "cast-sim"
+    lines: list[str] = []
     t0 = time.perf_counter()
-    decompose_files(meshes, out, ExportOptions(jobs=jobs, cache_dir=work / "coacd-cache"))
+    decompose_files(meshes, out, ExportOptions(jobs=jobs, cache_dir=work / "coacd-cache"), progress=lines.append)
     seconds = time.perf_counter() - t0
     per_mesh = _quality(meshes, {p.stem: list((out / p.stem).glob("collision_*.obj")) for p in meshes})
+    for row in per_mesh:
+        said = [ln for ln in lines if ln.startswith(f"{row['mesh']}:")]
+        row["log"] = said[0] if said else ""
+        # A finished mesh reports its part count; anything else is the hull fallback's warning.
+        row["fallback"] = not (said and "part(s)" in said[0])
     tools["cast-sim"] = {"seconds": seconds, "command": f"decompose_files(jobs={jobs}, cold cache)",
                          **_totals(per_mesh), "per_mesh": per_mesh}
 
@@ -131,9 +139,14 @@ def compare_decompose(work: Path, count: int = 6, jobs: int | None = None) -> di
             shutil.copyfile(p, folder / p.name)
         cmd = [exe, "--obj-dir", str(folder), "--decompose", "--save-mjcf", "--overwrite"]
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=OBJ2MJCF_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc = None
         seconds = time.perf_counter() - t0
-        if proc.returncode != 0:
+        if proc is None:
+            tools["obj2mjcf"] = {"error": f"obj2mjcf did not finish in {OBJ2MJCF_TIMEOUT_S:.0f} s"}
+        elif proc.returncode != 0:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
             tools["obj2mjcf"] = {"error": f"obj2mjcf exited with {proc.returncode}: {tail[0][:300]}"}
         else:
@@ -151,6 +164,7 @@ def compare_decompose(work: Path, count: int = 6, jobs: int | None = None) -> di
 def _totals(per_mesh: list[dict[str, Any]]) -> dict[str, Any]:
     shares = [r["outside_3mm"] for r in per_mesh if r["outside_3mm"] is not None]
     return {"hulls": int(sum(r["hulls"] for r in per_mesh)),
+            "fallbacks": sum(1 for r in per_mesh if r.get("fallback")),
             "outside_3mm": float(np.mean(shares)) if shares else None}
 
 
@@ -158,10 +172,11 @@ def decompose_markdown(section: dict[str, Any]) -> str:
     """The decompose comparison table in Markdown."""
     n = len(section["meshes"])
     ratio = section.get("ratio")
-    lines = [f"`cast-sim decompose` vs obj2mjcf ({n} concave meshes: {', '.join(section['meshes'])}; "
+    lines = [f"`cast_sim.export.decompose_files` vs obj2mjcf ({n} concave meshes: {', '.join(section['meshes'])}; "
              f"cast-sim with {section['jobs']} workers, cold cache"
              + (f"; time ratio cast-sim / obj2mjcf = {ratio:.2f}" if ratio is not None else "") + "):", "",
-             "| tool | seconds | hulls | hulls per mesh | hull surface > 3 mm outside |", "|---|---|---|---|---|"]
+             "| tool | seconds | hulls | hulls per mesh | hull fallbacks | hull surface > 3 mm outside |",
+             "|---|---|---|---|---|---|"]
     notes = []
     for name, t in section["tools"].items():
         if "error" in t:
@@ -171,7 +186,9 @@ def decompose_markdown(section: dict[str, Any]) -> str:
         label = f"{name} {t['version']}" if t.get("version") else name
         per = " ".join(str(r["hulls"]) for r in t["per_mesh"])
         share = "-" if t["outside_3mm"] is None else f"{100 * t['outside_3mm']:.1f} %"
-        lines.append(f"| {label} | {t['seconds']:.1f} | {t['hulls']} | {per} | {share} |")
+        fallbacks = str(t["fallbacks"]) if "fallbacks" in t else "-"
+        lines.append(f"| {label} | {t['seconds']:.1f} | {t['hulls']} | {per} | {fallbacks} | {share} |")
+        notes += [f"- {name} {r['mesh']}: {r['log']}" for r in t["per_mesh"] if r.get("fallback")]
     return "\n".join(lines + (["", *notes] if notes else [])) + "\n"
 
 

@@ -93,6 +93,10 @@ def throughput(seeds: list[int], work: Path, jobs: int | None = None) -> dict[st
             "rows": rows}
 
 
+def _seconds(s: float) -> str:
+    return f"{s:.2f}" if s < 10 else f"{s:.1f}"
+
+
 def throughput_markdown(section: dict[str, Any]) -> str:
     """The throughput table in Markdown."""
     title = (f"Batch throughput ({section['scenes']} small scenes, {section['jobs']} at once, "
@@ -107,7 +111,7 @@ def throughput_markdown(section: dict[str, Any]) -> str:
             continue
         spm = "-" if r["scenes_per_minute"] is None else f"{r['scenes_per_minute']:.2f}"
         lines.append(f"| {r['engine']} | {r['run']} | {r['done']}/{r['scenes']} | {r['skipped']} | "
-                     f"{r['failed']} | {r['seconds']:.1f} | {spm} |")
+                     f"{r['failed']} | {_seconds(r['seconds'])} | {spm} |")
         errors += [f"- {r['engine']} ({r['run']}): {e}" for e in r["errors"]]
     return "\n".join(lines + (["", "Failures:", *errors] if errors else [])) + "\n"
 

@@ -72,15 +72,17 @@ def test_throughput_and_decompose_tables() -> None:
     ray = {"engine": "local Ray", "run": "cold", "error": "ray is not installed"}
     md = throughput_markdown({"scenes": 3, "jobs": 2, "rows": [entry, resumed, ray]})
     assert "| local pool | cold | 2/3 | 0 | 1 | 60.0 | 2.00 |" in md
-    assert "| local pool | resumed | 0/1 | 1 | 0 | 0.5 | - |" in md
+    assert "| local pool | resumed | 0/1 | 1 | 0 | 0.50 | - |" in md
     assert "- local Ray: ray is not installed" in md
     dec = {"meshes": ["mug_0", "bowl_1"], "jobs": 2, "ratio": 0.25, "tools": {
-        "cast-sim": {"seconds": 5.0, "hulls": 7, "outside_3mm": 0.012,
-                     "per_mesh": [{"mesh": "mug_0", "hulls": 5}, {"mesh": "bowl_1", "hulls": 2}]},
+        "cast-sim": {"seconds": 5.0, "hulls": 7, "fallbacks": 1, "outside_3mm": 0.012,
+                     "per_mesh": [{"mesh": "mug_0", "hulls": 5, "fallback": False},
+                                  {"mesh": "bowl_1", "hulls": 2, "fallback": True, "log": "bowl_1: CoACD timeout"}]},
         "obj2mjcf": {"error": "obj2mjcf is not installed"}}}
     md = decompose_markdown(dec)
     assert "ratio cast-sim / obj2mjcf = 0.25" in md
-    assert "| cast-sim | 5.0 | 7 | 5 2 | 1.2 % |" in md and "- obj2mjcf: obj2mjcf is not installed" in md
+    assert "| cast-sim | 5.0 | 7 | 5 2 | 1 | 1.2 % |" in md and "- obj2mjcf: obj2mjcf is not installed" in md
+    assert "- cast-sim bowl_1: bowl_1: CoACD timeout" in md
 
 
 def test_render_markdown_and_readme_update(tmp_path: Path) -> None:
