@@ -325,6 +325,38 @@ class _Body:
         return float(np.degrees(np.arctan2(s, c)))
 
 
+class _Adam:
+    """Adam (Kingma & Ba) with an exponentially decaying step size, over a few tensors.
+
+    ``torch.optim.Adam`` would do, but its first construction imports ``torch._dynamo``,
+    which costs seconds (more than the whole correction) on a loaded machine.
+    """
+
+    def __init__(self, params: list[torch.Tensor], lr: float, decay: float,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        self.params, self.lr, self.decay, self.betas, self.eps = params, lr, decay, betas, eps
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.steps = 0
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        b1, b2 = self.betas
+        self.steps += 1
+        c1, c2 = 1.0 - b1**self.steps, 1.0 - b2**self.steps
+        for p, m, v in zip(self.params, self.m, self.v):
+            if p.grad is None:
+                continue
+            m.mul_(b1).add_(p.grad, alpha=1.0 - b1)
+            v.mul_(b2).addcmul_(p.grad, p.grad, value=1.0 - b2)
+            p.sub_(self.lr * (m / c1) / ((v / c2).sqrt() + self.eps))
+        self.lr *= self.decay
+
+
 def _penetration(d: torch.Tensor) -> torch.Tensor:
     depth = torch.relu(-d)
     count = (d < 0).sum().clamp(min=1)
@@ -404,9 +436,8 @@ def optimize_poses(
         for n in movers:
             bodies[n].params = torch.zeros(6, dtype=torch.float64, requires_grad=True)
         params = [bodies[n].params for n in movers]
-        opt = torch.optim.Adam(params, lr=options.lr)
         decay = options.lr_final ** (1.0 / max(options.iterations - 1, 1))
-        sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=decay)
+        opt = _Adam(params, lr=options.lr, decay=decay)
         history: list[float] = []
         best = (float("inf"), [p.detach().clone() for p in params])
         it = 0
@@ -426,7 +457,6 @@ def optimize_poses(
             if value < best[0]:
                 best = (value, [p.detach().clone() for p in params])
             opt.step()
-            sched.step()
             history.append(value)
             if len(history) > options.patience and history[-options.patience - 1] - min(
                 history[-options.patience :]

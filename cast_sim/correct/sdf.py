@@ -68,6 +68,9 @@ class MeshSDF:
             )
             counts = np.array([len(p.faces) for p in parts])
             self._part_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            self._face_part = np.repeat(np.arange(len(parts)), counts)
+            allv = np.concatenate([p.vertices for p in parts])
+            self._lo, self._hi = allv.min(0) - 1e-9, allv.max(0) + 1e-9
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances and their gradients (outward unit normals) at ``points``.
@@ -105,20 +108,22 @@ class MeshSDF:
             best_d = np.where(better, d, best_d)
             best_g = np.where(better[:, None], g, best_g)
         if self.convex:
-            values = p @ self._plane_n.T - self._plane_d  # N x F face-plane distances
-            part_max = np.maximum.reduceat(values, self._part_start, axis=1)
-            part = np.argmin(part_max, axis=1)
-            inner = part_max[np.arange(len(p)), part]
-            inside = inner < 0.0
-            if inside.any():
-                rows = np.nonzero(inside)[0]
-                starts = self._part_start[part[rows]]
-                stops = np.append(self._part_start[1:], values.shape[1])[part[rows]]
-                face = np.array(
-                    [s + np.argmax(values[r, s:e]) for r, s, e in zip(rows, starts, stops)]
-                )
-                best_d[rows] = inner[rows]
-                best_g[rows] = self._plane_n[face]
+            # Only points inside the parts' bounding box can be inside a part.
+            cand = np.nonzero(np.all((p >= self._lo) & (p <= self._hi), axis=1))[0]
+            if len(cand):
+                values = p[cand] @ self._plane_n.T - self._plane_d  # face-plane distances
+                part_max = np.maximum.reduceat(values, self._part_start, axis=1)
+                part = np.argmin(part_max, axis=1)
+                inner = part_max[np.arange(len(cand)), part]
+                inside = inner < 0.0
+                if inside.any():
+                    sub = values[inside]
+                    # The deepest point's gradient is its nearest face of the part it is in.
+                    sub[self._face_part[None, :] != part[inside][:, None]] = -np.inf
+                    face = np.argmax(sub, axis=1)
+                    rows = cand[inside]
+                    best_d[rows] = inner[inside]
+                    best_g[rows] = self._plane_n[face]
         return best_d, best_g
 
     def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
