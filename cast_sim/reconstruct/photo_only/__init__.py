@@ -54,6 +54,11 @@ class PhotoOnlyOptions:
     default_pitch_deg: float = DEFAULT_PITCH_DEG
     """Camera pitch (optical axis below the horizontal) assumed when no vanishing line
     or vertical vanishing point is found."""
+    min_height: float = 0.008
+    """No object comes out lower than this, metres (a saucer, a plate, a closed book)."""
+    min_height_ratio: float = 0.08
+    """Nor lower than this fraction of its footprint's largest extent: a flared rim
+    overhangs its foot and collapses the measured height of a plate to ~0."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +103,9 @@ def _check(photo: np.ndarray, options: PhotoOnlyOptions) -> None:
     for key, size in options.object_sizes.items():
         if not size > 0:
             raise InputError(None, f"--object-size {key}={size}: the size must be positive metres")
+    if options.min_height < 0 or options.min_height_ratio < 0:
+        raise InputError(None, f"min_height ({options.min_height}) and min_height_ratio "
+                               f"({options.min_height_ratio}) must be >= 0")
     if options.fov_deg is not None and not 1.0 < options.fov_deg < 179.0:
         raise InputError(None, f"--fov must be between 1 and 179 degrees, got {options.fov_deg}")
 
@@ -169,7 +177,8 @@ def estimate_from_photo(
 
     height, height_source = options.camera_height, (
         "default" if options.camera_height == PhotoOnlyOptions.camera_height else "option")
-    geo = synthesise_depth(seg.masks, seg.support, K, n_up, height)
+    geo = synthesise_depth(seg.masks, seg.support, K, n_up, height, options.min_height,
+                           options.min_height_ratio)
     if options.object_sizes:
         names = {str(o.mask_id): o for o in geo.objects}
         for mid, label in (labels or {}).items():
@@ -183,7 +192,8 @@ def estimate_from_photo(
             # Everything in single-view metrology scales with the camera height.
             height = height * options.object_sizes[key] / names[key].height
             height_source = f"object_size:{key}"
-            geo = synthesise_depth(seg.masks, seg.support, K, n_up, height)
+            geo = synthesise_depth(seg.masks, seg.support, K, n_up, height, options.min_height,
+                           options.min_height_ratio)
     warnings.extend(geo.warnings)
 
     fov = float(np.degrees(2 * np.arctan(w / 2.0 / fx)))
@@ -202,6 +212,7 @@ def estimate_from_photo(
         "segmentation": "classical_graph_based" if seg.textured else "classical_colour_model",
         "objects": [
             {"mask_id": o.mask_id, "shape_prior": o.shape, "height_m": float(o.height),
+             "height_source": "plausible_minimum" if o.height_clamped else "measured",
              "stands_on": o.supported_by, "contact_columns": o.contact_points}
             for o in geo.objects
         ],

@@ -37,6 +37,7 @@ class ObjectEstimate:
         height: Height of the object above ``base_z``, metres.
         supported_by: Mask id of the object it stands on, 0 for the support plane.
         contact_points: Number of columns whose lowest pixel met the surface below.
+        height_clamped: The measured height was below the plausible minimum and raised to it.
     """
 
     mask_id: int
@@ -46,6 +47,7 @@ class ObjectEstimate:
     height: float
     supported_by: int
     contact_points: int
+    height_clamped: bool = False
 
 
 @dataclass(frozen=True)
@@ -243,7 +245,8 @@ def _solve_height(shape: str, footprint: np.ndarray, base_z: float, top_row: flo
 
 
 def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # noqa: N803
-                     n_up: np.ndarray, camera_height: float) -> Metrology:
+                     n_up: np.ndarray, camera_height: float, min_height: float = 0.008,
+                     min_height_ratio: float = 0.08) -> Metrology:
     """Synthetic metric depth of the support plane and of every object's front surface.
 
     Args:
@@ -252,6 +255,8 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
         K: 3x3 intrinsics.
         n_up: Unit up normal of the support plane in the camera frame.
         camera_height: Camera height above the support plane, metres.
+        min_height: No object comes out lower than this, metres.
+        min_height_ratio: Nor lower than this fraction of its footprint's extent.
 
     Returns:
         The :class:`Metrology`.
@@ -287,14 +292,15 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
             if parent and parent not in done and parent in pending:
                 continue  # its supporter first
             est = _estimate_object(i, masks == i, masks, *info[i], parent if parent in done else 0, done,
-                                   K, cam_from_plane, plane_from_cam, camera_height, warnings)
+                                   K, cam_from_plane, plane_from_cam, camera_height, warnings,
+                                   min_height, min_height_ratio)
             if est is not None:
                 done[i] = est
             progressed.append(i)
         if not progressed:  # a cycle of "stands on": break it by putting the first on the table
             i = pending[0]
             est = _estimate_object(i, masks == i, masks, *info[i], 0, done, K, cam_from_plane,
-                                   plane_from_cam, camera_height, warnings)
+                                   plane_from_cam, camera_height, warnings, min_height, min_height_ratio)
             if est is not None:
                 done[i] = est
             progressed.append(i)
@@ -337,12 +343,21 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
 def _estimate_object(mask_id: int, m: np.ndarray, masks_all: np.ndarray, cols: np.ndarray, rows: np.ndarray,
                      below: np.ndarray, parent: int, done: dict[int, ObjectEstimate],
                      K: np.ndarray, cam_from_plane: np.ndarray, plane_from_cam: np.ndarray,  # noqa: N803
-                     camera_height: float, warnings: list[str]) -> ObjectEstimate | None:
+                     camera_height: float, warnings: list[str], min_height: float,
+                     min_height_ratio: float) -> ObjectEstimate | None:
     origin = plane_from_cam[:3, 3]
     base_z = done[parent].base_z + done[parent].height if parent else 0.0
     sel = below == parent
     if sel.sum() < 3:
         sel = below >= 0
+    if sel.sum() < 3 and not parent and len(cols) >= 3:
+        # Nothing recognisable below it (a dark shadow of another colour, glare): its lowest
+        # pixels are still the best guess of where it stands.
+        msg = (f"photo-only: object {mask_id} shows no clear contact with the support; "
+               "assuming its lowest pixels touch the table")
+        log.warning(msg)
+        warnings.append(msg)
+        sel = np.ones(len(cols), bool)
     if sel.sum() < 3:
         return None
     if not parent and (below > 0).sum() > sel.sum():
@@ -355,7 +370,10 @@ def _estimate_object(mask_id: int, m: np.ndarray, masks_all: np.ndarray, cols: n
         # Standing on it, or only hidden behind it? On it, the contacts fall inside its footprint.
         outline = done[parent].footprint
         c = outline.mean(0)
-        grown = c + (outline - c) * 1.15
+        # A parent's footprint from one view is rough (a box seen at a corner): the more of
+        # the child's bottom rests on the parent's pixels, the more slack it gets.
+        on_parent = float((below == parent).mean())
+        grown = c + (outline - c) * (1.15 if on_parent < 0.8 else 1.6)
         ok = np.isfinite(t)
         inside = points_in_poly(pts[ok, :2], grown) if ok.any() else np.zeros(0, bool)
         if not len(inside) or inside.mean() < 0.5:
@@ -379,5 +397,31 @@ def _estimate_object(mask_id: int, m: np.ndarray, masks_all: np.ndarray, cols: n
         log.warning(msg)
         warnings.append(msg)
     height = _solve_height(shape, outline, base_z, top, K, cam_from_plane, camera_height)
+    floor = plausible_min_height(outline, min_height, min_height_ratio)
+    clamped = height < floor
+    if clamped:
+        # A flared rim (a plate, a bowl) overhangs its foot: the lowest silhouette pixel is the
+        # rim, so the footprint lands too far back and the solved height collapses to ~0.
+        msg = (f"photo-only: object {mask_id} measured {height * 1000:.1f} mm tall; "
+               f"raised to the plausible minimum {floor * 1000:.1f} mm for its footprint")
+        log.warning(msg)
+        warnings.append(msg)
+        height = floor
     return ObjectEstimate(mask_id=mask_id, shape=shape, footprint=outline, base_z=base_z,
-                          height=max(height, 1e-3), supported_by=parent, contact_points=int(ok.sum()))
+                          height=height, supported_by=parent, contact_points=int(ok.sum()),
+                          height_clamped=clamped)
+
+
+def plausible_min_height(footprint: np.ndarray, min_height: float, min_height_ratio: float) -> float:
+    """The smallest height a solid standing on ``footprint`` is given, metres.
+
+    Args:
+        footprint: K x 2 outline (metres).
+        min_height: Absolute floor, metres.
+        min_height_ratio: Floor as a fraction of the footprint's largest extent.
+
+    Returns:
+        ``max(min_height, min_height_ratio * extent)``.
+    """
+    extent = float(np.ptp(footprint, axis=0).max()) if len(footprint) else 0.0
+    return max(min_height, min_height_ratio * extent)

@@ -158,16 +158,34 @@ def _support_model(feat: np.ndarray, seed: np.ndarray, rng: np.random.Generator,
     return gmm, ll, thr
 
 
-def _shadow_highlight(support: np.ndarray, chroma: np.ndarray, intensity: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels with the support's chromaticity that are darker (shadow) or brighter (highlight)."""
+def _shadow_highlight(support: np.ndarray, chroma: np.ndarray, intensity: np.ndarray, seed: int = 0,
+                      clusters: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels with the support's chromaticity that are darker (shadow) or brighter (highlight).
+
+    A textured support (a two-colour checker, wood grain) has several chromaticities: each
+    pixel is compared with the nearest of a few k-means centres of the support's own
+    chromaticity, and its intensity with that centre's median intensity.
+    """
     if not support.any():
         z = np.zeros(support.shape, bool)
         return z, z
-    ref_c = np.median(chroma[support], axis=0)
-    ref_i = float(np.median(intensity[support]))
-    same = np.linalg.norm(chroma - ref_c, axis=-1) < _SHADOW_CHROMA
-    ratio = intensity / max(ref_i, 1.0)
+    rng = np.random.default_rng(seed)
+    idx = _sample(support, rng)
+    c_s = chroma.reshape(-1, 2)[idx].astype(np.float32)
+    i_s = intensity.reshape(-1)[idx]
+    k = clusters if len(idx) >= 50 * clusters else 1
+    cv2.setRNGSeed(seed)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-4)
+    _, lab, centres = cv2.kmeans(c_s, k, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+    share = np.bincount(lab.ravel(), minlength=k) / len(lab)
+    # Only a real colour of the support counts: a small cluster is object fringe or noise.
+    keep = share >= 0.15
+    centres = centres[keep]
+    ref_i = np.array([np.median(i_s[lab.ravel() == j]) for j in np.flatnonzero(keep)])
+    dist = np.linalg.norm(chroma[..., None, :] - centres[None, None], axis=-1)  # H x W x k
+    near = np.argmin(dist, axis=-1)
+    same = np.take_along_axis(dist, near[..., None], -1)[..., 0] < _SHADOW_CHROMA
+    ratio = intensity / np.maximum(ref_i[near], 1.0)
     return same & (ratio > 0.3) & (ratio < 0.9), same & (ratio > 1.1) & (ratio < 1.8)
 
 
@@ -346,7 +364,7 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
     lab, _ = ndimage.label(~cand)
     touching = np.unique(lab[seed_mask & ~cand])
     support = np.isin(lab, touching[touching > 0])
-    shadow, highlight = _shadow_highlight(support, chroma, intensity)
+    shadow, highlight = _shadow_highlight(support, chroma, intensity, seed)
     # Shadows go pixel by pixel (they hug the object); a highlight only as a whole region,
     # since a white object's lit top looks like a highlight on a beige table pixel by pixel.
     cand &= ~shadow
@@ -380,5 +398,10 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
     masks = np.zeros((h, w), np.uint16)
     for k, m in enumerate(objects, 1):
         masks[m & (masks == 0)] = k
-    support = support & (masks == 0)
+    # A shadow lies on the support: its pixels are where objects meet the surface (contacts)
+    # and get the surface's depth.
+    # GrabCut pulls an object's mask back onto its true edge, leaving the band that the
+    # blur and texture window made "unlike the support" in between: that band is support.
+    support = support | (shadow & ~cand)
+    support = (cv2.dilate(support.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0) & (masks == 0)
     return Segmentation(masks=masks, support=support, textured=textured, warnings=tuple(warnings))
