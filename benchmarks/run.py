@@ -70,11 +70,13 @@ def _run_cast_sim(folder: Path, out: Path, track: str) -> dict[str, Any]:
     from cast_sim.api import export_photo
     from cast_sim.export import ExportOptions
 
-    kwargs: dict[str, Any] = {"intrinsics": folder / "intrinsics.json", "labels": folder / "labels.json"}
+    kwargs: dict[str, Any] = {"intrinsics": folder / "intrinsics.json"}
     if track in ("rgbd_masks", "rgbd", "noisy"):
         kwargs["depth"] = folder / "depth.png"
     if track in ("rgbd_masks", "noisy"):
+        # Labels name mask ids: they only come with the masks (cast-sim rejects them alone).
         kwargs["masks"] = folder / "masks.png"
+        kwargs["labels"] = folder / "labels.json"
     # One CoACD worker: the harness already runs one scene per core. A cache of its own
     # per scene, so every run is measured cold whatever the user's cache holds.
     options = ExportOptions(jobs=1, cache_dir=out.parent / "coacd-cache")
