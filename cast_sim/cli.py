@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import re
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -203,10 +204,96 @@ CamHeightOpt = Annotated[float | None, typer.Option("--camera-height", help="Pho
 ObjSizeOpt = Annotated[list[str] | None, typer.Option("--object-size", help="Photo only: NAME=METRES, a known object height.")]
 
 
-def _reconstruct_options(seed: int, camera_height: float | None, object_size: list[str] | None):
+DepthModelOpt = Annotated[str | None, typer.Option("--depth-model", help="Learned depth weights (folder or Hugging Face id in the cache) used when no --depth is given.")]
+SegModelOpt = Annotated[str | None, typer.Option("--segment-model", help="Open-vocabulary detector weights (OWLv2, GroundingDINO, Florence-2) used when no --masks are given.")]
+SegMasksOpt = Annotated[str, typer.Option("--segment-masks", help="SAM / SAM2 weights that turn the detector's boxes into masks.")]
+PromptOpt = Annotated[str | None, typer.Option("--prompt", help='Objects to detect, comma separated: "mug, plate".')]
+BoxThresholdOpt = Annotated[float, typer.Option("--box-threshold", help="Minimum detector score.")]
+VlmUrlOpt = Annotated[str | None, typer.Option("--vlm-url", help="OpenAI-compatible API base URL (.../v1) for the VLM relation graph.")]
+VlmModelOpt = Annotated[str | None, typer.Option("--vlm-model", help="Model name sent to --vlm-url.")]
+VlmSamplesOpt = Annotated[int, typer.Option("--vlm-samples", help="VLM ensemble size (majority vote).")]
+VlmTimeoutOpt = Annotated[float, typer.Option("--vlm-timeout", help="Timeout of one VLM request, s.")]
+VlmFilterOpt = Annotated[bool, typer.Option("--vlm-filter", help="Ask the VLM which segmented detections are real objects; drop the rest.")]
+GeneratorOpt = Annotated[str | None, typer.Option("--generator", help="Object generator plugin (triposr, trellis, sf3d, sam3d, or an entry point of cast_sim.generators) replacing shape completion.")]
+
+DEFAULT_SEGMENTER = "facebook/sam-vit-base"
+
+_HF_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[\w.-]+")
+
+
+def _model_ref(value: str, option: str) -> str:
+    """A weights folder (made absolute) or a Hugging Face id, else a one-line InputError."""
+    path = Path(value).expanduser()
+    if path.exists():
+        return str(path.resolve())
+    if _HF_ID.fullmatch(value) and not value.startswith("."):
+        return value
+    raise InputError(None, f"{option} {value!r}: expected an existing weights folder or a Hugging Face "
+                           "model id (org/name, loaded from the cache)")
+
+
+@dataclass(frozen=True)
+class LearnedArgs:
+    """The learned-backend options of export, reconstruct and batch, as given."""
+
+    depth_model: str | None = None
+    segment_model: str | None = None
+    segment_masks: str = DEFAULT_SEGMENTER
+    prompt: str | None = None
+    box_threshold: float = 0.2
+    vlm_url: str | None = None
+    vlm_model: str | None = None
+    vlm_samples: int = 5
+    vlm_timeout: float = 30.0
+    vlm_filter: bool = False
+    generator: str | None = None
+
+    def vlm(self, seed: int):
+        """The VlmOptions, or None without --vlm-url."""
+        if self.vlm_url is None:
+            if self.vlm_model is not None or self.vlm_filter:
+                raise InputError(None, "--vlm-model and --vlm-filter need --vlm-url")
+            return None
+        if not re.match(r"https?://", self.vlm_url):
+            raise InputError(None, f"--vlm-url {self.vlm_url!r}: expected an http:// or https:// URL")
+        if not self.vlm_model:
+            raise InputError(None, "--vlm-url needs --vlm-model (the model name the server serves)")
+        if self.vlm_samples < 1:
+            raise InputError(None, f"--vlm-samples {self.vlm_samples}: expected at least 1 (5 recommended)")
+        if self.vlm_timeout <= 0:
+            raise InputError(None, f"--vlm-timeout {self.vlm_timeout}: expected seconds > 0")
+        from cast_sim.backends.vlm import VlmOptions
+
+        return VlmOptions(url=self.vlm_url, model=self.vlm_model, samples=self.vlm_samples,
+                          timeout_s=self.vlm_timeout, seed=seed)
+
+
+def _reconstruct_options(seed: int, camera_height: float | None, object_size: list[str] | None,
+                         learned: LearnedArgs = LearnedArgs()):
     from cast_sim.reconstruct import ReconstructOptions
 
     opts = ReconstructOptions()
+    if learned.depth_model is not None:
+        from cast_sim.backends.depth import DepthOptions
+
+        opts = replace(opts, depth_model=_model_ref(learned.depth_model, "--depth-model"),
+                       depth=DepthOptions(camera_height=camera_height))
+    if learned.segment_model is not None:
+        from cast_sim.backends.segment import SegmentModelOptions
+
+        prompt = tuple(p.strip() for p in (learned.prompt or "").split(",") if p.strip())
+        if not 0.0 < learned.box_threshold < 1.0:
+            raise InputError(None, f"--box-threshold {learned.box_threshold}: expected a score in (0, 1)")
+        opts = replace(opts, segment_model=SegmentModelOptions(
+            detector=_model_ref(learned.segment_model, "--segment-model"),
+            segmenter=_model_ref(learned.segment_masks, "--segment-masks"),
+            prompt=prompt, box_threshold=learned.box_threshold))
+    elif learned.prompt is not None:
+        raise InputError(None, "--prompt needs --segment-model (the open-vocabulary detector)")
+    if learned.vlm_filter:
+        opts = replace(opts, vlm_filter=learned.vlm(seed))
+    else:
+        learned.vlm(seed)  # check the VLM options early
     opts = replace(
         opts,
         plane=replace(opts.plane, seed=seed),
@@ -239,7 +326,7 @@ def _pipeline_options(
     *, format: str, engine: str, jobs: int, seed: int, coacd_threshold: float, max_hulls: int,
     density: float | None, friction: float, seconds: float, relations: Path | None,
     no_validate: bool, rerun: Path | None, camera_height: float | None,
-    object_size: list[str] | None,
+    object_size: list[str] | None, learned: LearnedArgs = LearnedArgs(),
 ) -> _PipelineOptions:
     """Check the shared export options and build each stage's options from them."""
     from cast_sim.correct import CorrectOptions
@@ -276,8 +363,8 @@ def _pipeline_options(
                           "file the engines load (mjcf for mujoco, urdf for pybullet)")
     return _PipelineOptions(
         formats=formats,
-        reconstruct=_reconstruct_options(seed, camera_height, object_size),
-        correct=CorrectOptions(seed=seed, relations_file=relations),
+        reconstruct=_reconstruct_options(seed, camera_height, object_size, learned),
+        correct=CorrectOptions(seed=seed, relations_file=relations, vlm=learned.vlm(seed)),
         export=ExportOptions(
             coacd=CoacdOptions(threshold=coacd_threshold, max_hulls=max_hulls, seed=seed),
             jobs=jobs, density=density, friction=friction,
@@ -312,6 +399,17 @@ def export(
     strict: Annotated[bool, typer.Option("--strict", help="Exit 1 when any object is unstable.")] = False,
     camera_height: CamHeightOpt = None,
     object_size: ObjSizeOpt = None,
+    depth_model: DepthModelOpt = None,
+    segment_model: SegModelOpt = None,
+    segment_masks: SegMasksOpt = DEFAULT_SEGMENTER,
+    prompt: PromptOpt = None,
+    box_threshold: BoxThresholdOpt = 0.2,
+    vlm_url: VlmUrlOpt = None,
+    vlm_model: VlmModelOpt = None,
+    vlm_samples: VlmSamplesOpt = 5,
+    vlm_timeout: VlmTimeoutOpt = 30.0,
+    vlm_filter: VlmFilterOpt = False,
+    generator: GeneratorOpt = None,
     verbose: VerboseOpt = 0,
 ) -> None:
     """Photo (+ depth, + masks) -> scene folder with MJCF, URDF, USD, validated."""
@@ -323,6 +421,8 @@ def export(
         max_hulls=max_hulls, density=density, friction=friction, seconds=seconds,
         relations=relations, no_validate=no_validate, rerun=rerun,
         camera_height=camera_height, object_size=object_size,
+        learned=LearnedArgs(depth_model, segment_model, segment_masks, prompt, box_threshold, vlm_url,
+                              vlm_model, vlm_samples, vlm_timeout, vlm_filter, generator),
     )
     out = out or Path(f"{photo.stem}_sim")
     progress = StageProgress()
@@ -354,6 +454,17 @@ def reconstruct_cmd(
     seed: SeedOpt = 0,
     camera_height: CamHeightOpt = None,
     object_size: ObjSizeOpt = None,
+    depth_model: DepthModelOpt = None,
+    segment_model: SegModelOpt = None,
+    segment_masks: SegMasksOpt = DEFAULT_SEGMENTER,
+    prompt: PromptOpt = None,
+    box_threshold: BoxThresholdOpt = 0.2,
+    vlm_url: VlmUrlOpt = None,
+    vlm_model: VlmModelOpt = None,
+    vlm_samples: VlmSamplesOpt = 5,
+    vlm_timeout: VlmTimeoutOpt = 30.0,
+    vlm_filter: VlmFilterOpt = False,
+    generator: GeneratorOpt = None,
     verbose: VerboseOpt = 0,
 ) -> None:
     """Stop after reconstruction: write scene.json and the meshes."""
@@ -366,7 +477,9 @@ def reconstruct_cmd(
     progress = StageProgress()
     scene = reconstruct_photo(
         photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov, masks=masks,
-        labels=labels, options=_reconstruct_options(seed, camera_height, object_size), progress=progress,
+        labels=labels, options=_reconstruct_options(seed, camera_height, object_size, LearnedArgs(depth_model, segment_model, segment_masks, prompt, box_threshold, vlm_url,
+                              vlm_model, vlm_samples, vlm_timeout, vlm_filter, generator)),
+        progress=progress,
     )
     _print_depth_honesty(scene)
     with atomic_dir(out) as tmp:
@@ -508,6 +621,17 @@ def batch_cmd(
     seconds: Annotated[float, typer.Option("--seconds", help="Validation settle time, s.")] = 2.0,
     camera_height: CamHeightOpt = None,
     object_size: ObjSizeOpt = None,
+    depth_model: DepthModelOpt = None,
+    segment_model: SegModelOpt = None,
+    segment_masks: SegMasksOpt = DEFAULT_SEGMENTER,
+    prompt: PromptOpt = None,
+    box_threshold: BoxThresholdOpt = 0.2,
+    vlm_url: VlmUrlOpt = None,
+    vlm_model: VlmModelOpt = None,
+    vlm_samples: VlmSamplesOpt = 5,
+    vlm_timeout: VlmTimeoutOpt = 30.0,
+    vlm_filter: VlmFilterOpt = False,
+    generator: GeneratorOpt = None,
     verbose: VerboseOpt = 0,
 ) -> None:
     """Convert many inputs: a local process pool, or Ray; resumable, with a summary."""
@@ -521,6 +645,8 @@ def batch_cmd(
         format=format, engine=engine, jobs=jobs, seed=seed, coacd_threshold=coacd_threshold,
         max_hulls=max_hulls, density=density, friction=friction, seconds=seconds, relations=None,
         no_validate=no_validate, rerun=None, camera_height=camera_height, object_size=object_size,
+        learned=LearnedArgs(depth_model, segment_model, segment_masks, prompt, box_threshold, vlm_url,
+                              vlm_model, vlm_samples, vlm_timeout, vlm_filter, generator),
     )
     result = run_with_progress(
         input, out,

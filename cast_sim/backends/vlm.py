@@ -300,3 +300,112 @@ def vlm_relations(scene: Scene, options: VlmOptions) -> tuple[tuple[Relation, ..
         warn("VLM relations: no readable answer; using the geometric graph")
         return (), warnings
     return vote(answers), warnings
+
+
+FILTER_PROMPT = """\
+The image shows a scene; every candidate detection carries a numeric mark drawn at its centre.
+Candidates: {objects}.
+
+Which of the numbered candidates are real, whole physical objects that could be picked up or
+stand on their own? Leave out shadows, reflections, patches of table or wall, printed patterns,
+parts of another object, and regions that contain no object.
+
+Answer with only a JSON list of the numbers of the real objects, for example [1, 3]."""
+
+
+def parse_ids(text: str) -> list[int]:
+    """The list of integer ids in an answer (a bare list, fenced, in prose, or wrapped in an object).
+
+    Raises:
+        ValueError: No JSON list of integers can be found.
+    """
+    candidates = [m.group(1) for m in _FENCE.finditer(text)] + [text]
+    decoder = json.JSONDecoder()
+    for cand in candidates:
+        for start in [i for i, ch in enumerate(cand) if ch in "[{"]:
+            try:
+                value, _ = decoder.raw_decode(cand, start)
+            except ValueError:
+                continue
+            if isinstance(value, dict):
+                lists = [v for v in value.values() if isinstance(v, list)]
+                if len(lists) != 1:
+                    continue
+                value = lists[0]
+            if isinstance(value, list):
+                ids = [_as_id(v) for v in value]
+                if all(i is not None for i in ids):
+                    return [int(i) for i in ids]  # type: ignore[arg-type]
+    raise ValueError(f"no JSON list of ids in the answer: {text[:120]!r}")
+
+
+def vlm_real_objects(
+    photo: np.ndarray,
+    masks: np.ndarray,
+    labels: dict[int, str],
+    options: VlmOptions,
+) -> tuple[set[int], list[str]]:
+    """Ask a VLM which detections are real objects (drops spurious segments).
+
+    Each of ``options.samples`` requests shows the Set-of-Mark image with re-drawn colours
+    and shuffled numbers; a detection is kept when more than half of the readable answers
+    name it.
+
+    Args:
+        photo: H x W x 3 uint8.
+        masks: H x W instance masks (0 = background).
+        labels: ``{mask id: label}`` (missing ids are listed as ``object``).
+        options: Endpoint, model and ensemble settings.
+
+    Returns:
+        ``(mask ids to keep, warnings)``. When the endpoint fails or no answer can be read,
+        every detection is kept and the reason is in ``warnings``.
+    """
+    warnings: list[str] = []
+
+    def warn(msg: str) -> None:
+        log.warning(msg)
+        warnings.append(msg)
+
+    ids = [int(i) for i in np.unique(masks) if i != 0]
+    if not ids:
+        return set(), warnings
+    url = endpoint(options.url)
+    api_key = os.environ.get(options.api_key_env) or None
+    rng = np.random.default_rng(options.seed)
+    votes: Counter[int] = Counter()
+    answered = 0
+    for sample in range(max(1, options.samples)):
+        numbers = rng.permutation(len(ids)) + 1
+        mask_by_mark = {int(n): mid for n, mid in zip(numbers, ids)}
+        image = draw_marks(photo, masks, {mid: int(n) for n, mid in zip(numbers, ids)}, rng)
+        listing = ", ".join(f"{n}: {labels.get(mask_by_mark[n], 'object')}" for n in sorted(mask_by_mark))
+        messages: list[dict[str, Any]] = [
+            {"role": "user", "content": [
+                {"type": "text", "text": FILTER_PROMPT.format(objects=listing)},
+                {"type": "image_url", "image_url": {"url": _data_url(image)}},
+            ]},
+        ]
+        payload = {"model": options.model, "messages": messages,
+                   "temperature": options.temperature, "max_tokens": options.max_tokens}
+        try:
+            text = _post(url, payload, api_key, options.timeout_s)
+        except _Unreachable as e:
+            warn(f"VLM detection filter: {url} failed ({e}); keeping every detection")
+            return set(ids), warnings
+        try:
+            named = {mask_by_mark[n] for n in parse_ids(text) if n in mask_by_mark}
+        except ValueError:
+            warn(f"VLM detection filter: sample {sample + 1} unreadable; not counted")
+            continue
+        answered += 1
+        votes.update(named)
+    if not answered:
+        warn("VLM detection filter: no readable answer; keeping every detection")
+        return set(ids), warnings
+    keep = {mid for mid in ids if votes[mid] > answered / 2.0}
+    dropped = [mid for mid in ids if mid not in keep]
+    if dropped:
+        warn("VLM detection filter: dropped " + ", ".join(
+            f"{labels.get(m, 'object')} (mask {m}, {votes[m]}/{answered} votes)" for m in dropped))
+    return keep, warnings

@@ -3,10 +3,19 @@
 ``correct(scene, options) -> Scene`` infers which object supports which and which
 touch, then optimises the poses so that nothing floats, sinks or interpenetrates
 and every supported object rests stably, staying as close to the observed poses
-as the constraints allow.
+as the constraints allow. With ``options.vlm`` set, a vision-language model's
+relation graph (:mod:`cast_sim.backends.vlm`) overrides the geometric one pair by
+pair; user relations override both.
 """
 
-from cast_sim.correct.optimize import CorrectOptions, correct, optimize_poses, support_levels
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, fields, replace
+
+from cast_sim.correct.optimize import CorrectOptions as _OptimizeOptions
+from cast_sim.correct.optimize import Progress, optimize_poses, support_levels
+from cast_sim.correct.optimize import correct as _correct_poses
 from cast_sim.correct.relations import (
     RelationOptions,
     fold_directions,
@@ -15,6 +24,7 @@ from cast_sim.correct.relations import (
     merge_relations,
 )
 from cast_sim.correct.report import format_table
+from cast_sim.scene import Scene
 
 __all__ = [
     "CorrectOptions",
@@ -28,3 +38,48 @@ __all__ = [
     "optimize_poses",
     "support_levels",
 ]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CorrectOptions(_OptimizeOptions):
+    """Options of the pose correction (see the optimiser's fields), plus the VLM graph."""
+
+    vlm: object | None = None
+    """A ``cast_sim.backends.vlm.VlmOptions``: query that VLM for the relation graph and let
+    its majority-voted relations override the geometric ones (None = geometry only). Typed
+    loosely so the core never imports the backends."""
+
+
+def correct(scene: Scene, options: _OptimizeOptions = CorrectOptions(), progress: Progress | None = None) -> Scene:
+    """Correct the poses of ``scene`` (see :func:`cast_sim.correct.optimize.correct`).
+
+    When ``options.vlm`` is set, the VLM relations (source ``vlm``) are computed first and
+    placed in the scene under any user relations; the optimiser then overlays them on the
+    geometric graph. Endpoint failures and every VLM relation that overrides a geometric
+    one are recorded as scene warnings.
+    """
+    vlm = getattr(options, "vlm", None)
+    # The optimiser reports its options as JSON: hand it only its own fields.
+    base = _OptimizeOptions(**{f.name: getattr(options, f.name) for f in fields(_OptimizeOptions)})
+    if vlm is None:
+        return _correct_poses(scene, base, progress)
+    from cast_sim.backends.vlm import vlm_relations
+
+    if progress is not None:
+        progress(0.0, f"asking {vlm.model} for the relation graph ({vlm.samples} samples)")  # type: ignore[attr-defined]
+    found, warnings = vlm_relations(scene, vlm)  # type: ignore[arg-type]
+    user = [r for r in scene.relations if r.source not in ("geometry", "vlm")]
+    relations, _ = merge_relations(found, user)  # user relations win over the VLM's
+    out = _correct_poses(replace(scene, relations=relations), base, progress)
+    for w in warnings:
+        out = out.with_warning(w)
+    for m in (out.correction or {}).get("messages", []):
+        if m.startswith("vlm relation"):
+            log.warning("correct: %s", m)
+            out = out.with_warning(m)
+    correction = dict(out.correction or {})
+    correction["vlm"] = {"url": vlm.url, "model": vlm.model, "samples": vlm.samples,  # type: ignore[attr-defined]
+                         "relations": len(found)}
+    return replace(out, correction=correction)

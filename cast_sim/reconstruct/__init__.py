@@ -54,6 +54,18 @@ class ReconstructOptions:
     min_thickness: float = 0.003
     """Completed meshes thinner than this (m) in any direction are dropped with a warning:
     a simulator cannot rest anything on a sheet."""
+    depth_model: str | None = None
+    """Learned depth weights (a ``save_pretrained`` folder or a Hugging Face id from the
+    cache) used when no depth map is given, instead of the photo-only estimator."""
+    depth: object | None = None
+    """How that model is run and made metric (a ``cast_sim.backends.depth.DepthOptions``;
+    None = its defaults). Typed loosely so the core never imports the backends."""
+    segment_model: object | None = None
+    """Open-vocabulary segmentation (a ``cast_sim.backends.segment.SegmentModelOptions``)
+    used when no masks are given, instead of the geometric segmentation."""
+    vlm_filter: object | None = None
+    """A ``cast_sim.backends.vlm.VlmOptions``: ask the VLM which segmented detections are
+    real objects and drop the others (never applied to masks given by the user)."""
 
 
 def _unique_names(labels: list[str]) -> list[str]:
@@ -70,6 +82,33 @@ def _unique_names(labels: list[str]) -> list[str]:
 def _mean_colour(photo: np.ndarray, mask: np.ndarray) -> tuple[float, float, float, float]:
     rgb = photo[mask].astype(float).mean(axis=0) / 255.0 if mask.any() else np.full(3, 0.7)
     return (float(rgb[0]), float(rgb[1]), float(rgb[2]), 1.0)
+
+
+def _vlm_filter(
+    photo: np.ndarray,
+    masks: np.ndarray,
+    labels: dict[int, str],
+    options: ReconstructOptions,
+    warnings: list[str],
+    record: dict,
+    say: Progress,
+) -> tuple[np.ndarray, dict[int, str]]:
+    """Masks and labels without the detections the VLM does not call real objects."""
+    from cast_sim.backends.vlm import vlm_real_objects
+
+    say("asking the VLM which detections are real objects")
+    ids = [int(i) for i in np.unique(masks) if i != 0]
+    keep, msgs = vlm_real_objects(photo, masks, labels, options.vlm_filter)  # type: ignore[arg-type]
+    warnings.extend(msgs)
+    dropped = sorted(set(ids) - keep)
+    record["vlm_filter"] = {"model": options.vlm_filter.model,  # type: ignore[attr-defined]
+                            "samples": options.vlm_filter.samples,  # type: ignore[attr-defined]
+                            "kept": sorted(keep), "dropped": dropped}
+    if not keep:
+        raise ReconstructError("the VLM detection filter kept no object (see the warnings); "
+                               "run without --vlm-filter or change the prompt")
+    out = np.where(np.isin(masks, dropped), 0, masks).astype(masks.dtype)
+    return out, {k: v for k, v in labels.items() if k in keep}
 
 
 def reconstruct(
@@ -105,14 +144,50 @@ def reconstruct(
     if inputs.masks_path is not None:
         input_record["masks_source_file"] = str(inputs.masks_path)
 
-    if depth is None:
+    labels_in = dict(inputs.labels)
+    for given, model, what in ((depth, options.depth_model, "depth model"),
+                               (masks, options.segment_model, "segmentation model")):
+        if given is not None and model is not None:
+            msg = f"the {what} is not used: the input already has its {'depth' if what[0] == 'd' else 'masks'}"
+            log.warning(msg)
+            warnings.append(msg)
+    if masks is None and options.segment_model is not None:
+        from cast_sim.backends.segment import segment_photo
+
+        say("segmenting the photo with the open-vocabulary model")
+        seg = segment_photo(inputs.photo, options.segment_model)  # type: ignore[arg-type]
+        masks = seg.masks
+        labels_in = {**seg.labels, **labels_in}
+        warnings.extend(seg.warnings)
+        input_record.update(seg.record())
+        if options.vlm_filter is not None:
+            masks, labels_in = _vlm_filter(inputs.photo, masks, labels_in, options, warnings, input_record, say)
+
+    if depth is None and options.depth_model is not None:
+        from cast_sim.backends.depth import DepthOptions, estimate_depth
+
+        say(f"estimating depth with {options.depth_model}")
+        est = estimate_depth(
+            inputs.photo, options.depth_model, fx, fy, cx, cy,
+            options=options.depth or DepthOptions(), masks=masks,  # type: ignore[arg-type]
+        )
+        depth = est.depth
+        if est.backend.startswith("moge"):
+            fx, fy, cx, cy, intrinsics_source = est.fx, est.fy, est.cx, est.cy, "moge"
+        for w in est.warnings:
+            warnings.append(f"depth model: {w}")
+        input_record.update(est.record())
+        input_record["intrinsics_source"] = intrinsics_source
+        if not np.isfinite(depth).any():
+            raise ReconstructError(f"the depth model {options.depth_model!r} gave no valid depth")
+    elif depth is None:
         from cast_sim.reconstruct.photo_only import PhotoOnlyOptions, estimate_from_photo
 
         say("estimating depth from the photo alone")
         known = None if intrinsics_source == "default" else (fx, fy, cx, cy)
         est = estimate_from_photo(
             inputs.photo, known_intrinsics=known, intrinsics_source=intrinsics_source,
-            labels=inputs.labels,
+            labels=labels_in,
             options=options.photo_only or PhotoOnlyOptions(),  # type: ignore[arg-type]
         )
         fx, fy, cx, cy, intrinsics_source = est.fx, est.fy, est.cx, est.cy, est.intrinsics_source
@@ -153,6 +228,8 @@ def reconstruct(
         masks = seg.masks
         warnings.extend(seg.warnings)
         input_record["masks_source"] = "segmented"
+        if options.vlm_filter is not None:
+            masks, labels_in = _vlm_filter(inputs.photo, masks, labels_in, options, warnings, input_record, say)
     else:
         input_record.setdefault("masks_source", "file")
 
@@ -175,7 +252,7 @@ def reconstruct(
     if not kept:
         raise ReconstructError("no object has enough depth points to be reconstructed")
 
-    labels = [inputs.labels.get(mid, "object") for mid, _ in kept]
+    labels = [labels_in.get(mid, "object") for mid, _ in kept]
     names = _unique_names(labels)
     objects: list[SceneObject] = []
     for i, ((mask_id, m), label, name) in enumerate(zip(kept, labels, names)):
