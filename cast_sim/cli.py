@@ -290,6 +290,11 @@ def _reconstruct_options(seed: int, camera_height: float | None, object_size: li
             prompt=prompt, box_threshold=learned.box_threshold))
     elif learned.prompt is not None:
         raise InputError(None, "--prompt needs --segment-model (the open-vocabulary detector)")
+    if learned.generator is not None:
+        from cast_sim.backends.generators import GeneratorOptions, check_generator
+
+        check_generator(learned.generator)
+        opts = replace(opts, generator=GeneratorOptions(name=learned.generator, seed=seed))
     if learned.vlm_filter:
         opts = replace(opts, vlm_filter=learned.vlm(seed))
     else:

@@ -66,6 +66,10 @@ class ReconstructOptions:
     vlm_filter: object | None = None
     """A ``cast_sim.backends.vlm.VlmOptions``: ask the VLM which segmented detections are
     real objects and drop the others (never applied to masks given by the user)."""
+    generator: object | None = None
+    """A ``cast_sim.backends.generators.GeneratorOptions``: an image-to-3D model whose mesh,
+    aligned to the visible points, replaces the shape completion of every object (the
+    completion is the fallback, with a warning, when it fails on one object)."""
 
 
 def _unique_names(labels: list[str]) -> list[str]:
@@ -109,6 +113,31 @@ def _vlm_filter(
                                "run without --vlm-filter or change the prompt")
     out = np.where(np.isin(masks, dropped), 0, masks).astype(masks.dtype)
     return out, {k: v for k, v in labels.items() if k in keep}
+
+
+def _generate(generator: object, name: str, label: str, photo: np.ndarray, mask: np.ndarray,
+              visible: np.ndarray, camera: Camera, world_from_camera: np.ndarray,
+              options: ReconstructOptions, warnings: list[str], record: dict) -> tuple[trimesh.Trimesh | None, str]:
+    """The generator's mesh of one object aligned in the world, or None (warned) when it failed."""
+    from cast_sim.backends.generators import crop_input, generate_object
+    from cast_sim.errors import BackendError
+
+    gopts = options.generator
+    item = crop_input(name, label, photo, mask, visible, gopts.margin)  # type: ignore[attr-defined]
+    try:
+        gen = generate_object(generator, item, camera.K, world_from_camera, mask, gopts)  # type: ignore[arg-type]
+    except BackendError as e:
+        msg = f"{name}: {e}; falling back to shape completion"
+        log.warning(msg)
+        warnings.append(msg)
+        return None, ""
+    warnings.extend(f"{name}: {w}" for w in gen.warnings)
+    a = gen.alignment
+    record["generator"]["objects"][name] = {
+        "scale": round(a.scale, 6), "chamfer_mm": round(a.chamfer * 1e3, 3),
+        "silhouette_iou": None if a.silhouette_iou is None else round(a.silhouette_iou, 4),
+    }
+    return gen.mesh_world, gen.method
 
 
 def reconstruct(
@@ -255,11 +284,25 @@ def reconstruct(
     labels = [labels_in.get(mid, "object") for mid, _ in kept]
     names = _unique_names(labels)
     objects: list[SceneObject] = []
+    generator = None
+    if options.generator is not None:
+        from cast_sim.backends.generators import load_generator
+
+        say(f"loading the object generator {options.generator.name}")  # type: ignore[attr-defined]
+        generator = load_generator(options.generator)  # type: ignore[arg-type]
+        input_record["generator"] = {"name": options.generator.name, "objects": {}}  # type: ignore[attr-defined]
     for i, ((mask_id, m), label, name) in enumerate(zip(kept, labels, names)):
-        say(f"completing {name} ({i + 1}/{len(kept)})")
-        comp = complete_object(mask_id, masks, depth, camera.K, world_from_camera, options.completion)
-        warnings.extend(f"{name}: {w}" for w in comp.warnings)
-        mesh_world: trimesh.Trimesh = comp.mesh_world
+        mesh_world: trimesh.Trimesh | None = None
+        if generator is not None:
+            say(f"generating {name} with {generator.name} ({i + 1}/{len(kept)})")
+            mesh_world, method = _generate(generator, name, label, inputs.photo, m, points_world[m & valid],
+                                           camera, world_from_camera, options, warnings, input_record)
+            visible_points = int((m & valid).sum())
+        if mesh_world is None:
+            say(f"completing {name} ({i + 1}/{len(kept)})")
+            comp = complete_object(mask_id, masks, depth, camera.K, world_from_camera, options.completion)
+            warnings.extend(f"{name}: {w}" for w in comp.warnings)
+            mesh_world, method, visible_points = comp.mesh_world, comp.method, comp.visible_points
         extent = mesh_world.extents if len(mesh_world.vertices) else np.zeros(3)
         if (not mesh_world.is_watertight or extent.min() < options.min_thickness
                 or abs(mesh_world.volume) < options.min_thickness**3):
@@ -280,7 +323,7 @@ def reconstruct(
                 world_from_object=world_from_object,
                 initial_world_from_object=world_from_object.copy(),
                 color=_mean_colour(inputs.photo, m),
-                completion=comp.method, visible_points=comp.visible_points,
+                completion=method, visible_points=visible_points,
             )
         )
 
