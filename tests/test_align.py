@@ -18,8 +18,8 @@ def test_umeyama_exact(rng: np.random.Generator) -> None:
     assert abs(s - 1.7) < 1e-9 and np.allclose(r2, r) and np.allclose(t, [0.1, 0.2, -0.3])
 
 
-@pytest.mark.xfail(strict=False, reason="ICP stops 2.7 deg / 6 mm off on this mug view (scale 0.3 % off); "
-                   "the 2 deg / 5 mm target of issue 8 is not met yet")
+@pytest.mark.xfail(strict=False, reason="point-to-plane ICP stops 2.6 deg / 6.4 mm off on this mug view (scale "
+                   "0.5 % off); the 2 deg / 5 mm target of issue 8 is not met yet")
 def test_recovers_similarity_from_partial_view() -> None:
     canonical = synth.mug()  # the "generated" mesh, in its own frame and size
     canonical.apply_scale(1 / 0.09)  # generators output roughly unit-size shapes

@@ -35,6 +35,13 @@ class AlignOptions:
     (a handle) that break a symmetry."""
     tolerance: float = 1e-8
     """ICP stops when the mean residual changes less than this (m)."""
+    plane_iterations: int = 60
+    """Point-to-plane scaled-ICP iterations finishing each refined hypothesis (it slides
+    along the surface far faster than point-to-point; 0 = off)."""
+    yaw_refine_deg: float = 0.0
+    """With a camera and mask: yaw offsets within +-this about the vertical axis are tried on
+    each refined fit (then re-fitted), keeping the best Chamfer + silhouette score; the
+    silhouette pins the yaw of near-symmetric shapes (a mug's handle) that ICP leaves loose."""
     silhouette_weight: float = 1.0
     """Weight of (1 - silhouette IoU) against the normalised Chamfer distance."""
 
@@ -121,6 +128,65 @@ def _scaled_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: 
     return s, r, t, err
 
 
+def _rotvec(omega: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(omega).as_matrix()
+
+
+def _plane_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: np.ndarray,
+               options: AlignOptions) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """Scaled point-to-plane ICP: Gauss-Newton on the distances along the surface normals."""
+    import open3d as o3d
+
+    centre = visible.mean(axis=0)
+    for _ in range(options.plane_iterations):
+        canon = (visible - t) @ r / s
+        ans = scene.compute_closest_points(o3d.core.Tensor(canon.astype(np.float32)))  # type: ignore[attr-defined]
+        q = s * ans["points"].numpy().astype(np.float64) @ r.T + t  # closest surface points, world
+        n = ans["primitive_normals"].numpy().astype(np.float64) @ r.T
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        arm = q - centre
+        a = np.hstack([np.cross(arm, n), n, (arm * n).sum(axis=1, keepdims=True)])
+        b = -((q - visible) * n).sum(axis=1)
+        step, *_ = np.linalg.lstsq(a, b, rcond=None)
+        rot = _rotvec(step[:3])
+        grow = 1.0 + step[6]
+        s, r, t = s * grow, rot @ r, grow * rot @ (t - centre) + centre + step[3:6]
+        if np.abs(step).max() < 1e-7:
+            break
+    canon = (visible - t) @ r / s
+    err = float((np.linalg.norm(canon - _closest(scene, canon), axis=1) * s).mean())
+    return s, r, t, err
+
+
+def _yaw_refine(mesh: trimesh.Trimesh, scene: object, visible: np.ndarray, s: float, r: np.ndarray,
+                t: np.ndarray, options: AlignOptions, camera: tuple[np.ndarray, np.ndarray],
+                mask: np.ndarray, extent: float) -> tuple[float, np.ndarray, np.ndarray, float]:
+    def score(s: float, r: np.ndarray, t: np.ndarray, err: float) -> float:
+        moved = mesh.copy()
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = s * r, t
+        moved.apply_transform(m)
+        return err / extent + options.silhouette_weight * (1.0 - silhouette_iou(moved, camera[0], camera[1], mask))
+
+    pivot = visible.mean(axis=0)
+    canon = (visible - t) @ r / s
+    err0 = float((np.linalg.norm(canon - _closest(scene, canon), axis=1) * s).mean())
+    best = (score(s, r, t, err0), s, r, t, err0)
+    for d in np.radians(np.linspace(-options.yaw_refine_deg, options.yaw_refine_deg, 13)):
+        if d == 0:
+            continue
+        rz = _rot_z(float(d))
+        cand = _plane_icp(scene, visible, s, rz @ r, rz @ (t - pivot) + pivot,
+                          AlignOptions(plane_iterations=15)) if options.plane_iterations else (
+            s, rz @ r, rz @ (t - pivot) + pivot, err0)
+        sc = score(*cand)
+        if sc < best[0]:
+            best = (sc, *cand)
+    return best[1], best[2], best[3], best[4]
+
+
 def silhouette_iou(mesh_world: trimesh.Trimesh, K: np.ndarray, world_from_camera: np.ndarray,
                    mask: np.ndarray) -> float:
     """IoU of the mesh's silhouette seen by the camera with ``mask`` (H x W bool)."""
@@ -182,7 +248,12 @@ def align_to_points(
     results.sort(key=lambda res: res[3])
     results = [_scaled_icp(scene, visible, s, r, t, options, options.refine_iterations, 1.0)
                for s, r, t, _ in results[: options.refine_best]]
+    if options.plane_iterations:
+        results = [_plane_icp(scene, visible, s, r, t, options) for s, r, t, _ in results]
     extent = float(np.linalg.norm(vhi - vlo)) or 1.0
+    if camera is not None and mask is not None and options.yaw_refine_deg > 0:
+        results = [_yaw_refine(mesh, scene, visible, s, r, t, options, camera, mask, extent)
+                   for s, r, t, _ in results]
     best = None
     for s, r, t, err in results:
         iou = None
