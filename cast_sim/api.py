@@ -85,6 +85,16 @@ def export_scene(
     say = progress or _noop
     export_options = export_options or ExportOptions()
     formats = tuple(formats or FORMATS)
+    if validate:
+        from cast_sim.validate import ValidateOptions
+
+        validate_options = validate_options or ValidateOptions()
+    # The preview's last panel is the MuJoCo-settled scene: when validation settles in MuJoCo,
+    # render the preview once, after it, instead of once here and again there.
+    settled_preview = (
+        validate and export_options.preview and "mjcf" in formats
+        and validate_options.preview and "mujoco" in validate_options.engines
+    )
     with atomic_dir(out_dir) as tmp:
         t0 = time.perf_counter()
         say("convex decomposition")
@@ -98,19 +108,25 @@ def export_scene(
             )
         t1 = time.perf_counter()
         say("writing " + ", ".join(formats))
-        result = export(scene, tmp, formats=formats, options=export_options, progress=say)
+        result = export(
+            scene, tmp, formats=formats,
+            options=replace(export_options, preview=False) if settled_preview else export_options,
+            progress=say,
+        )
         scene = result.scene.with_timing("export", time.perf_counter() - t1 + t_collision)
-        from cast_sim.scene import save
-
-        save(scene, tmp, meshes=False)
         if validate:
-            from cast_sim.scene import load
-            from cast_sim.validate import ValidateOptions
-            from cast_sim.validate import validate as validate_stage
+            from cast_sim.validate.run import validate_scene
 
             say("settling in the simulators")
-            report = validate_stage(tmp, validate_options or ValidateOptions(), progress=say)
-            scene = replace(load(tmp), validation=report.to_json())
+            # The scene in memory is the one just written: no need to read the folder back.
+            report, scene = validate_scene(
+                tmp, scene, validate_options, progress=say, make_preview=settled_preview
+            )
+            scene = replace(scene, validation=report.to_json())
+        else:
+            from cast_sim.scene import save
+
+            save(scene, tmp, meshes=False)
     return scene
 
 

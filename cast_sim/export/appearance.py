@@ -118,6 +118,7 @@ def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> S
 
     objects: list[SceneObject] = []
     warnings: list[str] = []
+    layouts: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
     for o, g in zip(scene.objects, geoms, strict=True):
         mask = _object_mask(scene, o)
         mean = _mean_colour(photo, mask, None)
@@ -137,12 +138,22 @@ def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> S
             continue
 
         corners, cell, grid = atlas_layout(n_faces, size)
-        face, bary = _texel_barycentrics(size, cell, grid, n_faces)
-        tri_world = (g.vertices[g.faces] @ o.world_from_object[:3, :3].T) + o.world_from_object[:3, 3]
-        points = np.einsum("tk,tkd->td", bary, tri_world[face])
-        normals = g.face_normals[face] @ o.world_from_object[:3, :3].T
+        if (size, n_faces) not in layouts:  # the completion meshes share a face count
+            layouts[size, n_faces] = _texel_barycentrics(size, cell, grid, n_faces)
+        face, bary = layouts[size, n_faces]
+        rot, trans = o.world_from_object[:3, :3], o.world_from_object[:3, 3]
+        tri_world = g.vertices[g.faces] @ rot.T + trans  # F x 3 x 3
+        face_normals = g.face_normals @ rot.T
+        # Facing the eye and lying in front of the camera are affine in the point, so a face
+        # none of whose corners passes a test has no texel that does: skip those texels.
+        corner_facing = np.einsum("fd,fkd->fk", face_normals, eye - tri_world) > 0
+        corner_depth = tri_world @ camera_from_world[2, :3] + camera_from_world[2, 3]
+        maybe = corner_facing.any(axis=1) & (corner_depth > 1e-6).any(axis=1)
+        sub = np.flatnonzero(maybe[face])
+        f_sub = face[sub]
+        points = np.einsum("tk,tkd->td", bary[sub], tri_world[f_sub])
         to_eye = eye - points
-        facing = (normals * to_eye).sum(axis=1) > 0
+        facing = (face_normals[f_sub] * to_eye).sum(axis=1) > 0
         pc = points @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
         in_front = pc[:, 2] > 1e-6
         uv = np.full((len(points), 2), -1.0)
@@ -163,8 +174,8 @@ def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> S
         sampled = photo[pix[seen, 1], pix[seen, 0]].astype(float)
         if mean is None:
             mean = sampled.mean(axis=0) if len(sampled) else np.asarray(o.color[:3]) * 255
-        texels = np.broadcast_to(mean, (len(points), 3)).copy()
-        texels[seen] = sampled
+        texels = np.broadcast_to(mean, (size * size, 3)).copy()
+        texels[sub[seen]] = sampled
         texture = np.clip(np.round(texels), 0, 255).astype(np.uint8).reshape(size, size, 3)
 
         # UVs in the OBJ/trimesh convention: origin bottom-left, v up (image row 0 is v = 1).

@@ -2,10 +2,13 @@
 
 Robot name = link name = object name; the link frame is the object frame. The link
 carries the explicit inertial (mass, centre of mass, full inertia tensor), the visual
-mesh with its material colour and one collision element per convex part. The URDF has
-no world pose: the manifest's ``world_from_object`` places it (a floating base). Load it
-in PyBullet with ``flags=URDF_USE_INERTIA_FROM_FILE``, or PyBullet recomputes the
-inertia from the hulls.
+mesh with its material colour, one collision element per convex part and the object's
+friction as PyBullet's ``<contact><lateral_friction/></contact>`` extension. Mesh paths
+are relative to the URDF file (``../objects/<name>/...``), so the folder can be moved.
+The URDF has no world pose: the manifest's ``world_from_object`` places it (a floating
+base). Load it in PyBullet with ``flags=URDF_USE_INERTIA_FROM_FILE``, or PyBullet
+recomputes the inertia from the hulls. PyBullet multiplies the frictions of the two
+bodies in contact: on a ground of lateral friction 1 the object's own coefficient acts.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import yourdfpy
+from lxml import etree
 
 from cast_sim.errors import ExportError
 from cast_sim.scene import Scene, SceneObject
@@ -55,7 +59,37 @@ def build_urdf(o: SceneObject, urdf_dir: Path, scene_dir: Path) -> yourdfpy.URDF
         ],
     )
     robot = yourdfpy.Robot(name=o.name, links=[link])
-    return yourdfpy.URDF(robot=robot, build_scene_graph=False, load_meshes=False, mesh_dir=str(urdf_dir))
+    # yourdfpy passes every mesh path through its filename handler when writing; the default one
+    # resolves it against mesh_dir (writing an absolute path, into the temporary export folder) or
+    # the working directory (warning "Unable to resolve filename"). Write the paths as given.
+    return yourdfpy.URDF(
+        robot=robot, build_scene_graph=False, load_meshes=False,
+        filename_handler=yourdfpy.filename_handler_null,
+    )
+
+
+def urdf_xml(o: SceneObject, urdf_dir: Path, scene_dir: Path) -> etree._ElementTree:
+    """The URDF document of one object: :func:`build_urdf` plus the link's contact friction.
+
+    URDF itself has no friction; PyBullet (and Gazebo-style loaders) read
+    ``<contact><lateral_friction value=.../></contact>`` inside the link.
+    """
+    tree = build_urdf(o, urdf_dir, scene_dir).write_xml()
+    link = tree.getroot().find("link")
+    contact = etree.SubElement(link, "contact")
+    etree.SubElement(contact, "lateral_friction", value=repr(float(o.friction)))
+    return tree
+
+
+def _unresolved_meshes(path: Path, model: yourdfpy.URDF) -> list[str]:
+    """Mesh file names of ``model`` that do not exist relative to the URDF file at ``path``."""
+    names = [
+        g.geometry.mesh.filename
+        for link in model.robot.links
+        for g in [*link.visuals, *link.collisions]
+        if g.geometry is not None and g.geometry.mesh is not None
+    ]
+    return [n for n in names if not (path.parent / n).is_file()]
 
 
 def write_urdfs(scene: Scene, out_dir: Path) -> list[str]:
@@ -70,13 +104,18 @@ def write_urdfs(scene: Scene, out_dir: Path) -> list[str]:
         stale.unlink()
     written = []
     for o in scene.objects:
-        model = build_urdf(o, urdf_dir, out_dir)
         path = urdf_dir / f"{o.name}.urdf"
-        model.write_xml_file(str(path))
+        urdf_xml(o, urdf_dir, out_dir).write(str(path), xml_declaration=True, pretty_print=True)
         check = yourdfpy.URDF.load(
-            str(path), build_scene_graph=False, load_meshes=False, mesh_dir=str(urdf_dir)
+            str(path), build_scene_graph=False, load_meshes=False,
+            filename_handler=yourdfpy.filename_handler_null,
         )
         if not check.validate():
             raise ExportError(f"{path}: yourdfpy rejects the written URDF: {'; '.join(check.errors)}")
+        if missing := _unresolved_meshes(path, check):
+            raise ExportError(
+                f"{path}: mesh file(s) {', '.join(missing)} do not exist relative to the URDF "
+                "(write the meshes with cast_sim.scene.save before the URDFs)"
+            )
         written.append(f"{URDF_DIR}/{o.name}.urdf")
     return written

@@ -17,7 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from cast_sim.errors import ValidationError
-from cast_sim.scene import load, save
+from cast_sim.scene import Scene, load, save
 from cast_sim.validate.motion import PoseCallback
 from cast_sim.validate.mujoco_settle import settle_mujoco
 from cast_sim.validate.pybullet_settle import settle_pybullet
@@ -51,6 +51,31 @@ def validate(
 ) -> StabilityReport:
     """Settle an exported scene folder in each engine and score every object's stability.
 
+    Loads ``scene.json`` and runs :func:`validate_scene` on it (see there for what is
+    written).
+
+    Raises:
+        ValidationError: An unknown engine, a missing file, or an engine that cannot load
+            the scene.
+        SceneFormatError: ``scene.json`` cannot be read.
+    """
+    report, _ = validate_scene(scene_dir, load(Path(scene_dir)), options, progress)
+    return report
+
+
+def validate_scene(
+    scene_dir: str | Path,
+    scene: Scene,
+    options: ValidateOptions = DEFAULT_OPTIONS,
+    progress: Callable[[str], None] | None = None,
+    *,
+    make_preview: bool = False,
+) -> tuple[StabilityReport, Scene]:
+    """:func:`validate` on a scene already in memory (the one exported to ``scene_dir``).
+
+    The export pipeline uses it to skip re-reading the folder it has just written, and to
+    render ``preview.png`` once, here, with the settled panel (``make_preview``).
+
     Writes ``report.json``, updates ``scene.json`` (``validation`` and
     ``timings["validate"]``), writes the Rerun recording when ``options.rerun`` is set,
     and re-renders ``preview.png`` (when the folder has one and ``options.preview``) with
@@ -79,7 +104,6 @@ def validate(
     if options.seconds <= 0:
         raise ValidationError(f"seconds must be > 0, got {options.seconds}")
     start = time.perf_counter()
-    scene = load(scene_dir)
     engines = tuple(dict.fromkeys(options.engines))
 
     recording = None
@@ -139,17 +163,23 @@ def validate(
             files["rerun"] = str(recording.path.resolve().relative_to(scene_dir.resolve()))
         except ValueError:
             pass  # written outside the scene folder: not one of its files
+    had_preview = (scene_dir / PREVIEW_FILE).is_file()
+    if options.preview and "mujoco" in reports and (make_preview or had_preview):
+        if _refresh_preview(scene_dir, scene, reports["mujoco"]):
+            files["preview"] = PREVIEW_FILE
+        elif make_preview and not had_preview:
+            message = "preview skipped: MuJoCo offscreen rendering unavailable"
+            log.warning(message)
+            warnings.append(message)
     scene = replace(scene, validation=doc, files=files, warnings=tuple(warnings)).with_timing(
         "validate", time.perf_counter() - start
     )
     save(scene, scene_dir, meshes=False)
-
-    if options.preview and "mujoco" in reports and (scene_dir / PREVIEW_FILE).is_file():
-        _refresh_preview(scene_dir, scene, reports["mujoco"])
-    return result
+    return result, scene
 
 
-def _refresh_preview(scene_dir: Path, scene, mujoco_report: EngineReport) -> None:
+def _refresh_preview(scene_dir: Path, scene: Scene, mujoco_report: EngineReport) -> bool:
+    """Render ``preview.png`` with the settled panel; False (logged) when it could not be."""
     try:
         from cast_sim.export import write_preview
     except (ImportError, AttributeError) as e:
@@ -157,13 +187,15 @@ def _refresh_preview(scene_dir: Path, scene, mujoco_report: EngineReport) -> Non
             "preview not refreshed with the settled poses: cast_sim.export.write_preview unavailable (%s)",
             e,
         )
-        return
+        return False
     try:
-        write_preview(
+        path = write_preview(
             scene_dir, scene, settled_world_from_object=mujoco_report.final_world_from_object
         )
     except Exception as e:  # noqa: BLE001 - a preview must never fail the validation
         log.warning("preview.png not refreshed with the settled poses: %s", e)
+        return False
+    return path is not None
 
 
 def find_recording(scene_dir: str | Path) -> Path:
