@@ -173,16 +173,24 @@ def _worker_params(mesh: trimesh.Trimesh, coacd: CoacdOptions) -> dict[str, Any]
     return params
 
 
-def _run_one(mesh: trimesh.Trimesh, params: dict[str, Any], timeout_s: float) -> tuple[str, Any, float]:
+def _run_one(
+    mesh: trimesh.Trimesh, params: dict[str, Any], timeout_s: float, threads: int = 0
+) -> tuple[str, Any, float]:
     """CoACD on one mesh in a fresh worker process: (status, parts or message, seconds).
 
     Status is ``ok``, ``error`` (CoACD raised), ``timeout`` (worker killed) or ``crash``.
+    ``threads`` > 0 caps CoACD's OpenMP threads in the worker.
     """
     job = pickle.dumps((np.asarray(mesh.vertices), np.asarray(mesh.faces), params))
+    env = None
+    if threads > 0:
+        # CoACD parallelises over its pool of parts with OpenMP; workers running side by side
+        # with one thread per core each would oversubscribe the cores (and spin-wait).
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     t0 = time.monotonic()
     try:
         proc = subprocess.run(
-            [sys.executable, str(_WORKER)], input=job, capture_output=True, timeout=timeout_s
+            [sys.executable, str(_WORKER)], input=job, capture_output=True, timeout=timeout_s, env=env
         )
     except subprocess.TimeoutExpired:
         return "timeout", f"no result after {timeout_s:g} s", time.monotonic() - t0
@@ -227,7 +235,7 @@ def decompose_meshes(
     results: list[Decomposition | None] = [None] * len(meshes)
     geoms = [geometry_only(m) for m in meshes]
     keys = [_cache_key(g, coacd) for g in geoms]
-    todo: list[tuple[int, trimesh.Trimesh, dict[str, Any]]] = []
+    todo: list[tuple[int, trimesh.Trimesh, dict[str, Any], float]] = []
     for i, g in enumerate(geoms):
         t0 = time.monotonic()
         if use_cache and (hit := _cache_read(cache_root / f"{keys[i]}.npz")) is not None:
@@ -248,7 +256,7 @@ def decompose_meshes(
                 _cache_write(cache_root / f"{keys[i]}.npz", d)
             say(f"{names[i]}: nearly convex (volume ratio {volume_ratio:.3f}), 1 part")
             continue
-        todo.append((i, g, _worker_params(g, coacd)))
+        todo.append((i, g, _worker_params(g, coacd), volume_ratio))
 
     def on_done(idx: int, status: str, payload: Any, seconds: float) -> None:
         parts: list[trimesh.Trimesh] = []
@@ -271,9 +279,17 @@ def decompose_meshes(
         results[idx] = d
 
     if todo:
+        # The most concave meshes need the most cuts: start them first so that the last worker
+        # to finish is not one that started late on a long job.
+        todo.sort(key=lambda job: job[3])
+        n_parallel = min(n_workers, len(todo))
+        threads = max(1, n_workers // n_parallel)
         # Threads only wait on the worker processes; CoACD runs in the processes.
-        with ThreadPoolExecutor(max_workers=min(n_workers, len(todo))) as pool:
-            futures = {pool.submit(_run_one, g, params, coacd.timeout_s): idx for idx, g, params in todo}
+        with ThreadPoolExecutor(max_workers=n_parallel) as pool:
+            futures = {
+                pool.submit(_run_one, g, params, coacd.timeout_s, threads): idx
+                for idx, g, params, _ in todo
+            }
             for fut in as_completed(futures):
                 on_done(futures[fut], *fut.result())
     return [r for r in results if r is not None]

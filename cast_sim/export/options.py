@@ -38,9 +38,10 @@ class CoacdOptions:
     """Maximum depth of CoACD's Monte-Carlo tree search."""
     seed: int = 0
     """Random seed; a fixed seed gives identical parts (and makes the cache meaningful)."""
-    timeout_s: float = 60.0
-    """Seconds one object's decomposition may take before its worker is killed and the convex
-    hull is used instead (with a warning)."""
+    timeout_s: float = 120.0
+    """Wall seconds one object's decomposition may take before its worker is killed and the convex
+    hull is used instead (with a warning). A concave 4000-face completion takes 5-15 s of CPU;
+    the margin is for a machine shared with other work (60 s was hit under load)."""
     convex_volume_ratio: float = 0.95
     """Skip CoACD when mesh volume / convex hull volume is above this: the object is nearly
     convex and its (capped) hull is the collision shape."""
