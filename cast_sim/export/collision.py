@@ -190,7 +190,8 @@ def _run_one(
     t0 = time.monotonic()
     try:
         proc = subprocess.run(
-            [sys.executable, str(_WORKER)], input=job, capture_output=True, timeout=timeout_s, env=env
+            [sys.executable, str(_WORKER)], input=job, capture_output=True, timeout=timeout_s, env=env,
+            check=False,
         )
     except subprocess.TimeoutExpired:
         return "timeout", f"no result after {timeout_s:g} s", time.monotonic() - t0
