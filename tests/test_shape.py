@@ -190,3 +190,31 @@ def test_plate_is_filled_under_the_mug_resting_on_it() -> None:
     print(f"\nplate under a mug: method={c.method} volume {m.volume / plate.volume * 100:.0f}% of the truth")
     c_mug = _check("mug on a rimmed plate", on_plate, r, mask_id=2)
     assert c_mug.mesh_world.bounds[0, 2] == pytest.approx(0.01, abs=0.0015)
+
+
+def test_object_resting_on_a_plate_is_not_its_support() -> None:
+    """A plate whose foot hides under its flared rim still reaches down to the table.
+
+    Its lowest visible point is then a centimetre up, as high as the bottom of the mug
+    standing in its middle; the mug is seen all around the plate's centre but lies
+    inside the plate's footprint, so it must not be taken for what the plate rests on
+    (the plate would float 1 cm up with the mug on it).
+    """
+    profile = np.array([[0.0, 0.0], [0.06, 0.0], [0.06, 0.006], [0.1, 0.012], [0.1, 0.022],
+                        [0.094, 0.022], [0.085, 0.01], [0.0, 0.01]])
+    plate = trimesh.creation.revolve(profile, sections=64)
+    assert plate.is_watertight and plate.volume > 0
+    on_plate = mug()
+    on_plate.apply_translation((0.0, 0.0, 0.01))
+    r = _view([plate, on_plate], elevation=35.0)
+    rows, cols = np.nonzero((r.masks == 1) & np.isfinite(r.depth))
+    z = r.depth[rows, cols]
+    cam = np.stack([(cols + 0.5 - r.K[0, 2]) / r.K[0, 0] * z, (rows + 0.5 - r.K[1, 2]) / r.K[1, 1] * z, z], 1)
+    lowest_seen = float(np.percentile(cam @ r.world_from_camera[2, :3] + r.world_from_camera[2, 3], 0.5))
+    assert lowest_seen > 0.005  # the case under test: the plate's foot is out of sight
+    c, _ = _complete(r, mask_id=1)
+    m = c.mesh_world
+    print(f"\nplate with a hidden foot: method={c.method} bottom {m.bounds[0, 2] * 1000:.1f} mm, "
+          f"lowest seen {lowest_seen * 1000:.1f} mm")
+    assert m.bounds[0, 2] < 0.002
+    assert m.contains([[0.0, 0.08, 0.004], [0.03, 0.0, 0.004]]).any()

@@ -247,15 +247,21 @@ def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, vo
     cells = np.floor((points[:, :2] - lo) / voxel).astype(int)
     foot = np.zeros(tuple(np.floor((hi - lo) / voxel).astype(int) + 1), bool)
     foot[cells[:, 0], cells[:, 1]] = True
-    foot = ndimage.binary_dilation(ndimage.binary_fill_holes(ndimage.binary_closing(foot)), iterations=ring)
+    inner = ndimage.binary_fill_holes(ndimage.binary_closing(foot))
+    foot = ndimage.binary_dilation(inner, iterations=ring)
     oc = np.floor((others[near, :2] - lo) / voxel).astype(int)
     ok = np.all((oc >= 0) & (oc < foot.shape), axis=1)
     below = others[near][ok][foot[oc[ok, 0], oc[ok, 1]]]
     if len(below) < 10:
         return 0.0
     # A support shows around the object; an object merely in front (hiding the bottom)
-    # shows on one side only. Ask for at least 7 of 16 directions around the footprint.
-    d = below[:, :2] - points[:, :2].mean(0)
+    # shows on one side only. Ask for at least 7 of 16 directions around the footprint,
+    # counting only what lies outside it: an object standing on this one (a mug in the
+    # middle of a plate whose lower rim is hidden) is all inside the footprint, in
+    # every direction from its centre, and is no support.
+    oc = np.floor((below[:, :2] - lo) / voxel).astype(int)
+    outside = below[~inner[oc[:, 0], oc[:, 1]]]
+    d = outside[:, :2] - points[:, :2].mean(0)
     sectors = np.floor((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * 16).astype(int) % 16
     covered = int((np.bincount(sectors, minlength=16) >= 2).sum())
     log.debug("support candidates: %d points in %d/16 directions", len(below), covered)
