@@ -18,7 +18,9 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -q -p no:cacheprovider tests
 
 bench: $(VENV)/.installed
+	$(PY) -m pip install -q -e ".[bench]"   # obj2mjcf, the decompose comparison's baseline
 	$(PY) -m benchmarks.run $(if $(QUICK),--quick,)
+	$(PY) scripts/update_readme_bench.py
 
 clean:
 	rm -rf demo_out .pytest_cache
