@@ -11,10 +11,9 @@ pair; user relations override both.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, fields, replace
+from dataclasses import replace
 
-from cast_sim.correct.optimize import CorrectOptions as _OptimizeOptions
-from cast_sim.correct.optimize import Progress, optimize_poses, support_levels
+from cast_sim.correct.optimize import CorrectOptions, Progress, optimize_poses, support_levels
 from cast_sim.correct.optimize import correct as _correct_poses
 from cast_sim.correct.relations import (
     RelationOptions,
@@ -42,17 +41,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class CorrectOptions(_OptimizeOptions):
-    """Options of the pose correction (see the optimiser's fields), plus the VLM graph."""
-
-    vlm: object | None = None
-    """A ``cast_sim.backends.vlm.VlmOptions``: query that VLM for the relation graph and let
-    its majority-voted relations override the geometric ones (None = geometry only). Typed
-    loosely so the core never imports the backends."""
-
-
-def correct(scene: Scene, options: _OptimizeOptions = CorrectOptions(), progress: Progress | None = None) -> Scene:
+def correct(scene: Scene, options: CorrectOptions = CorrectOptions(), progress: Progress | None = None) -> Scene:
     """Correct the poses of ``scene`` (see :func:`cast_sim.correct.optimize.correct`).
 
     When ``options.vlm`` is set, the VLM relations (source ``vlm``) are computed first and
@@ -60,9 +49,8 @@ def correct(scene: Scene, options: _OptimizeOptions = CorrectOptions(), progress
     geometric graph. Endpoint failures and every VLM relation that overrides a geometric
     one are recorded as scene warnings.
     """
-    vlm = getattr(options, "vlm", None)
-    # The optimiser reports its options as JSON: hand it only its own fields.
-    base = _OptimizeOptions(**{f.name: getattr(options, f.name) for f in fields(_OptimizeOptions)})
+    vlm = options.vlm
+    base = replace(options, vlm=None)
     if vlm is None:
         return _correct_poses(scene, base, progress)
     from cast_sim.backends.vlm import vlm_relations

@@ -88,6 +88,10 @@ class CorrectOptions:
         relations_file: Optional user relations file (JSON list of ``{parent, child, kind}``)
             overriding the inferred relations pair by pair.
         relation_options: How relations are inferred from geometry.
+        vlm: A ``cast_sim.backends.vlm.VlmOptions``: ask that vision-language model for
+            the relation graph and let its majority-voted relations override the geometric
+            ones (None = geometry only). Typed loosely so the core never imports the
+            backends; handled by :func:`cast_sim.correct.correct`.
     """
 
     iterations: int = 150
@@ -108,6 +112,7 @@ class CorrectOptions:
     seed: int = 0
     relations_file: Path | None = None
     relation_options: RelationOptions = field(default_factory=RelationOptions)
+    vlm: object | None = None
 
 
 def correct(scene: Scene, options: CorrectOptions = CorrectOptions(), progress: Progress | None = None) -> Scene:
@@ -199,7 +204,7 @@ def _correct(scene: Scene, options: CorrectOptions, progress: Progress | None, t
         "options": {
             k: (str(v) if isinstance(v, Path) else v)
             for k, v in vars(options).items()
-            if k != "relation_options"
+            if k not in ("relation_options", "vlm")
         },
     }
     objects = [
