@@ -38,7 +38,9 @@ import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TRACKS = ("rgbd_masks", "rgbd", "noisy", "rgb")
-METHODS = ("cast-sim", "naive", "simulation-only")
+NO_CORRECTION = "cast-sim (no correction)"
+"""Ablation: the same pipeline with the pose correction off (issue 4 compares the two)."""
+METHODS = ("cast-sim", NO_CORRECTION, "naive", "simulation-only")
 FIRST_SEED = 1000  # benchmark seeds are disjoint from the example's search (0, 1, ...)
 
 
@@ -66,7 +68,7 @@ def _write_inputs(scene: Any, folder: Path, track: str, seed: int) -> dict[str, 
     return info
 
 
-def _run_cast_sim(folder: Path, out: Path, track: str) -> dict[str, Any]:
+def _run_cast_sim(folder: Path, out: Path, track: str, correct: bool = True) -> dict[str, Any]:
     from cast_sim.api import export_photo
     from cast_sim.export import ExportOptions
 
@@ -81,7 +83,8 @@ def _run_cast_sim(folder: Path, out: Path, track: str) -> dict[str, Any]:
     # per scene, so every run is measured cold whatever the user's cache holds.
     options = ExportOptions(jobs=1, cache_dir=out.parent / "coacd-cache")
     t0 = time.perf_counter()
-    scene = export_photo(folder / "rgb.png", out, validate=False, export_options=options, **kwargs)
+    scene = export_photo(folder / "rgb.png", out, validate=False, correct=correct,
+                         export_options=options, **kwargs)
     return {"timings": {**scene.timings, "total": time.perf_counter() - t0}}
 
 
@@ -138,6 +141,14 @@ def run_one(track: str, seed: int, work: str) -> dict[str, Any]:
     except Exception as e:  # noqa: BLE001 - recorded as a failure of this method
         record["methods"]["cast-sim"] = {"error": f"{type(e).__name__}: {e}",
                                          "traceback": traceback.format_exc(limit=4)}
+    try:
+        # Same inputs and CoACD cache (the reconstruction is deterministic, so the convex
+        # parts are cache hits): the difference is the correction alone.
+        res = _run_cast_sim(folder / "inputs", folder / "no-correction", track, correct=False)
+        res.update(_measure(gt, folder / "no-correction"))
+        record["methods"][NO_CORRECTION] = res
+    except Exception as e:  # noqa: BLE001
+        record["methods"][NO_CORRECTION] = {"error": f"{type(e).__name__}: {e}"}
     if track not in ("rgbd_masks", "noisy"):
         for m in baselines.BASELINES:
             record["methods"][m] = {"error": f"the {m} baseline needs depth and masks; track {track} has "
