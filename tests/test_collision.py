@@ -138,3 +138,13 @@ def test_compute_collision_keeps_existing_parts() -> None:
         collision_method="coacd",
     )])
     assert compute_collision(scene).objects[0].collision == (part,)
+
+
+def test_hull_of_near_coincident_points_is_a_volume() -> None:
+    """Marching-cubes vertices of a photo-only object (benchmark rgb seed 1009) on which
+    qhull returns facets that do not close; the hull must still be a solid."""
+    points = np.load(Path(__file__).parent / "data" / "near_duplicate_points.npy")
+    assert not trimesh.convex.convex_hull(points).is_volume  # the failure being guarded
+    hull = capped_hull(points, 64)
+    assert hull is not None and hull.is_volume and len(hull.vertices) <= 64
+    np.testing.assert_allclose(hull.bounds, trimesh.PointCloud(points).bounds, atol=2e-3)

@@ -64,11 +64,19 @@ def geometry_only(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def _hull(points: np.ndarray) -> trimesh.Trimesh | None:
+    points = np.asarray(points, float)
+    h = _hull_once(points)
+    if h is None and len(points) >= 4:
+        # Near-coincident points (marching-cubes vertices a few nm apart) can make qhull
+        # return facets that do not close; snapping to 10 um merges them and keeps the shape.
+        h = _hull_once(np.unique(np.round(points, 5), axis=0))
+    return h
+
+
+def _hull_once(points: np.ndarray) -> trimesh.Trimesh | None:
     try:
         with np.errstate(invalid="ignore", divide="ignore"):
-            h = trimesh.convex.convex_hull(np.asarray(points, float))
-            if len(h.faces) < 4 or not h.is_volume or h.volume < _MIN_PART_VOLUME:
-                return None
+            h = trimesh.convex.convex_hull(points)
     except Exception:  # noqa: BLE001 - qhull fails on flat/degenerate point sets
         return None
     if len(h.faces) < 4 or not h.is_volume or h.volume < _MIN_PART_VOLUME:
