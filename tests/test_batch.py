@@ -306,3 +306,27 @@ def test_run_with_progress_prints_totals(pool_run, folder):
     result = run_with_progress(folder, root, OPTIONS, console=console)
     assert result.count("skipped") == 3 and result.failures == 1
     assert "3 skipped, 1 failed" in console.export_text()
+
+
+def test_cli_batch_lists_the_broken_input_and_resumes(tmp_path):
+    """`cast-sim batch` end to end: a cone (convex: no CoACD) and a broken photo."""
+    from typer.testing import CliRunner
+
+    from cast_sim.cli import app
+
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    _write_small_input(inputs, "cone", 1)
+    (inputs / "broken.png").write_text("not a PNG")
+    root = tmp_path / "out"
+    args = ["batch", str(inputs), "--out", str(root), "--jobs", "1", "--no-validate"]
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 1, first.output  # a failed input makes the batch exit 1
+    rows = {r["name"]: r for r in json.loads((root / "summary.json").read_text())["rows"]}
+    assert rows["cone"]["status"] == "done" and (root / "cone" / "scene.json").is_file()
+    assert rows["broken"]["status"] == "failed" and "broken.png" in rows["broken"]["error"]
+    assert "broken" in (root / "summary.csv").read_text()
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 1
+    rows = {r["name"]: r for r in json.loads((root / "summary.json").read_text())["rows"]}
+    assert rows["cone"]["status"] == "skipped" and rows["broken"]["status"] == "failed"
