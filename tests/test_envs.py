@@ -180,3 +180,12 @@ def test_grasp_width_of_a_rectangle() -> None:
     width, angle = grasp_width(pts, steps=180)
     assert width == pytest.approx(0.04, abs=1e-3)
     assert np.mod(angle - t, np.pi) == pytest.approx(0.0, abs=0.02)
+
+
+def test_scene_path_may_be_relative(scene_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # gym.make("cast_sim/Scene-v0", scene="out/") from the folder that holds out/.
+    monkeypatch.chdir(scene_dir.parent)
+    env = gym.make("cast_sim/Scene-v0", scene=scene_dir.name)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (13 * len(env.unwrapped.object_names),)
+    env.close()

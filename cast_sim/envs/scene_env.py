@@ -93,7 +93,8 @@ class SceneEnv(MujocoEnv):
             )
         if reset_noise < 0 or (reset_yaw_noise is not None and reset_yaw_noise < 0):
             raise InputError(None, "reset_noise and reset_yaw_noise must be >= 0")
-        self.scene_dir = Path(scene)
+        # Absolute: MujocoEnv resolves relative model paths against its own assets folder.
+        self.scene_dir = Path(scene).resolve()
         self.scene: Scene = load(self.scene_dir)
         if not self.scene.objects:
             raise SceneFormatError(f"{self.scene_dir}: the scene has no objects")
