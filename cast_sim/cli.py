@@ -13,7 +13,7 @@ import re
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import typer
 from rich.console import Console
@@ -112,7 +112,7 @@ def _formats(value: str) -> tuple[str, ...]:
 
 
 def _engines(value: str) -> tuple[str, ...]:
-    from cast_sim.validate import ENGINES
+    from cast_sim.validate.report import ENGINES
 
     parts = [p.strip().lower() for p in value.split(",") if p.strip()]
     bad = [p for p in parts if p not in ENGINES]
@@ -335,8 +335,8 @@ def _pipeline_options(
 ) -> _PipelineOptions:
     """Check the shared export options and build each stage's options from them."""
     from cast_sim.correct import CorrectOptions
-    from cast_sim.export import CoacdOptions, ExportOptions
-    from cast_sim.validate import ValidateOptions
+    from cast_sim.export.options import CoacdOptions, ExportOptions
+    from cast_sim.validate.report import ValidateOptions
 
     formats = _formats(format)
     engines = _engines(engine)

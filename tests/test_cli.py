@@ -155,3 +155,18 @@ def test_real_subprocess_reconstruct(tmp_path):
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and "missing.jpg" in lines[0]
+
+
+def test_building_options_imports_no_torch():
+    """Bad input must fail fast: the CLI builds every stage's options before it runs any."""
+    code = (
+        "import sys; from pathlib import Path; import cast_sim.cli as c; "
+        "c._pipeline_options(format='all', engine='mujoco,pybullet', jobs=0, seed=0, "
+        "coacd_threshold=0.05, max_hulls=16, density=None, friction=0.8, seconds=2.0, "
+        "relations=None, no_validate=False, rerun=None, camera_height=None, object_size=None); "
+        "print(sorted(m for m in ('torch', 'pybullet', 'coacd', 'transformers') if m in sys.modules))"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       check=False)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]", p.stdout

@@ -10,19 +10,12 @@ pair; user relations override both.
 
 from __future__ import annotations
 
+import importlib
 import logging
 from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
-from cast_sim.correct.optimize import CorrectOptions, Progress, optimize_poses, support_levels
-from cast_sim.correct.optimize import correct as _correct_poses
-from cast_sim.correct.relations import (
-    RelationOptions,
-    fold_directions,
-    infer_relations,
-    load_relations,
-    merge_relations,
-)
-from cast_sim.correct.report import format_table
+from cast_sim.correct.options import CorrectOptions, RelationOptions
 from cast_sim.scene import Scene
 
 __all__ = [
@@ -38,6 +31,28 @@ __all__ = [
     "support_levels",
 ]
 
+# torch and open3d load only when something of the optimiser or the relation graph is used:
+# building the options (the CLI does it for every command) must stay cheap.
+_LAZY = {
+    "optimize_poses": "cast_sim.correct.optimize",
+    "support_levels": "cast_sim.correct.optimize",
+    "fold_directions": "cast_sim.correct.relations",
+    "infer_relations": "cast_sim.correct.relations",
+    "load_relations": "cast_sim.correct.relations",
+    "merge_relations": "cast_sim.correct.relations",
+    "format_table": "cast_sim.correct.report",
+}
+
+if TYPE_CHECKING:
+    from cast_sim.correct.optimize import Progress
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 log = logging.getLogger(__name__)
 
 
@@ -49,6 +64,9 @@ def correct(scene: Scene, options: CorrectOptions = CorrectOptions(), progress: 
     geometric graph. Endpoint failures and every VLM relation that overrides a geometric
     one are recorded as scene warnings.
     """
+    from cast_sim.correct.optimize import correct as _correct_poses
+    from cast_sim.correct.relations import merge_relations
+
     vlm = options.vlm
     base = replace(options, vlm=None)
     if vlm is None:

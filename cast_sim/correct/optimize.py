@@ -29,7 +29,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +37,8 @@ import numpy as np
 import torch
 from scipy.spatial import ConvexHull, QhullError
 
+from cast_sim.correct.options import CorrectOptions
 from cast_sim.correct.relations import (
-    RelationOptions,
     infer_relations_from_shapes,
     load_relations,
     merge_relations,
@@ -57,62 +57,6 @@ log = logging.getLogger(__name__)
 Progress = Callable[[float, str], None]
 """Progress callback: ``(fraction done in [0, 1], message)``."""
 
-
-@dataclass(frozen=True)
-class CorrectOptions:
-    """Options of the pose correction.
-
-    Attributes:
-        iterations: Most optimiser steps per support level.
-        lr: Adam step size (metres for translations, radians for rotations).
-        lr_final: The step size decays exponentially to ``lr * lr_final`` at the last step.
-        contact_weight: Weight of the penetration terms (mean and deepest point) and of
-            the paper's contact term pulling apart objects together.
-        support_weight: Weight of the paper's support term ``|min D_parent(child)|``.
-        flat_weight: Weight of the flat-support term pulling the band
-            ``0 < D < flat_sigma`` of the child flush with a flat support.
-        prior_weight: Weight (1/m) of the quadratic pose prior
-            ``|delta|^2 + (radius * |omega|)^2`` keeping each pose near the observed one.
-        stability_weight: Weight of the stability terms: resting facet flush with the
-            support normal, centre of mass inside the contact polygon.
-        flat_sigma: Width (m) of the near-contact band of the flat-support term.
-        flush_max_tilt_deg: A resting facet tilted more than this from a flat support is
-            taken as intended (the object leans) and is not turned flush.
-        contact_band: Child points closer than this (m) to a flat support form its
-            contact polygon.
-        samples_per_object: Surface points sampled per object (plus its hull vertices).
-        tol: Early stop when the loss improved by less than this (m) over ``patience`` steps.
-        patience: Steps over which the improvement is measured for early stopping.
-        snap: Translate supported objects along the support normal to touch it exactly.
-        seed: Seed of the surface sampling and of torch.
-        relations_file: Optional user relations file (JSON list of ``{parent, child, kind}``)
-            overriding the inferred relations pair by pair.
-        relation_options: How relations are inferred from geometry.
-        vlm: A ``cast_sim.backends.vlm.VlmOptions``: ask that vision-language model for
-            the relation graph and let its majority-voted relations override the geometric
-            ones (None = geometry only). Typed loosely so the core never imports the
-            backends; handled by :func:`cast_sim.correct.correct`.
-    """
-
-    iterations: int = 150
-    lr: float = 1.5e-3
-    lr_final: float = 0.03
-    contact_weight: float = 1.0
-    support_weight: float = 1.0
-    flat_weight: float = 0.5
-    prior_weight: float = 5.0
-    stability_weight: float = 1.0
-    flat_sigma: float = 0.005
-    flush_max_tilt_deg: float = 15.0
-    contact_band: float = 0.002
-    samples_per_object: int = 300
-    tol: float = 2e-6
-    patience: int = 8
-    snap: bool = True
-    seed: int = 0
-    relations_file: Path | None = None
-    relation_options: RelationOptions = field(default_factory=RelationOptions)
-    vlm: object | None = None
 
 
 def correct(scene: Scene, options: CorrectOptions = CorrectOptions(), progress: Progress | None = None) -> Scene:

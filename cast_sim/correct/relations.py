@@ -19,39 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from cast_sim.correct.options import RelationOptions
 from cast_sim.correct.sdf import ObjectShape, object_shape
 from cast_sim.errors import InputError
 from cast_sim.scene import PLANE, RELATION_DETAILS, RELATION_KINDS, Relation, Scene
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class RelationOptions:
-    """How relations are inferred from geometry.
-
-    Attributes:
-        contact_tol: Surfaces closer than this (m) touch; penetrating ones always do.
-        stack_angle_deg: A contact whose mean normal is within this angle of the
-            support plane's normal is a stack (the lower object supports the upper).
-        contained_fraction: A child with at least this fraction of its surface
-            inside the parent's convex hull is contained in it (a spoon in a mug).
-        lean_tilt_deg: An object whose nearest resting facet is tilted more than this
-            from the support normal cannot stand alone: a lateral contact makes it lean.
-        max_support_gap: An object touching nothing below it is supported by the
-            nearest surface under it (an object or the plane) within this gap (m);
-            beyond it the object is left unsupported, with a warning.
-        samples_per_object: Surface points sampled per object for the distance tests.
-        seed: Seed of the surface sampling.
-    """
-
-    contact_tol: float = 0.01
-    stack_angle_deg: float = 35.0
-    contained_fraction: float = 0.6
-    lean_tilt_deg: float = 20.0
-    max_support_gap: float = 0.03
-    samples_per_object: int = 400
-    seed: int = 0
 
 
 def plane_normal(scene: Scene) -> np.ndarray:

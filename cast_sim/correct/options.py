@@ -1,0 +1,95 @@
+"""Options of the correction stage, in a module without torch or open3d.
+
+The CLI builds these before it knows whether the correction runs at all, so
+importing them must stay cheap (a bad input should fail in well under a second).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class RelationOptions:
+    """How relations are inferred from geometry.
+
+    Attributes:
+        contact_tol: Surfaces closer than this (m) touch; penetrating ones always do.
+        stack_angle_deg: A contact whose mean normal is within this angle of the
+            support plane's normal is a stack (the lower object supports the upper).
+        contained_fraction: A child with at least this fraction of its surface
+            inside the parent's convex hull is contained in it (a spoon in a mug).
+        lean_tilt_deg: An object whose nearest resting facet is tilted more than this
+            from the support normal cannot stand alone: a lateral contact makes it lean.
+        max_support_gap: An object touching nothing below it is supported by the
+            nearest surface under it (an object or the plane) within this gap (m);
+            beyond it the object is left unsupported, with a warning.
+        samples_per_object: Surface points sampled per object for the distance tests.
+        seed: Seed of the surface sampling.
+    """
+
+    contact_tol: float = 0.01
+    stack_angle_deg: float = 35.0
+    contained_fraction: float = 0.6
+    lean_tilt_deg: float = 20.0
+    max_support_gap: float = 0.03
+    samples_per_object: int = 400
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class CorrectOptions:
+    """Options of the pose correction.
+
+    Attributes:
+        iterations: Most optimiser steps per support level.
+        lr: Adam step size (metres for translations, radians for rotations).
+        lr_final: The step size decays exponentially to ``lr * lr_final`` at the last step.
+        contact_weight: Weight of the penetration terms (mean and deepest point) and of
+            the paper's contact term pulling apart objects together.
+        support_weight: Weight of the paper's support term ``|min D_parent(child)|``.
+        flat_weight: Weight of the flat-support term pulling the band
+            ``0 < D < flat_sigma`` of the child flush with a flat support.
+        prior_weight: Weight (1/m) of the quadratic pose prior
+            ``|delta|^2 + (radius * |omega|)^2`` keeping each pose near the observed one.
+        stability_weight: Weight of the stability terms: resting facet flush with the
+            support normal, centre of mass inside the contact polygon.
+        flat_sigma: Width (m) of the near-contact band of the flat-support term.
+        flush_max_tilt_deg: A resting facet tilted more than this from a flat support is
+            taken as intended (the object leans) and is not turned flush.
+        contact_band: Child points closer than this (m) to a flat support form its
+            contact polygon.
+        samples_per_object: Surface points sampled per object (plus its hull vertices).
+        tol: Early stop when the loss improved by less than this (m) over ``patience`` steps.
+        patience: Steps over which the improvement is measured for early stopping.
+        snap: Translate supported objects along the support normal to touch it exactly.
+        seed: Seed of the surface sampling and of torch.
+        relations_file: Optional user relations file (JSON list of ``{parent, child, kind}``)
+            overriding the inferred relations pair by pair.
+        relation_options: How relations are inferred from geometry.
+        vlm: A ``cast_sim.backends.vlm.VlmOptions``: ask that vision-language model for
+            the relation graph and let its majority-voted relations override the geometric
+            ones (None = geometry only). Typed loosely so the core never imports the
+            backends; handled by :func:`cast_sim.correct.correct`.
+    """
+
+    iterations: int = 150
+    lr: float = 1.5e-3
+    lr_final: float = 0.03
+    contact_weight: float = 1.0
+    support_weight: float = 1.0
+    flat_weight: float = 0.5
+    prior_weight: float = 5.0
+    stability_weight: float = 1.0
+    flat_sigma: float = 0.005
+    flush_max_tilt_deg: float = 15.0
+    contact_band: float = 0.002
+    samples_per_object: int = 300
+    tol: float = 2e-6
+    patience: int = 8
+    snap: bool = True
+    seed: int = 0
+    relations_file: Path | None = None
+    relation_options: RelationOptions = field(default_factory=RelationOptions)
+    vlm: object | None = None
