@@ -500,10 +500,8 @@ def _contact_polygon(child_pts: np.ndarray, d: np.ndarray, normal: np.ndarray, b
     return basis, hull.equations[:, :2], -hull.equations[:, 2]
 
 
-def _support_polygon(child, normal, supports, bodies, shapes, up, offset, options):  # noqa: ANN001, ANN202
-    """The contact polygon of ``child`` on its flat supports, as torch half-planes (or None)."""
-    pose = bodies[child].pose0 if bodies[child].params is None else bodies[child].matrix()
-    pts = world_points(shapes[child], pose)
+def _support_distance(child, pts, supports, bodies, shapes, up, offset) -> np.ndarray:  # noqa: ANN001
+    """Distance of ``child``'s world points ``pts`` to the nearest of its (static) supports."""
     ds = []
     for r in supports:
         if r.child != child:
@@ -512,7 +510,15 @@ def _support_polygon(child, normal, supports, bodies, shapes, up, offset, option
             ds.append(pts @ up - offset)
         else:
             ds.append(pair_distances(shapes[r.parent], bodies[r.parent].pose0, pts)[0])
-    poly = _contact_polygon(pts, np.min(ds, axis=0), normal, options.contact_band)
+    return np.min(ds, axis=0)
+
+
+def _support_polygon(child, normal, supports, bodies, shapes, up, offset, options):  # noqa: ANN001, ANN202
+    """The contact polygon of ``child`` on its flat supports, as torch half-planes (or None)."""
+    pose = bodies[child].pose0 if bodies[child].params is None else bodies[child].matrix()
+    pts = world_points(shapes[child], pose)
+    poly = _contact_polygon(pts, _support_distance(child, pts, supports, bodies, shapes, up, offset),
+                            normal, options.contact_band)
     if poly is None:
         return None
     return tuple(torch.as_tensor(np.ascontiguousarray(x)) for x in poly)
@@ -632,15 +638,7 @@ def _stability(child, normal, supports, bodies, shapes, up, offset, options) -> 
     pose = bodies[child].pose0
     facet = resting_facet(shapes[child], pose, normal)
     pts = world_points(shapes[child], pose)
-    ds = []
-    for r in supports:
-        if r.child != child:
-            continue
-        if r.parent == PLANE:
-            ds.append(pts @ up - offset)
-        else:
-            ds.append(pair_distances(shapes[r.parent], bodies[r.parent].pose0, pts)[0])
-    d = np.min(ds, axis=0)
+    d = _support_distance(child, pts, supports, bodies, shapes, up, offset)
     poly = _contact_polygon(pts, d, normal, options.contact_band)
     inside = None
     margin = None
