@@ -19,6 +19,7 @@ import re
 import urllib.error
 import urllib.request
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -129,6 +130,17 @@ def _post(url: str, payload: dict[str, Any], api_key: str | None, timeout_s: flo
 _FENCE = re.compile(r"```(?:json|JSON)?\s*(.*?)```", re.DOTALL)
 
 
+def _json_values(text: str) -> Iterator[Any]:
+    """Every JSON value that starts at a ``[`` or ``{`` of the answer, fenced blocks first."""
+    decoder = json.JSONDecoder()
+    for cand in [m.group(1) for m in _FENCE.finditer(text)] + [text]:
+        for start in [i for i, ch in enumerate(cand) if ch in "[{"]:
+            try:
+                yield decoder.raw_decode(cand, start)[0]
+            except ValueError:
+                continue
+
+
 def parse_answer(text: str) -> list[dict[str, Any]]:
     """The list of relation objects in a model's answer.
 
@@ -138,24 +150,17 @@ def parse_answer(text: str) -> list[dict[str, Any]]:
     Raises:
         ValueError: No JSON list of objects can be found.
     """
-    candidates = [m.group(1) for m in _FENCE.finditer(text)] + [text]
-    decoder = json.JSONDecoder()
-    for cand in candidates:
-        for start in [i for i, ch in enumerate(cand) if ch in "[{"]:
-            try:
-                value, _ = decoder.raw_decode(cand, start)
-            except ValueError:
+    for value in _json_values(text):
+        if isinstance(value, dict):
+            lists = [v for v in value.values() if isinstance(v, list)]
+            if "pair" in value:
+                value = [value]
+            elif len(lists) == 1:
+                value = lists[0]
+            else:
                 continue
-            if isinstance(value, dict):
-                lists = [v for v in value.values() if isinstance(v, list)]
-                if "pair" in value:
-                    value = [value]
-                elif len(lists) == 1:
-                    value = lists[0]
-                else:
-                    continue
-            if isinstance(value, list) and all(isinstance(v, dict) for v in value):
-                return value
+        if isinstance(value, list) and all(isinstance(v, dict) for v in value):
+            return value
     raise ValueError(f"no JSON list of relations in the answer: {text[:120]!r}")
 
 
@@ -319,23 +324,16 @@ def parse_ids(text: str) -> list[int]:
     Raises:
         ValueError: No JSON list of integers can be found.
     """
-    candidates = [m.group(1) for m in _FENCE.finditer(text)] + [text]
-    decoder = json.JSONDecoder()
-    for cand in candidates:
-        for start in [i for i, ch in enumerate(cand) if ch in "[{"]:
-            try:
-                value, _ = decoder.raw_decode(cand, start)
-            except ValueError:
+    for value in _json_values(text):
+        if isinstance(value, dict):
+            lists = [v for v in value.values() if isinstance(v, list)]
+            if len(lists) != 1:
                 continue
-            if isinstance(value, dict):
-                lists = [v for v in value.values() if isinstance(v, list)]
-                if len(lists) != 1:
-                    continue
-                value = lists[0]
-            if isinstance(value, list):
-                ids = [_as_id(v) for v in value]
-                if all(i is not None for i in ids):
-                    return [int(i) for i in ids]  # type: ignore[arg-type]
+            value = lists[0]
+        if isinstance(value, list):
+            ids = [_as_id(v) for v in value]
+            if all(i is not None for i in ids):
+                return [int(i) for i in ids]  # type: ignore[arg-type]
     raise ValueError(f"no JSON list of ids in the answer: {text[:120]!r}")
 
 
