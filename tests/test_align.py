@@ -18,9 +18,8 @@ def test_umeyama_exact(rng: np.random.Generator) -> None:
     assert abs(s - 1.7) < 1e-9 and np.allclose(r2, r) and np.allclose(t, [0.1, 0.2, -0.3])
 
 
-@pytest.mark.xfail(strict=False, reason="point-to-plane ICP stops 2.6 deg / 6.4 mm off on this mug view (scale "
-                   "0.5 % off); the 2 deg / 5 mm target of issue 8 is not met yet")
-def test_recovers_similarity_from_partial_view() -> None:
+@pytest.mark.parametrize("upright", [True, False], ids=["upright", "free-7dof"])
+def test_recovers_similarity_from_partial_view(upright: bool) -> None:
     canonical = synth.mug()  # the "generated" mesh, in its own frame and size
     canonical.apply_scale(1 / 0.09)  # generators output roughly unit-size shapes
     scale, yaw, t = 0.075, np.radians(130.0), np.array([0.03, -0.02, 0.0])
@@ -39,7 +38,7 @@ def test_recovers_similarity_from_partial_view() -> None:
     visible = pc @ cam[:3, :3].T + cam[:3, 3]
     assert len(visible) > 500
 
-    al = align_to_points(canonical, visible, AlignOptions(yaw_hypotheses=8), camera=(K, cam), mask=mask)
+    al = align_to_points(canonical, visible, AlignOptions(yaw_hypotheses=8, upright=upright), camera=(K, cam), mask=mask)
     r_err = Rotation.from_matrix(al.rotation @ truth[:3, :3].T / scale).magnitude()
     assert np.degrees(r_err) < 2.0
     assert abs(al.scale / scale - 1) < 0.02

@@ -44,6 +44,12 @@ class AlignOptions:
     silhouette pins the yaw of near-symmetric shapes (a mug's handle) that ICP leaves loose."""
     silhouette_weight: float = 1.0
     """Weight of (1 - silhouette IoU) against the normalised Chamfer distance."""
+    upright: bool = True
+    """The generated mesh is z up and the object rests on a horizontal support: the fit only
+    turns it about gravity and keeps its bottom on the support height, leaving yaw,
+    horizontal position and scale free (4 unknowns instead of 7). A partial view leaves a
+    full similarity loose (it tilts and slides along the unseen side); this pins it.
+    False fits all 7 (a leaning object, a generator whose up axis is unknown)."""
 
 
 @dataclass(frozen=True)
@@ -135,7 +141,8 @@ def _rotvec(omega: np.ndarray) -> np.ndarray:
 
 
 def _plane_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: np.ndarray,
-               options: AlignOptions) -> tuple[float, np.ndarray, np.ndarray, float]:
+               options: AlignOptions, eye: np.ndarray | None = None,
+               ) -> tuple[float, np.ndarray, np.ndarray, float]:
     """Scaled point-to-plane ICP: Gauss-Newton on the distances along the surface normals."""
     import open3d as o3d
 
@@ -149,6 +156,8 @@ def _plane_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: n
         arm = q - centre
         a = np.hstack([np.cross(arm, n), n, (arm * n).sum(axis=1, keepdims=True)])
         b = -((q - visible) * n).sum(axis=1)
+        if eye is not None and (facing := ((eye - q) * n).sum(axis=1) > 0).sum() >= 7:
+            a, b = a[facing], b[facing]  # seen points lie on camera-facing surface
         step, *_ = np.linalg.lstsq(a, b, rcond=None)
         rot = _rotvec(step[:3])
         grow = 1.0 + step[6]
@@ -160,9 +169,66 @@ def _plane_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: n
     return s, r, t, err
 
 
+def _upright_icp(scene: object, visible: np.ndarray, s: float, yaw: float, t_xy: np.ndarray,
+                 bottom: float, rest_z: float, iterations: int, trim: float,
+                 eye: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """Upright scaled point-to-plane ICP: Gauss-Newton over (yaw, x, y, log scale).
+
+    The pose is ``world = s Rz(yaw) c + (x, y, rest_z - s * bottom)``: the canonical bottom
+    height ``bottom`` stays on ``rest_z`` whatever the scale. Each step is linearised about
+    the point under the current centre on the support, so scale and yaw leave the bottom
+    where it is. With the camera centre ``eye``, a point is only matched to surface facing
+    the camera: it was seen, so it cannot lie on the inside of a thin wall (a mug's or a
+    bowl's), where the closest point often is after a few millimetres of offset.
+    """
+    import open3d as o3d
+
+    keep = max(4, round(trim * len(visible)))
+    t_xy = np.asarray(t_xy, float).copy()
+    step_cap = np.array([np.radians(10.0), 0.01, 0.01, 0.1])  # yaw, x, y, log-scale per step
+    for _ in range(iterations):
+        r = _rot_z(yaw)
+        t = np.array([t_xy[0], t_xy[1], rest_z - s * bottom])
+        canon = (visible - t) @ r / s
+        ans = scene.compute_closest_points(o3d.core.Tensor(canon.astype(np.float32)))  # type: ignore[attr-defined]
+        q = s * ans["points"].numpy().astype(np.float64) @ r.T + t
+        n = ans["primitive_normals"].numpy().astype(np.float64) @ r.T
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        resid = ((q - visible) * n).sum(axis=1)
+        order = np.argsort(np.abs(resid))
+        if eye is not None:
+            facing = ((eye - q) * n).sum(axis=1) > 0
+            order = order[facing[order]] if facing.sum() >= 4 else order
+        idx = order[:keep]
+        pivot = np.array([*visible[:, :2].mean(axis=0), rest_z])
+        arm = q - pivot
+        # d q = dyaw * z x arm + (dx, dy, 0) + dlog_s * arm
+        a = np.stack([n[:, 1] * arm[:, 0] - n[:, 0] * arm[:, 1], n[:, 0], n[:, 1],
+                      (n * arm).sum(axis=1)], axis=1)
+        step, *_ = np.linalg.lstsq(a[idx], -resid[idx], rcond=None)
+        step = np.clip(step, -step_cap, step_cap)
+        dyaw, grow = float(step[0]), float(np.exp(step[3]))
+        # Apply about the pivot: p' = grow * Rz(dyaw) (p - pivot) + pivot + (dx, dy, 0).
+        rz = _rot_z(dyaw)
+        new_t = grow * rz @ (t - pivot) + pivot + np.array([step[1], step[2], 0.0])
+        s, yaw, t_xy = s * grow, yaw + dyaw, new_t[:2]
+        if np.abs(step).max() < 1e-7:
+            break
+    r = _rot_z(yaw)
+    t = np.array([t_xy[0], t_xy[1], rest_z - s * bottom])
+    canon = (visible - t) @ r / s
+    err = float((np.linalg.norm(canon - _closest(scene, canon), axis=1) * s).mean())
+    return s, r, t, err
+
+
+def _yaw_of(r: np.ndarray) -> float:
+    return float(np.arctan2(r[1, 0], r[0, 0]))
+
+
 def _yaw_refine(mesh: trimesh.Trimesh, scene: object, visible: np.ndarray, s: float, r: np.ndarray,
                 t: np.ndarray, options: AlignOptions, camera: tuple[np.ndarray, np.ndarray],
-                mask: np.ndarray, extent: float) -> tuple[float, np.ndarray, np.ndarray, float]:
+                mask: np.ndarray, extent: float, upright: tuple[float, float] | None = None,
+                ) -> tuple[float, np.ndarray, np.ndarray, float]:
     def score(s: float, r: np.ndarray, t: np.ndarray, err: float) -> float:
         moved = mesh.copy()
         m = np.eye(4)
@@ -178,8 +244,16 @@ def _yaw_refine(mesh: trimesh.Trimesh, scene: object, visible: np.ndarray, s: fl
         if d == 0:
             continue
         rz = _rot_z(float(d))
+        if upright is not None:
+            bottom, rest_z = upright
+            cand = _upright_icp(scene, visible, s, _yaw_of(rz @ r), (rz @ (t - pivot) + pivot)[:2],
+                                bottom, rest_z, 15, 1.0, eye=camera[1][:3, 3])
+            sc = score(*cand)
+            if sc < best[0]:
+                best = (sc, *cand)
+            continue
         cand = _plane_icp(scene, visible, s, rz @ r, rz @ (t - pivot) + pivot,
-                          AlignOptions(plane_iterations=15)) if options.plane_iterations else (
+                          AlignOptions(plane_iterations=15), camera[1][:3, 3]) if options.plane_iterations else (
             s, rz @ r, rz @ (t - pivot) + pivot, err0)
         sc = score(*cand)
         if sc < best[0]:
@@ -212,6 +286,7 @@ def align_to_points(
     options: AlignOptions = AlignOptions(),
     camera: tuple[np.ndarray, np.ndarray] | None = None,
     mask: np.ndarray | None = None,
+    rest_z: float | None = None,
 ) -> Alignment:
     """Fit a generated mesh (canonical frame, z up) to the visible world points.
 
@@ -221,6 +296,8 @@ def align_to_points(
         options: See :class:`AlignOptions`.
         camera: Optional ``(K, world_from_camera)`` for the silhouette term.
         mask: Optional H x W bool object mask for the silhouette term.
+        rest_z: Height of the surface the object rests on, for ``options.upright`` (None =
+            the lowest visible point: where the object meets its support).
 
     Returns:
         The best :class:`Alignment` over all hypotheses.
@@ -239,20 +316,33 @@ def align_to_points(
     s0 = max(s0, float(np.max(vhi[:2] - vlo[:2]) / max(np.max(hi[:2] - lo[:2]), 1e-9)))
     centre = (lo + hi) / 2
     target = np.array([*visible[:, :2].mean(axis=0), vlo[2]])
+    eye = None if camera is None else np.asarray(camera[1], float)[:3, 3]
+    upright = (float(lo[2]), float(vlo[2]) if rest_z is None else float(rest_z)) if options.upright else None
+    if upright is not None:
+        target[2] = upright[1]
     results = []
     for k in range(options.yaw_hypotheses):
         r0 = _rot_z(2 * np.pi * k / options.yaw_hypotheses)
         t0 = target - s0 * r0 @ np.array([centre[0], centre[1], lo[2]])
-        results.append(_scaled_icp(scene, visible, s0, r0, t0, options, options.icp_iterations,
-                                   options.trim_fraction))
+        if upright is not None:
+            results.append(_upright_icp(scene, visible, s0, _yaw_of(r0), t0[:2], *upright,
+                                        options.icp_iterations, options.trim_fraction, eye))
+        else:
+            results.append(_scaled_icp(scene, visible, s0, r0, t0, options, options.icp_iterations,
+                                       options.trim_fraction))
     results.sort(key=lambda res: res[3])
-    results = [_scaled_icp(scene, visible, s, r, t, options, options.refine_iterations, 1.0)
-               for s, r, t, _ in results[: options.refine_best]]
-    if options.plane_iterations:
-        results = [_plane_icp(scene, visible, s, r, t, options) for s, r, t, _ in results]
+    if upright is not None:
+        results = [_upright_icp(scene, visible, s, _yaw_of(r), t[:2], *upright,
+                                options.refine_iterations, 1.0, eye)
+                   for s, r, t, _ in results[: options.refine_best]]
+    else:
+        results = [_scaled_icp(scene, visible, s, r, t, options, options.refine_iterations, 1.0)
+                   for s, r, t, _ in results[: options.refine_best]]
+        if options.plane_iterations:
+            results = [_plane_icp(scene, visible, s, r, t, options, eye) for s, r, t, _ in results]
     extent = float(np.linalg.norm(vhi - vlo)) or 1.0
     if camera is not None and mask is not None and options.yaw_refine_deg > 0:
-        results = [_yaw_refine(mesh, scene, visible, s, r, t, options, camera, mask, extent)
+        results = [_yaw_refine(mesh, scene, visible, s, r, t, options, camera, mask, extent, upright)
                    for s, r, t, _ in results]
     best = None
     for s, r, t, err in results:

@@ -34,7 +34,7 @@ def decompose(vertices: np.ndarray, faces: np.ndarray, params: dict[str, Any]) -
         mcts_nodes=params["mcts_nodes"],
         mcts_iterations=params["mcts_iterations"],
         mcts_max_depth=params["mcts_max_depth"],
-        merge=True,
+        merge=bool(params.get("coacd_merge", True)),
         decimate=True,
         max_ch_vertex=params["max_hull_vertices"],
         seed=params["seed"],

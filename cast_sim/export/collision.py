@@ -33,7 +33,7 @@ from cast_sim.scene import Scene
 
 log = logging.getLogger(__name__)
 
-_CACHE_VERSION = "coacd-v1"
+_CACHE_VERSION = "coacd-v2"
 _MIN_PART_VOLUME = 1e-10  # m^3: slivers below this are dropped (MuJoCo rejects them)
 
 Progress = Callable[[str], None]
@@ -107,31 +107,75 @@ def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None
     return _hull(_farthest_points(np.asarray(h.vertices), max_vertices))
 
 
+def _hull_volume(points: np.ndarray) -> float:
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return float(ConvexHull(points).volume)
+    except (QhullError, ValueError):
+        return 0.0
+
+
 def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions) -> list[trimesh.Trimesh]:
     """Apply both caps: re-hull each part to the vertex cap, then merge down to ``max_hulls``.
 
-    Merging repeatedly joins the smallest part with the neighbour whose joint hull adds the
-    least volume, so thin or tiny pieces disappear first.
+    Merging is greedy over all pairs: each step joins the two parts whose joint hull adds the
+    least volume to theirs (the volume the collision shape gains where the object has none),
+    so slivers and neighbours along a flat side go first and the cuts across a concavity
+    (a mug's opening, a bowl's hollow) are kept longest.
     """
     capped = [h for p in parts if (h := capped_hull(p.vertices, coacd.max_hull_vertices)) is not None]
-    while len(capped) > coacd.max_hulls:
-        i = int(np.argmin([p.volume for p in capped]))
-        best: tuple[float, int, trimesh.Trimesh] | None = None
-        for j, other in enumerate(capped):
-            if j == i:
-                continue
-            merged = capped_hull(np.vstack([capped[i].vertices, other.vertices]), coacd.max_hull_vertices)
-            if merged is None:
-                continue
-            cost = merged.volume - capped[i].volume - other.volume
-            if best is None or cost < best[0]:
-                best = (cost, j, merged)
-        if best is None:
-            capped.pop(i)
+    if len(capped) <= coacd.max_hulls:
+        return capped
+    hulls = list(capped)
+    points = [np.asarray(h.vertices, float) for h in capped]
+    volumes = [float(h.volume) for h in capped]
+    alive = list(range(len(points)))
+    cost: dict[tuple[int, int], float] = {}
+
+    def pair_cost(i: int, j: int) -> float:
+        return _hull_volume(np.vstack([points[i], points[j]])) - volumes[i] - volumes[j]
+
+    for a in range(len(alive)):
+        for b in range(a + 1, len(alive)):
+            cost[(alive[a], alive[b])] = pair_cost(alive[a], alive[b])
+    while len(alive) > coacd.max_hulls:
+        i, j = min(cost, key=cost.__getitem__)
+        merged = capped_hull(np.vstack([points[i], points[j]]), coacd.max_hull_vertices)
+        alive = [k for k in alive if k not in (i, j)]
+        cost = {pair: c for pair, c in cost.items() if i not in pair and j not in pair}
+        if merged is None:  # degenerate union of two slivers: drop both
             continue
-        _, j, merged = best
-        capped = [p for k, p in enumerate(capped) if k not in (i, j)] + [merged]
-    return capped
+        hulls.append(merged)
+        points.append(np.asarray(merged.vertices, float))
+        volumes.append(float(merged.volume))
+        new = len(points) - 1
+        for k in alive:
+            cost[(k, new)] = pair_cost(k, new)
+        alive.append(new)
+    return [hulls[k] for k in alive]
+
+
+def simplified(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
+    """``mesh`` decimated to ``max_faces`` triangles (quadric error), or ``mesh`` itself when it
+    is already small enough, ``max_faces`` is 0, or the decimation would open it up.
+
+    CoACD is only given watertight meshes without preprocessing; a decimation that breaks
+    watertightness would make it remesh (slow) or cut the wrong solid.
+    """
+    if max_faces <= 0 or len(mesh.faces) <= max_faces:
+        return mesh
+    import open3d as o3d
+
+    legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices, float)),
+                                       o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)))
+    small = legacy.simplify_quadric_decimation(int(max_faces))
+    out = trimesh.Trimesh(np.asarray(small.vertices), np.asarray(small.triangles), process=True)
+    if not (out.is_watertight and out.is_winding_consistent and out.is_volume) and mesh.is_watertight:
+        return mesh
+    if out.volume < 0:
+        out.invert()
+    return out
 
 
 def _cache_key(mesh: trimesh.Trimesh, coacd: CoacdOptions) -> str:
@@ -176,9 +220,20 @@ _WORKER = Path(__file__).with_name("_coacd_worker.py")
 def _worker_params(mesh: trimesh.Trimesh, coacd: CoacdOptions) -> dict[str, Any]:
     params = coacd.key()
     if params["preprocess_mode"] == "auto":
-        # CoACD's manifold remeshing is the slow part and useless on watertight meshes.
-        params["preprocess_mode"] = "off" if mesh.is_watertight and mesh.is_winding_consistent else "on"
+        # CoACD's manifold remeshing is useless on closed meshes and costly: it turns a
+        # 1200-triangle mug into 105 000 triangles, and the cut then takes 30 s, not 4 s.
+        params["preprocess_mode"] = "off" if is_closed(mesh) else "on"
     return params
+
+
+def is_closed(mesh: trimesh.Trimesh) -> bool:
+    """True when the surface is closed and consistently wound: every edge is shared by an even
+    number of faces. Weaker than watertight: it admits the few non-manifold edges where the
+    convex pieces of a boolean union touch along an edge, which CoACD cuts without remeshing."""
+    if mesh.is_watertight:
+        return bool(mesh.is_winding_consistent)
+    _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+    return bool(len(counts) and np.all(counts % 2 == 0) and mesh.is_winding_consistent)
 
 
 def _run_one(
@@ -265,7 +320,8 @@ def decompose_meshes(
                 _cache_write(cache_root / f"{keys[i]}.npz", d)
             say(f"{names[i]}: nearly convex (volume ratio {volume_ratio:.3f}), 1 part")
             continue
-        todo.append((i, g, _worker_params(g, coacd), volume_ratio))
+        small = simplified(g, coacd.decimate_faces)
+        todo.append((i, small, _worker_params(small, coacd), volume_ratio))
 
     def on_done(idx: int, status: str, payload: Any, seconds: float) -> None:
         parts: list[trimesh.Trimesh] = []

@@ -18,9 +18,10 @@ class CoacdOptions:
 
     threshold: float = 0.05
     """CoACD concavity threshold (smaller = tighter hulls, more parts, slower)."""
-    max_hulls: int = 16
-    """At most this many convex parts per object (CoACD merges down to it; extra parts are merged
-    greedily by least added hull volume)."""
+    max_hulls: int = 24
+    """At most this many convex parts per object; extra parts are merged greedily by least
+    added hull volume. 16 left 2-7 % of a bowl's hull surface more than 3 mm outside it,
+    24 leaves under 1.4 %."""
     max_hull_vertices: int = 64
     """At most this many vertices per convex part (PhysX refuses hulls above 64 vertices)."""
     preprocess_mode: str = "auto"
@@ -32,10 +33,19 @@ class CoacdOptions:
     """CoACD sampling resolution for the concavity metric (CoACD's own default is 2000)."""
     mcts_nodes: int = 10
     """Children explored per node of CoACD's Monte-Carlo tree search (CoACD default 20)."""
-    mcts_iterations: int = 60
+    mcts_iterations: int = 30
     """Search iterations of CoACD's Monte-Carlo tree search (CoACD default 150)."""
     mcts_max_depth: int = 3
     """Maximum depth of CoACD's Monte-Carlo tree search."""
+    decimate_faces: int = 1500
+    """Meshes with more triangles are simplified to this many (quadric decimation) before
+    CoACD; 0 = never. CoACD's time grows with the triangle count, and a 4000-triangle
+    marching-cubes completion carries no shape a 1500-triangle one lacks (cutting it took
+    10.7 s instead of 3.4 s here, for the same parts within a millimetre)."""
+    coacd_merge: bool = False
+    """Let CoACD merge its parts down to ``max_hulls`` (concavity-driven: about a third of its
+    time on a mug). False leaves the merge to cast-sim's cap (least added hull volume), which
+    is much faster and hugs the surface as closely."""
     seed: int = 0
     """Random seed; a fixed seed gives identical parts (and makes the cache meaningful)."""
     timeout_s: float = 120.0
@@ -61,6 +71,10 @@ class CoacdOptions:
             # MuJoCo 4.0.1 crashes on maxhullvert=3 and a 3-D hull needs 4 points anyway.
             raise InputError(
                 None, f"max_hull_vertices must be at least 4, got {self.max_hull_vertices}"
+            )
+        if self.decimate_faces != 0 and self.decimate_faces < 100:
+            raise InputError(
+                None, f"decimate_faces must be 0 (off) or at least 100, got {self.decimate_faces}"
             )
         if self.timeout_s <= 0:
             raise InputError(None, f"coacd timeout_s must be positive, got {self.timeout_s}")
