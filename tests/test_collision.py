@@ -148,3 +148,40 @@ def test_hull_of_near_coincident_points_is_a_volume() -> None:
     hull = capped_hull(points, 64)
     assert hull is not None and hull.is_volume and len(hull.vertices) <= 64
     np.testing.assert_allclose(hull.bounds, trimesh.PointCloud(points).bounds, atol=2e-3)
+
+
+def test_simplified_keeps_a_closed_solid_of_the_same_shape() -> None:
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.05)  # 5120 faces
+    small = collision.simplified(sphere, 800)
+    assert len(small.faces) <= 800 and small.is_watertight and small.volume > 0
+    assert abs(small.volume / sphere.volume - 1) < 0.03  # an 800-face polyhedron is ~2 % smaller
+    assert collision.simplified(sphere, 0) is sphere  # 0 = off
+    assert collision.simplified(small, 5000) is small  # already small enough
+
+
+def test_closed_union_with_non_manifold_edges_skips_coacd_remeshing() -> None:
+    # Two boxes sharing one edge: closed and consistently wound, but that edge has 4 faces.
+    a = trimesh.creation.box((0.04, 0.04, 0.04))
+    b = trimesh.creation.box((0.04, 0.04, 0.04))
+    b.apply_translation((0.04, 0.0, 0.04))
+    touching = trimesh.Trimesh(np.vstack([a.vertices, b.vertices]),
+                               np.vstack([a.faces, b.faces + len(a.vertices)]), process=True)
+    assert not touching.is_watertight
+    assert collision.is_closed(touching)
+    assert collision._worker_params(touching, CoacdOptions())["preprocess_mode"] == "off"
+    holed = trimesh.creation.box((0.04, 0.04, 0.04))
+    holed.update_faces(np.arange(len(holed.faces)) != 0)
+    assert not collision.is_closed(holed)
+    assert collision._worker_params(holed, CoacdOptions())["preprocess_mode"] == "on"
+
+
+def test_cap_parts_merges_the_cheapest_pair_first() -> None:
+    # Three cubes in a row, the middle one touching the left: merging those two adds no
+    # volume, so they are the pair that goes first (not the pair with the smallest part).
+    cubes = [trimesh.creation.box((0.02, 0.02, 0.02)) for _ in range(3)]
+    for c, x in zip(cubes, (0.0, 0.02, 0.2), strict=True):
+        c.apply_translation((x, 0.0, 0.0))
+    cubes[2].apply_scale(0.5)
+    (first, second) = sorted(cap_parts(cubes, CoacdOptions(max_hulls=2)), key=lambda p: -p.volume)
+    assert np.isclose(first.volume, 2 * cubes[0].volume)
+    assert np.isclose(second.volume, cubes[2].volume)
