@@ -98,8 +98,12 @@ def _obj2mjcf_version() -> str | None:
         return None
 
 
-def compare_decompose(work: Path, count: int = 6, jobs: int | None = None) -> dict[str, Any]:
+def compare_decompose(work: Path, count: int = 6, jobs: int | None = None,
+                      reference: bool = True) -> dict[str, Any]:
     """Time and measure both tools on ``count`` concave meshes (see the module docstring).
+
+    ``reference=False`` runs cast-sim only (the quick smoke run: obj2mjcf alone takes about
+    two minutes on three meshes here); its entry then says why it is missing.
 
     Returns:
         ``{"meshes", "jobs", "tools": {name: {"seconds", "hulls", "outside_3mm", "per_mesh"}},
@@ -129,7 +133,10 @@ def compare_decompose(work: Path, count: int = 6, jobs: int | None = None) -> di
                          **_totals(per_mesh), "per_mesh": per_mesh}
 
     exe = _obj2mjcf()
-    if exe is None:
+    if not reference:
+        tools["obj2mjcf"] = {"error": "not run in the quick smoke run (about 2 minutes on these meshes); "
+                                      "`make bench` compares"}
+    elif exe is None:
         tools["obj2mjcf"] = {"error": "obj2mjcf is not installed (pip install obj2mjcf into .venv); "
                                       "its column is skipped"}
     else:
@@ -180,7 +187,7 @@ def decompose_markdown(section: dict[str, Any]) -> str:
     notes = []
     for name, t in section["tools"].items():
         if "error" in t:
-            lines.append(f"| {name} | - | - | - | - |")
+            lines.append(f"| {name} | - | - | - | - | - |")
             notes.append(f"- {name}: {t['error']}")
             continue
         label = f"{name} {t['version']}" if t.get("version") else name

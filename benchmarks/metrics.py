@@ -231,8 +231,11 @@ def settle_pybullet_files(urdfs: dict[str, tuple[Path, np.ndarray]], seconds: fl
     Returns:
         ``{"poses": {name: (initial, final)}}`` of the object frames.
     """
-    import pybullet as pb
     import pybullet_data
+
+    from cast_sim.validate.pybullet_settle import import_pybullet
+
+    pb = import_pybullet()  # the same engine, without its build-time banner in the bench log
 
     client = pb.connect(pb.DIRECT)
     try:

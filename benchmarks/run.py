@@ -412,7 +412,8 @@ def main(argv: list[str] | None = None) -> int:
             from benchmarks.decompose import compare_decompose
 
             n_dec = args.decompose_meshes or (3 if args.quick else 6)
-            sections["decompose"] = compare_decompose(Path(work) / "decompose", n_dec, jobs=args.jobs)
+            sections["decompose"] = compare_decompose(Path(work) / "decompose", n_dec, jobs=args.jobs,
+                                                      reference=not args.quick)
             print(f"[{time.perf_counter() - t0:6.1f} s] decompose vs obj2mjcf done", flush=True)
     rows = summarise(records)
     elapsed = time.perf_counter() - t0

@@ -29,7 +29,7 @@ def _rigid(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     return m
 
 
-def _import_pybullet():
+def import_pybullet():
     """Import pybullet without its "build time" banner (printed by its C code on stderr)."""
     import os
     import sys
@@ -84,7 +84,7 @@ def settle_pybullet(
             f"{scene_dir}: missing URDF file(s) {', '.join(missing)}; export with --format urdf"
         )
     names = scene.names
-    pybullet = _import_pybullet()
+    pybullet = import_pybullet()
     cid = pybullet.connect(pybullet.DIRECT)
     try:
         pybullet.setGravity(*scene.gravity, physicsClientId=cid)
