@@ -22,6 +22,8 @@ import trimesh
 from scipy import ndimage
 from skimage.measure import points_in_poly
 
+from cast_sim.reconstruct.photo_only.silhouette import fit_best_prism
+
 log = logging.getLogger(__name__)
 
 
@@ -328,7 +330,13 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
             denom = dp[:, :2] @ view
             with np.errstate(divide="ignore", invalid="ignore"):
                 tt = ((c - origin[:2]) @ view) / denom
-            t[miss] = np.where(denom > 1e-9, tt, np.nan)
+            tt = np.where(denom > 1e-9, tt, np.nan)
+            # Nothing of it lies below the surface it stands on: a point that would is where
+            # the ray meets that surface (else the RGB-D path sees the object reach under its
+            # support and puts it on the table, through its support).
+            _, t_base = _hit_height(dp, origin, est.base_z)
+            below = np.isfinite(t_base) & (origin[2] + tt * dp[:, 2] < est.base_z)
+            t[miss] = np.where(below, t_base, tt)
         depth[vs, us] = t.astype(np.float32)
     for i in ids:
         if i not in done:
@@ -397,6 +405,9 @@ def _estimate_object(mask_id: int, m: np.ndarray, masks_all: np.ndarray, cols: n
         log.warning(msg)
         warnings.append(msg)
     height = _solve_height(shape, outline, base_z, top, K, cam_from_plane, camera_height)
+    fit = fit_best_prism(_initial_prisms(shape, outline, height, q, view), base_z, m,
+                         (masks_all > 0) & ~m, K, cam_from_plane)
+    shape, outline, height = fit.shape, fit.footprint, fit.height
     floor = plausible_min_height(outline, min_height, min_height_ratio)
     clamped = height < floor
     if clamped:
@@ -410,6 +421,26 @@ def _estimate_object(mask_id: int, m: np.ndarray, masks_all: np.ndarray, cols: n
     return ObjectEstimate(mask_id=mask_id, shape=shape, footprint=outline, base_z=base_z,
                           height=height, supported_by=parent, contact_points=int(ok.sum()),
                           height_clamped=clamped)
+
+
+def _initial_prisms(shape: str, outline: np.ndarray, height: float, q: np.ndarray,
+                    view: np.ndarray) -> dict[str, tuple[np.ndarray, float]]:
+    """Starting cylinder and box for the silhouette fit, from the contact-curve estimate."""
+    lateral = np.array([-view[1], view[0]])
+    s = q @ lateral
+    r = max(float(np.ptp(s)) / 2, 1e-3)
+    if shape == "round":
+        c = outline.mean(0)
+        circle = outline
+    else:
+        c = float((s.min() + s.max()) / 2) * lateral + (float((q @ view).min()) + r) * view
+        theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        circle = c + r * np.column_stack([np.cos(theta), np.sin(theta)])
+    if shape == "box" and len(outline) == 4:
+        box = outline
+    else:
+        box = c + r * np.array([-lateral - view, lateral - view, lateral + view, -lateral + view])
+    return {"round": (circle, height), "box": (box, height)}
 
 
 def plausible_min_height(footprint: np.ndarray, min_height: float, min_height_ratio: float) -> float:
