@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import inspect
 import logging
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +42,10 @@ class SegmentModelOptions:
     merge_iou: float = 0.6
     """Detections whose masks overlap more than this (IoU, or the smaller mask's covered
     fraction) are one object."""
+    box_margin: float = 0.1
+    """Mask pixels farther outside their prompting box than this fraction of the box's size
+    are dropped (a box-prompted mask that bleeds into the table or a neighbour); negative
+    keeps SAM's masks as they are."""
     min_area_px: int = 30
     """Masks with fewer pixels are dropped."""
     max_objects: int = 64
@@ -117,6 +122,87 @@ def _load(model: str, auto_model: str, what: str, allowed: tuple[str, ...]) -> t
     return processor, net, config.model_type
 
 
+# Florence-2's parser takes any text before four <loc_k> tokens as the label; on malformed
+# output that text is a piece of a location token or a task tag.
+_FLORENCE_JUNK = re.compile(r"</?[A-Za-z_]+>|<?loc_\d+>?")
+
+
+def _florence_od(processor: object, net: object, image: object, device: str,
+                 prompts: list[str]) -> list[Detection]:
+    """Florence-2 ``<OD>``: generated ``label<loc_x0><loc_y0><loc_x1><loc_y1>`` runs as boxes.
+
+    Florence-2 gives no scores (every box scores 1); with prompts, only boxes whose label
+    is one of them are kept.
+    """
+    inputs = processor(text="<OD>", images=image, return_tensors="pt").to(device)
+    ids = net.generate(**inputs, max_new_tokens=256, num_beams=1, do_sample=False)
+    text = processor.batch_decode(ids, skip_special_tokens=False)[0]
+    try:
+        parsed = processor.post_process_generation(text, task="<OD>", image_size=image.size)["<OD>"]
+    except ValueError as e:  # a processor saved without its post_processor_config
+        raise BackendError(f"cannot parse the Florence-2 answer: {e}") from None
+    wanted = {p.lower() for p in prompts}
+    dets = []
+    for box, label in zip(parsed.get("bboxes", []), parsed.get("labels", [])):
+        label = " ".join(_FLORENCE_JUNK.sub(" ", str(label)).split()) or "object"
+        if not wanted or label.lower() in wanted:
+            dets.append(Detection(tuple(float(b) for b in box), 1.0, label))
+    return dets
+
+
+def _phrase_spans(input_ids: list[int], tokenizer: object, n: int) -> list[tuple[int, int]] | None:
+    """Token positions ``[start, end)`` of each of the ``n`` phrases in GroundingDINO's
+    ``"a. b."`` text (phrases end at ``.``; ``[CLS]``/``[SEP]`` bound the text), or None
+    when they cannot be told apart (text truncated)."""
+    delims = {tokenizer.cls_token_id, tokenizer.sep_token_id, *tokenizer.convert_tokens_to_ids([".", "?"])}
+    spans, start = [], None
+    for i, t in enumerate(input_ids):
+        if t in delims:
+            if start is not None and i > start:
+                spans.append((start, i))
+            start = i + 1
+    return spans if len(spans) == n else None
+
+
+def _grounding_dino(processor: object, net: object, image: object, device: str, prompts: list[str],
+                    options: SegmentModelOptions) -> list[Detection]:
+    """GroundingDINO boxes, each labelled with the prompt whose tokens it scores highest.
+
+    The processor's own text labels are the decoded tokens above ``text_threshold``, which
+    can run several prompts together (``"mug plate"``) or be empty; the label here is always
+    one prompt, and a box none of whose prompt tokens reaches ``text_threshold`` is dropped.
+    """
+    names = [" ".join(p.lower().replace(".", " ").replace("?", " ").split()) for p in prompts]
+    w, h = image.size
+    inputs = processor(images=image, text=". ".join(names) + ".", return_tensors="pt").to(device)
+    out = net(**inputs)
+    res = processor.post_process_grounded_object_detection(
+        out, inputs["input_ids"], threshold=options.box_threshold,
+        text_threshold=options.text_threshold, target_sizes=[(h, w)])[0]
+    probs = out.logits[0].sigmoid()
+    probs = probs[probs.max(-1).values > options.box_threshold]  # the rows post-processing kept, in order
+    ids = inputs["input_ids"][0].tolist()
+    spans = _phrase_spans(ids, processor.tokenizer, len(names))
+    dets = []
+    texts = res["text_labels"] if "text_labels" in res else res["labels"]  # (text_labels: transformers >= 4.51)
+    for box, score, p, text in zip(res["boxes"].tolist(), res["scores"].tolist(), probs, texts):
+        if spans is not None:
+            per = [float(p[a:b].max()) if a < len(p) else 0.0 for a, b in spans]
+            k = int(np.argmax(per))
+            if per[k] < options.text_threshold:
+                continue
+        else:  # fall back to the first prompt named in the decoded label
+            found = [k for k, n in enumerate(names) if n and n in str(text)]
+            if not found:
+                continue
+            k = found[0]
+        dets.append(Detection(tuple(box), float(score), prompts[k]))
+    if res["boxes"].shape[0] and not dets:
+        log.info("grounding-dino: %d boxes, none named by a prompt above text_threshold=%g",
+                 res["boxes"].shape[0], options.text_threshold)
+    return dets
+
+
 def detect_boxes(photo: np.ndarray, options: SegmentModelOptions) -> tuple[list[Detection], str]:
     """Boxes for the prompts in ``photo`` (scores above ``box_threshold``, best first).
 
@@ -138,24 +224,9 @@ def detect_boxes(photo: np.ndarray, options: SegmentModelOptions) -> tuple[list[
     dets: list[Detection] = []
     with torch.no_grad():
         if kind == "florence2":
-            inputs = processor(text="<OD>", images=image, return_tensors="pt").to(device)
-            ids = net.generate(**inputs, max_new_tokens=256, num_beams=1, do_sample=False)
-            text = processor.batch_decode(ids, skip_special_tokens=False)[0]
-            parsed = processor.post_process_generation(text, task="<OD>", image_size=(w, h))["<OD>"]
-            wanted = {p.lower() for p in prompts}
-            for box, label in zip(parsed.get("bboxes", []), parsed.get("labels", [])):
-                if not wanted or label.lower() in wanted:
-                    dets.append(Detection(tuple(float(b) for b in box), 1.0, str(label)))
+            dets = _florence_od(processor, net, image, device, prompts)
         elif kind == "grounding-dino":
-            text = ". ".join(p.lower() for p in prompts) + "."
-            inputs = processor(images=image, text=text, return_tensors="pt").to(device)
-            out = net(**inputs)
-            res = processor.post_process_grounded_object_detection(
-                out, inputs["input_ids"], threshold=options.box_threshold,
-                text_threshold=options.text_threshold, target_sizes=[(h, w)])[0]
-            names = res.get("text_labels") or res.get("labels")
-            for box, score, label in zip(res["boxes"].tolist(), res["scores"].tolist(), names):
-                dets.append(Detection(tuple(box), float(score), str(label) or prompts[0]))
+            dets = _grounding_dino(processor, net, image, device, prompts, options)
         else:
             inputs = processor(text=[prompts], images=image, return_tensors="pt").to(device)
             out = net(**inputs)
@@ -200,7 +271,18 @@ def masks_from_boxes(photo: np.ndarray, detections: list[Detection], options: Se
         args.append(inputs["reshaped_input_sizes"].cpu())
     masks = post(*args)[0]  # n x 1 x H x W bool
     masks = masks.reshape(len(detections), -1, *photo.shape[:2])[:, 0].numpy().astype(bool)
+    if options.box_margin >= 0:
+        masks = np.stack([m & _box_window(d.box, options.box_margin, m.shape) for d, m in zip(detections, masks)])
     return [Detection(d.box, d.score, d.label, m) for d, m in zip(detections, masks)], kind
+
+
+def _box_window(box: tuple[float, float, float, float], margin: float, shape: tuple[int, int]) -> np.ndarray:
+    """H x W bool: ``box`` grown by ``margin`` of its width / height on every side."""
+    x0, y0, x1, y1 = box
+    mx, my = margin * (x1 - x0), margin * (y1 - y0)
+    out = np.zeros(shape, bool)
+    out[max(int(np.floor(y0 - my)), 0):int(np.ceil(y1 + my)), max(int(np.floor(x0 - mx)), 0):int(np.ceil(x1 + mx))] = True
+    return out
 
 
 def merge_detections(detections: list[Detection], merge_iou: float, min_area_px: int = 0) -> tuple[list[Detection], list[str]]:
@@ -253,6 +335,11 @@ def segment_photo(photo: np.ndarray, options: SegmentModelOptions) -> SegmentRes
     """
     warnings: list[str] = []
     dets, det_kind = detect_boxes(photo, options)
+    if not dets and det_kind == "florence2":
+        raise BackendError(
+            f"the florence2 detector found no objects{' named ' + ', '.join(options.prompt) if options.prompt else ''}"
+            " (its <OD> answer held no box of at least 1 x 1 px)"
+        )
     if not dets:
         raise BackendError(
             f"the {det_kind} detector found nothing above box_threshold={options.box_threshold:g} "
