@@ -300,7 +300,14 @@ def reconstruct(
             visible_points = int((m & valid).sum())
         if mesh_world is None:
             say(f"completing {name} ({i + 1}/{len(kept)})")
-            comp = complete_object(mask_id, masks, depth, camera.K, world_from_camera, options.completion)
+            try:
+                comp = complete_object(mask_id, masks, depth, camera.K, world_from_camera, options.completion)
+            except ReconstructError as e:
+                # One unusable mask (a sliver, a few depth pixels) costs that object, not the scene.
+                msg = f"{name}: not completed ({e}); dropped"
+                log.warning(msg)
+                warnings.append(msg)
+                continue
             warnings.extend(f"{name}: {w}" for w in comp.warnings)
             mesh_world, method, visible_points = comp.mesh_world, comp.method, comp.visible_points
         extent = mesh_world.extents if len(mesh_world.vertices) else np.zeros(3)
