@@ -291,11 +291,14 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
     none = np.zeros((0, 3))
     if foot.sum() < 3 or len(others) == 0:
         return sub_tops, none
-    from scipy.spatial import Delaunay, QhullError
+    from scipy.spatial import ConvexHull, QhullError
+    from skimage.measure import points_in_poly
 
     own_cells = np.argwhere(foot)
     try:
-        hull = Delaunay(own_cells)
+        # A polygon test, not Delaunay.find_simplex: on integer cells lying exactly on
+        # simplex edges find_simplex falls back to a brute-force walk (20-60 s per object).
+        hull = own_cells[ConvexHull(own_cells).vertices]
     except QhullError:
         return sub_tops, none
     sub_tops = sub_tops.copy()
@@ -309,7 +312,7 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
             continue
         occ = ndimage.binary_fill_holes(np.isfinite(column_tops(grid, pts, closing, sub=sub)))
         cells = np.argwhere(occ)
-        if len(cells) < 4 or np.mean(hull.find_simplex(cells) >= 0) < 0.5:
+        if len(cells) < 4 or np.mean(points_in_poly(cells, hull)) < 0.5:
             continue  # mostly beside this object, not on it
         around = ndimage.binary_dilation(occ, iterations=ring) & ~occ & foot
         hidden = occ & ~foot
