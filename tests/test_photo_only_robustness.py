@@ -121,3 +121,26 @@ def test_clamped_height_is_recorded() -> None:
     assert obj["height_m"] == pytest.approx(0.05)
     assert obj["height_source"] == "plausible_minimum"
     assert any("plausible minimum" in w for w in est.warnings)
+
+
+def test_deep_shadow_with_shifted_colour_is_support() -> None:
+    # A deep shadow is lit by the ambient light only: darker and bluer than the table, so
+    # the per-pixel shadow test misses it, and it must not become an object of its own.
+    can = trimesh.creation.cylinder(radius=0.035, height=0.10, sections=48)
+    can.apply_translation((0.0, 0.0, 0.05))
+    r = synth.render([can], [(200, 60, 40)], synth.orbit_camera(40, 180, 0.6), W, H, 60,
+                     plane_color=(60, 110, 170))
+    pw = _table_points(r)
+    table = (r.masks == 0) & np.isfinite(r.depth)
+    p = pw[..., :2]
+    s = np.clip(p[..., 1] / 0.12, 0.0, 1.0)
+    dist = np.hypot(p[..., 0], p[..., 1] - s * 0.12)
+    shadow = table & (dist < 0.035) & (p[..., 1] > 0)
+    photo = r.rgb.copy()
+    photo[shadow] = (np.array([60, 110, 170]) * 0.35 + np.array([0, 4, 12])).astype(np.uint8)
+    est = estimate_from_photo(photo, known_intrinsics=(r.K[0, 0], r.K[1, 1], r.K[0, 2], r.K[1, 2]),
+                              options=PhotoOnlyOptions(camera_height=float(r.world_from_camera[2, 3])))
+    ids = [i for i in np.unique(est.masks) if i]
+    assert len(ids) == 1, f"the shadow must not become an object: {ids}"
+    assert ((est.masks == ids[0]) & (r.masks == 1)).sum() / ((est.masks == ids[0]) | (r.masks == 1)).sum() > 0.85
+    assert est.assumptions["objects"][0]["height_m"] == pytest.approx(0.10, rel=0.15)

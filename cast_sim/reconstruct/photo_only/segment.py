@@ -28,6 +28,7 @@ _GMM_COMPONENTS = 3
 _CHI2_4_999 = 18.47  # chi-square 99.9 % quantile, 4 degrees of freedom: "looks like the support"
 _TEXTURED_ENERGY = 6.0  # median local std of L (0-255) above which the support counts as textured
 _SHADOW_CHROMA = 0.012  # chromaticity distance within which a darker/brighter pixel is the support
+_SHADOW_REGION_CHROMA = 0.05  # median chromaticity distance within which a whole dark region is a shadow
 _SPLIT_CHROMA = 0.06  # chromaticity distance between two colour clusters that makes them two objects
 
 
@@ -169,6 +170,17 @@ def _shadow_highlight(support: np.ndarray, chroma: np.ndarray, intensity: np.nda
     if not support.any():
         z = np.zeros(support.shape, bool)
         return z, z
+    centres, ref_i = _support_colours(support, chroma, intensity, seed, clusters)
+    dist = np.linalg.norm(chroma[..., None, :] - centres[None, None], axis=-1)  # H x W x k
+    near = np.argmin(dist, axis=-1)
+    same = np.take_along_axis(dist, near[..., None], -1)[..., 0] < _SHADOW_CHROMA
+    ratio = intensity / np.maximum(ref_i[near], 1.0)
+    return same & (ratio > 0.3) & (ratio < 0.9), same & (ratio > 1.1) & (ratio < 1.8)
+
+
+def _support_colours(support: np.ndarray, chroma: np.ndarray, intensity: np.ndarray, seed: int = 0,
+                     clusters: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The support's chromaticities (k-means centres, K x 2) and each one's median intensity."""
     rng = np.random.default_rng(seed)
     idx = _sample(support, rng)
     c_s = chroma.reshape(-1, 2)[idx].astype(np.float32)
@@ -180,13 +192,33 @@ def _shadow_highlight(support: np.ndarray, chroma: np.ndarray, intensity: np.nda
     share = np.bincount(lab.ravel(), minlength=k) / len(lab)
     # Only a real colour of the support counts: a small cluster is object fringe or noise.
     keep = share >= 0.15
-    centres = centres[keep]
     ref_i = np.array([np.median(i_s[lab.ravel() == j]) for j in np.flatnonzero(keep)])
-    dist = np.linalg.norm(chroma[..., None, :] - centres[None, None], axis=-1)  # H x W x k
-    near = np.argmin(dist, axis=-1)
-    same = np.take_along_axis(dist, near[..., None], -1)[..., 0] < _SHADOW_CHROMA
-    ratio = intensity / np.maximum(ref_i[near], 1.0)
-    return same & (ratio > 0.3) & (ratio < 0.9), same & (ratio > 1.1) & (ratio < 1.8)
+    return centres[keep], ref_i
+
+
+def _cast_shadows(objects: list[np.ndarray], support: np.ndarray, chroma: np.ndarray,
+                  intensity: np.ndarray, seed: int = 0) -> list[int]:
+    """Indices of regions that are a shadow cast on the support, not an object.
+
+    Deep shadow shifts a pixel's chromaticity more than the per-pixel test allows, but a
+    whole region still sits close to one of the support's colours, darker than it, and
+    touches the object that casts it (a lone dark region is kept: it may be a dark object).
+    """
+    if not support.any() or len(objects) < 2:
+        return []
+    centres, ref_i = _support_colours(support, chroma, intensity, seed)
+    out = []
+    for k, m in enumerate(objects):
+        c = np.median(chroma[m], axis=0)
+        d = np.linalg.norm(centres - c, axis=1)
+        j = int(np.argmin(d))
+        darker = float(np.median(intensity[m])) < 0.9 * float(ref_i[j])
+        if d[j] >= _SHADOW_REGION_CHROMA or not darker:
+            continue
+        grown = cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        if any((grown & o).any() for i, o in enumerate(objects) if i != k):
+            out.append(k)
+    return out
 
 
 def _clean(mask: np.ndarray) -> np.ndarray:
@@ -389,6 +421,11 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
         for part in _split_by_colour(comp, chroma, intensity, support, min_pixels, seed):
             objects.extend(_split_touching(part, min_pixels))
     objects = [o for o in objects if o.sum() >= min_pixels]
+    shadows = _cast_shadows(objects, support, chroma, intensity, seed)
+    cast = np.zeros((h, w), bool)
+    for k in shadows:
+        cast |= objects[k]
+    objects = [o for k, o in enumerate(objects) if k not in shadows]
     if not objects:
         msg = "photo-only segmentation found no object on the support surface"
         log.warning(msg)
@@ -402,6 +439,6 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
     # and get the surface's depth.
     # GrabCut pulls an object's mask back onto its true edge, leaving the band that the
     # blur and texture window made "unlike the support" in between: that band is support.
-    support = support | (shadow & ~cand)
+    support = support | (shadow & ~cand) | cast
     support = (cv2.dilate(support.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0) & (masks == 0)
     return Segmentation(masks=masks, support=support, textured=textured, warnings=tuple(warnings))
