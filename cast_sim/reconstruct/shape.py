@@ -110,6 +110,7 @@ class _View:
     top_z: float  # robust top height of the object
     hidden_tops: np.ndarray  # M x 3 tops given to columns hidden under objects resting on this one
     wall: float  # estimated wall/floor thickness of cavities, metres (0 = no cavity)
+    firm_empty: np.ndarray  # empty and more than one voxel from the carving (see _contradiction)
 
 
 def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
@@ -215,8 +216,10 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     sub_tops, hidden_tops = _fill_under_occluders(grid, sub_tops, others, other_ids, closing, support, top_z)
     cavities = _open_cavities(grid, sub_tops, empty)
     field = column_field(grid, cavities.sub_tops) * (1.0 - seen)
-    return _View(grid=grid, points=points, seen=seen, empty=empty, field=field, carve=field >= 0.5,
-                 top_z=top_z, hidden_tops=hidden_tops, wall=cavities.wall)
+    carve = field >= 0.5
+    firm_empty = empty & ~ndimage.binary_dilation(carve, structure=np.ones((3, 3, 3), bool))
+    return _View(grid=grid, points=points, seen=seen, empty=empty, field=field, carve=carve,
+                 top_z=top_z, hidden_tops=hidden_tops, wall=cavities.wall, firm_empty=firm_empty)
 
 
 def _lift(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
@@ -524,7 +527,14 @@ _PRIOR_BUILDERS: dict[str, Callable[[_View], tuple[np.ndarray | None, np.ndarray
 
 
 def _contradiction(view: _View, raw: np.ndarray) -> float:
-    return float((raw & view.empty).sum() / max(raw.sum(), 1))
+    """Share of a prior's raw volume lying in observed free space, beyond one voxel of the carving.
+
+    The voxels around the carving are partly seen through wherever a surface is seen at a
+    grazing angle (a box's sides): a prior whose faces sit one voxel out there is right, not
+    contradicted. Without this margin a book's correct box lost 2-3 % to them and an
+    extrusion of its visible footprint, missing the occluded corner, won.
+    """
+    return float((raw & view.firm_empty).sum() / max(raw.sum(), 1))
 
 
 def _score(view: _View, occupied: np.ndarray, raw: np.ndarray | None, rng: np.random.Generator) -> float:
