@@ -28,3 +28,15 @@ def test_a_sliver_mask_on_the_table_is_dropped_with_a_warning(tmp_path: Path) ->
     assert "sliver" not in {o.label for o in scene.objects}
     assert len(scene.objects) == len(labels)
     assert any("sliver_0: not completed" in w and "dropped" in w for w in scene.warnings), scene.warnings
+
+
+def test_a_solid_thinner_than_the_smoothing_is_a_reconstruct_error() -> None:
+    import pytest
+
+    from cast_sim.errors import ReconstructError
+    from cast_sim.reconstruct.voxels import Grid, to_mesh
+
+    field = np.zeros((6, 6, 6), np.float32)
+    field[3, 3, 3] = 0.5  # one voxel exactly at the iso-level: nothing above it to mesh
+    with pytest.raises(ReconstructError, match="too thin to mesh"):
+        to_mesh(field, Grid(origin=np.zeros(3), voxel=0.004, shape=(6, 6, 6)))

@@ -13,6 +13,8 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
+from cast_sim.errors import ReconstructError
+
 PIXEL_CENTER = 0.5
 """Pixel (i, j) is sampled at image coordinates (j + 0.5, i + 0.5), the convention
 of ``cast_sim.reconstruct.plane`` and tests/synth.py."""
@@ -195,6 +197,9 @@ def to_mesh(field: np.ndarray, grid: Grid, smooth_sigma: float = 0.5) -> trimesh
     # cells; merged, they leave degenerate faces and non-manifold edges.
     near = np.abs(padded - 0.5) < 1e-3
     padded[near] = np.where(padded[near] >= 0.5, 0.5 + 1e-3, 0.5 - 1e-3)
+    if not padded.max() > 0.5:
+        # A solid a voxel or two thick: the smoothing spreads it below the iso-level.
+        raise ReconstructError(f"the completed solid is too thin to mesh at a {grid.voxel * 1000:.1f} mm voxel")
     verts, faces, _, _ = marching_cubes(padded, level=0.5, spacing=(grid.voxel,) * 3)
     verts = verts + grid.origin + (0.5 - 2) * grid.voxel
     mesh = trimesh.Trimesh(verts, faces, process=True)
