@@ -8,7 +8,11 @@ each is refined by GrabCut from its box, then split into objects: by colour when
 one region nests inside another (a cup on a saucer) or when both stand on the
 support side by side, and by a distance-transform watershed when same-coloured
 objects touch. On a strongly textured support (wood grain, patterned cloth) the
-decision is made per Felzenszwalb region instead of per pixel.
+decision is made per Felzenszwalb region instead of per pixel, and texture counts as
+well as colour: a region far smoother than the table's grain (glaze, paint, plastic) is
+an object even in the table's colour, and is kept out of the support's samples when the
+photo's lower border cuts it. There a component whose lower silhouette is one smooth
+base (a saucer) is split into the base and what stands inside its outline (a cup).
 """
 
 from __future__ import annotations
@@ -30,6 +34,11 @@ _TEXTURED_ENERGY = 6.0  # median local std of L (0-255) above which the support 
 _SHADOW_CHROMA = 0.012  # chromaticity distance within which a darker/brighter pixel is the support
 _SHADOW_REGION_CHROMA = 0.05  # median chromaticity distance within which a whole dark region is a shadow
 _SPLIT_CHROMA = 0.06  # chromaticity distance between two colour clusters that makes them two objects
+_SMOOTH_FRACTION = 0.3  # grain energy below this share of the support's is a smooth (glazed, painted) surface
+_HOLE_GRAIN = 0.6  # share of the support's grain energy an enclosed hole needs to count as table
+_BASE_SILHOUETTE = 0.05  # share of a component's lower silhouette a region needs to be part of its base
+_SLIVER = 0.05  # a region this small next to a base's outline is part of the base (its rim)
+_ABOVE_BAND = 3.0  # a region this many times larger than its part in the seed band reaches up into the photo
 
 
 @dataclass(frozen=True)
@@ -136,9 +145,12 @@ def _sample(mask: np.ndarray, rng: np.random.Generator, n: int = 4000) -> np.nda
     return idx
 
 
-def _support_model(feat: np.ndarray, seed: np.ndarray, rng: np.random.Generator, seed_int: int
-                   ) -> tuple[_Gmm, np.ndarray, float]:
-    """Fit, threshold, grow to the connected support, refit. Returns (gmm, loglik map, thr)."""
+def _support_model(feat: np.ndarray, seed: np.ndarray, rng: np.random.Generator, seed_int: int,
+                   exclude: np.ndarray | None = None) -> tuple[_Gmm, np.ndarray, float]:
+    """Fit, threshold, grow to the connected support, refit. Returns (gmm, loglik map, thr).
+
+    ``exclude`` pixels are never sampled for the refit (regions already judged objects).
+    """
     h, w, d = feat.shape
     flat = feat.reshape(-1, d)
     idx = _sample(seed, rng)
@@ -150,6 +162,8 @@ def _support_model(feat: np.ndarray, seed: np.ndarray, rng: np.random.Generator,
         lab, _ = ndimage.label(like)
         touching = np.unique(lab[seed & like])
         support = np.isin(lab, touching[touching > 0])
+        if exclude is not None:
+            support &= ~exclude
         idx = _sample(support, rng)
         if len(idx) < 100:
             break
@@ -219,6 +233,35 @@ def _cast_shadows(objects: list[np.ndarray], support: np.ndarray, chroma: np.nda
         if any((grown & o).any() for i, o in enumerate(objects) if i != k):
             out.append(k)
     return out
+
+
+def _grain(photo: np.ndarray) -> np.ndarray:
+    """Local energy of the lightness's fine detail (RMS of a high-pass, Gaussian window).
+
+    Wood grain and woven cloth keep it high; glazed, painted or plastic surfaces are
+    smooth and keep it low even when their hue matches the table's. Shading gradients
+    are low-frequency and do not count.
+    """
+    lum = cv2.cvtColor(photo, cv2.COLOR_RGB2LAB)[..., 0].astype(np.float32)
+    hp = lum - cv2.GaussianBlur(lum, (0, 0), 1.5)
+    return np.sqrt(cv2.GaussianBlur(hp * hp, (0, 0), 4.0))
+
+
+def _cut_by_border(regions: np.ndarray, seed: np.ndarray, grain: np.ndarray) -> np.ndarray:
+    """Pixels of smooth graph regions that poke into the seed band from above: objects cut by the border.
+
+    On a textured support, a region much smoother than the band's texture that lies mostly
+    above the band is an object whose front edge the photo's border cuts (a saucer's rim),
+    not table: sampling it would teach the support model the object's colour.
+    """
+    ref = float(np.median(grain[seed]))
+    ids = np.unique(regions[seed])
+    n = int(regions.max()) + 1
+    area = np.bincount(regions.ravel(), minlength=n)
+    in_band = np.bincount(regions[seed], minlength=n)
+    med = np.asarray(ndimage.median(grain, regions, ids))
+    bad = ids[(med < _SMOOTH_FRACTION * ref) & (area[ids] > _ABOVE_BAND * in_band[ids])]
+    return np.isin(regions, bad)
 
 
 def _clean(mask: np.ndarray) -> np.ndarray:
@@ -338,6 +381,74 @@ def _split_by_colour(comp: np.ndarray, chroma: np.ndarray, intensity: np.ndarray
     return out
 
 
+def _split_base(comp: np.ndarray, regions: np.ndarray, min_pixels: int) -> list[np.ndarray] | None:
+    """A base (saucer, plate, tray) and what stands on it, from one component.
+
+    Seen from above the support, whatever stands on a base rises above it in the image
+    and never hangs below its near edge: the base is the graph regions that make the
+    component's lower silhouette. Its convex hull is its footprint, occluded parts
+    included; the rest of the component, with the hull's pixels attached to it (a cup's
+    side, which may look like the table), stands on the base. None when the component is
+    one object (nothing stands inside the base's outline).
+    """
+    ys, xs = np.nonzero(comp)
+    bottom = np.full(comp.shape[1], -1)
+    np.maximum.at(bottom, xs, ys)
+    cols = np.flatnonzero(bottom >= 0)
+    ids, counts = np.unique(regions[bottom[cols], cols], return_counts=True)
+    base_ids = ids[counts >= _BASE_SILHOUETTE * len(cols)]
+    base = comp & np.isin(regions, base_ids)
+    if base.sum() < min_pixels or base.sum() > 0.9 * comp.sum():
+        return None
+    hull = np.zeros(comp.shape, np.uint8)
+    pts = cv2.findNonZero(base.astype(np.uint8))
+    cv2.fillConvexPoly(hull, cv2.convexHull(pts), 1)
+    hull = hull > 0
+    rest = comp & ~base
+    # Thin slivers between two base regions (a highlight along the rim) are the base's own.
+    rest = cv2.morphologyEx(rest.astype(np.uint8), cv2.MORPH_OPEN, np.ones((7, 7), np.uint8)) > 0
+    if rest.sum() < min_pixels:
+        return None
+    inside = (hull | comp) & ~base
+    inside = cv2.morphologyEx(inside.astype(np.uint8), cv2.MORPH_OPEN, np.ones((7, 7), np.uint8)) > 0
+    cc, n = ndimage.label(inside)
+    keep = np.unique(cc[rest])
+    # A part that does not stand inside the base's outline (a glare streak on the rim) is
+    # the base's own.
+    parts = [q for q in (cc == k for k in keep[keep > 0]) if q.sum() >= min_pixels and _nested(q, base | q)]
+    if not parts:
+        return None
+    on_top = np.zeros_like(comp)
+    for q in parts:
+        on_top |= q
+    # Patches of the hull that no standing object reaches are the base in shadow or glare.
+    base = (hull | base) & ~on_top
+    cc, n = ndimage.label(base)
+    if not n:
+        return None
+    base = cc == int(np.argmax(ndimage.sum(base, cc, range(1, n + 1)))) + 1
+    return [base, *parts]
+
+
+def _absorb_rim_slivers(objects: list[np.ndarray], bases: list[np.ndarray]) -> list[np.ndarray]:
+    """Small regions hugging a base's outline (glare along a saucer's rim) join that base."""
+    bases = [b for b in bases if any(o is b for o in objects)]
+    out = [o for o in objects if not any(o is b for b in bases)]
+    grown_bases = []
+    for b in bases:
+        grown = cv2.dilate(b.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+        grown_bases.append((b.copy(), grown))
+    keep = []
+    for o in out:
+        for j, (b, grown) in enumerate(grown_bases):
+            if o.sum() < _SLIVER * b.sum() and (o & grown).sum() > 0.3 * o.sum():
+                grown_bases[j] = (b | o, grown)
+                break
+        else:
+            keep.append(o)
+    return [b for b, _ in grown_bases] + keep
+
+
 def _split_touching(comp: np.ndarray, min_pixels: int) -> list[np.ndarray]:
     """Watershed on the distance transform, only where a clear neck separates two blobs."""
     dist = ndimage.distance_transform_edt(comp)
@@ -384,13 +495,28 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
     feat, chroma, intensity = _features(photo)
     seed_mask = _seed_region(h, w)
     textured = float(np.median(feat[..., 3][seed_mask])) > _TEXTURED_ENERGY
-    gmm, ll, thr = _support_model(feat, seed_mask, rng, seed)
+    exclude = None
+    if textured:
+        regions = felzenszwalb(photo, scale=300, sigma=0.8, min_size=max(20, min_pixels // 4))
+        grain = _grain(photo)
+        exclude = _cut_by_border(regions, seed_mask, grain)
+        if exclude.any() and (seed_mask & ~exclude).sum() > 0.5 * seed_mask.sum():
+            seed_mask = seed_mask & ~exclude
+        else:
+            exclude = None
+    gmm, ll, thr = _support_model(feat, seed_mask, rng, seed, exclude)
     if textured:
         # Decide per graph-based region: texture makes single pixels unreliable.
-        regions = felzenszwalb(photo, scale=300, sigma=0.8, min_size=max(20, min_pixels // 4))
         n = int(regions.max()) + 1
         med = ndimage.median(ll, regions, np.arange(n))
         cand = np.asarray(med)[regions] < thr
+        # A region far smoother than the table's grain is glaze, paint or plastic even in
+        # the table's colour (a red-brown saucer on cherry wood), unless it lies on the seed
+        # band (a smooth patch of the table itself: a shadow, a worn spot).
+        ref = float(np.median(grain[seed_mask]))
+        smooth = np.asarray(ndimage.median(grain, regions, np.arange(n))) < _SMOOTH_FRACTION * ref
+        on_band = np.bincount(regions[seed_mask], minlength=n) > 0
+        cand |= (smooth & ~on_band)[regions]
     else:
         cand = ll < thr
     lab, _ = ndimage.label(~cand)
@@ -405,10 +531,18 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
         frac = ndimage.mean(highlight, cc, np.arange(1, n + 1))
         cand &= ~np.isin(cc, np.flatnonzero(np.asarray(frac) > 0.7) + 1)
     like = ~cand & (ll > thr)
+    if textured:
+        # Per pixel, a dark glossy body (a cup's side between its rim and its saucer) can
+        # match some shade of wood; a hole is table only if it also has the table's grain.
+        holes, nh = ndimage.label(_clean(cand) & ~cand)
+        if nh:
+            grainy = np.asarray(ndimage.median(grain, holes, np.arange(1, nh + 1))) >= _HOLE_GRAIN * ref
+            like &= ~np.isin(holes, np.flatnonzero(~grainy) + 1)
     cand = _clean(cand) & ~like  # hole filling must not swallow table seen between objects
 
     cc, n = ndimage.label(cand)
     objects: list[np.ndarray] = []
+    bases: list[np.ndarray] = []
     for k in range(1, n + 1):
         comp = cc == k
         if comp.sum() < min_pixels:
@@ -418,9 +552,15 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
             # Reaching the top border: the background beyond the table, not an object on it.
             continue
         comp = _grabcut(photo, comp, support) & ~like
+        nested = _split_base(comp, regions, min_pixels) if textured else None
+        if nested is not None:
+            objects.extend(nested)
+            bases.append(nested[0])
+            continue
         for part in _split_by_colour(comp, chroma, intensity, support, min_pixels, seed):
             objects.extend(_split_touching(part, min_pixels))
     objects = [o for o in objects if o.sum() >= min_pixels]
+    objects = _absorb_rim_slivers(objects, bases)
     shadows = _cast_shadows(objects, support, chroma, intensity, seed)
     cast = np.zeros((h, w), bool)
     for k in shadows:
