@@ -176,3 +176,29 @@ def test_plain_table_falls_back_loudly(nested: tuple[synth.Rendered, np.ndarray]
     assert est.assumptions["camera_height_source"] == "default"
     # Still two objects: segmentation does not depend on the geometry.
     assert len([i for i in np.unique(est.masks) if i]) == 2
+
+
+@pytest.mark.parametrize(("pitch", "roll"), [(40.0, 10.0), (55.0, -6.0)])
+def test_round_outline_gives_pitch_and_roll(pitch: float, roll: float) -> None:
+    import cv2
+
+    from cast_sim.reconstruct.photo_only.intrinsics import normal_from_round_outline
+    from cast_sim.reconstruct.photo_only.metrology import camera_from_plane
+
+    w, h, f = 640, 480, 560.0
+    K = np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])  # noqa: N806
+    cam_from_plane = camera_from_plane(normal_from_pitch_roll(pitch, roll), 0.45)
+    plane_from_cam = np.linalg.inv(cam_from_plane)
+    origin, axis = plane_from_cam[:3, 3], plane_from_cam[:3, 2]
+    centre = origin - origin[2] / axis[2] * axis  # where the optical axis meets the table
+    a = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    rim = np.column_stack([centre[0] + 0.08 * np.cos(a), centre[1] + 0.08 * np.sin(a), np.zeros_like(a)])
+    cam = (cam_from_plane[:3, :3] @ rim.T).T + cam_from_plane[:3, 3]
+    uv = (K @ cam.T).T
+    poly = np.round(uv[:, :2] / uv[:, 2:]).astype(np.int32)
+    masks = np.zeros((h, w), np.uint16)
+    cv2.fillPoly(masks, [poly], 1)
+    found = normal_from_round_outline(masks, K)
+    assert found is not None and found[1] == 1
+    p, r = pitch_roll_deg(found[0])
+    assert p == pytest.approx(pitch, abs=3.0) and r == pytest.approx(roll, abs=3.0)

@@ -20,6 +20,7 @@ from cast_sim.reconstruct.photo_only.intrinsics import (
     estimate_focal,
     find_vanishing_points,
     normal_from_pitch_roll,
+    normal_from_round_outline,
     pitch_roll_deg,
     support_normal,
 )
@@ -54,6 +55,10 @@ class PhotoOnlyOptions:
     default_pitch_deg: float = DEFAULT_PITCH_DEG
     """Camera pitch (optical axis below the horizontal) assumed when no vanishing line
     or vertical vanishing point is found."""
+    max_roll_disagreement_deg: float = 15.0
+    """When the roll of the vanishing points' horizon and that read from a round object's
+    elliptical outline differ by more than this, the outline wins (and the focal length
+    from those vanishing points is dropped). The outline's own error is up to ~10 deg."""
     min_height: float = 0.008
     """No object comes out lower than this, metres (a saucer, a plate, a closed book)."""
     min_height_ratio: float = 0.08
@@ -163,7 +168,28 @@ def estimate_from_photo(
                  "horizontal field of view (give --fov or --intrinsics)")
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])  # noqa: N806
 
+    seg = segment_photo(photo, min_pixels=options.min_pixels, seed=options.seed)
     found = support_normal(vps, K)
+    if found is not None:
+        # Lines on a real table are mostly one family (wood grain, plank joints): a second
+        # vanishing point can come from the objects and tilt the horizon. A round object
+        # lying on the support shows the horizon's tilt directly; when the two disagree
+        # grossly, the vanishing points are wrong, and so is the focal length from them.
+        cue = normal_from_round_outline(seg.masks, K)
+        if cue is not None:
+            roll_vp = pitch_roll_deg(found[0])[1]
+            roll_cue = pitch_roll_deg(cue[0])[1]
+            if abs(roll_vp - roll_cue) > options.max_roll_disagreement_deg:
+                warn(f"photo-only: the vanishing points' horizon (roll {roll_vp:.0f} deg) disagrees with the "
+                     f"round outline of object {cue[1]} (roll {roll_cue:.0f} deg); using the outline")
+                if source == "vanishing_points":
+                    fx = fy = w / 2.0 / np.tan(np.radians(DEFAULT_FOV_DEG) / 2.0)
+                    source = "default"
+                    warn(f"photo-only: so the focal length from them is dropped too; assuming a "
+                         f"{DEFAULT_FOV_DEG:.0f} deg horizontal field of view (give --fov or --intrinsics)")
+                    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])  # noqa: N806
+                    cue = normal_from_round_outline(seg.masks, K)
+                found = None if cue is None else (cue[0], "round_outline")
     if found is not None:
         n_up, pose_source = found
     else:
@@ -171,8 +197,6 @@ def estimate_from_photo(
         warn(f"photo-only: no vanishing line of the support surface found; assuming the camera looks "
              f"{options.default_pitch_deg:.0f} deg down with no roll")
     pitch, roll = pitch_roll_deg(n_up)
-
-    seg = segment_photo(photo, min_pixels=options.min_pixels, seed=options.seed)
     warnings.extend(seg.warnings)
 
     height, height_source = options.camera_height, (

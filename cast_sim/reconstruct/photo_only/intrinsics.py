@@ -250,3 +250,63 @@ def normal_from_pitch_roll(pitch_deg: float, roll_deg: float = 0.0) -> np.ndarra
     p, r = np.radians(pitch_deg), np.radians(roll_deg)
     horiz = np.cos(p)
     return np.array([horiz * np.sin(r), -horiz * np.cos(r), -np.sin(p)])
+
+
+def normal_from_round_outline(masks: np.ndarray, K: np.ndarray, min_iou: float = 0.9,  # noqa: N803
+                              min_pixels: int = 2000, max_roll_deg: float = 45.0) -> tuple[np.ndarray, int] | None:
+    """The support's up normal from the elliptical outline of a round object lying on it.
+
+    A circle parallel to the support (a saucer, a plate, a coaster) images as an ellipse
+    whose minor axis points along the image of the vertical: its major axis's angle is the
+    camera's roll, and its axis ratio is the sine of the angle at which the ray to its
+    centre meets the plane. Only objects whose mask's convex hull is an ellipse (IoU with
+    the ellipse of the same moments at least ``min_iou``) and wider than tall count; the
+    largest one is used.
+
+    Args:
+        masks: H x W instance masks (0 = none).
+        K: 3x3 intrinsics.
+        min_iou: How elliptical a mask must be.
+        min_pixels: Smaller masks are too coarse to measure.
+        max_roll_deg: Major axes steeper than this are not a circle lying on the support.
+
+    Returns:
+        ``(n_up, mask_id)``, or None when no mask is a clearly foreshortened ellipse.
+    """
+    best: tuple[int, np.ndarray, int] | None = None
+    for i in (int(k) for k in np.unique(masks) if k != 0):
+        # The convex hull: what stands on a saucer breaks its outline, never widens it.
+        pts = cv2.findNonZero((masks == i).astype(np.uint8))
+        hull = np.zeros(masks.shape, np.uint8)
+        cv2.fillConvexPoly(hull, cv2.convexHull(pts), 1)
+        m = hull > 0
+        area = int(m.sum())
+        if area < min_pixels or (best is not None and area <= best[0]):
+            continue
+        ys, xs = np.nonzero(m)
+        c = np.array([xs.mean(), ys.mean()])
+        evals, evecs = np.linalg.eigh(np.cov(np.stack([xs, ys])))
+        ratio = float(np.sqrt(max(evals[0], 0.0) / evals[1]))
+        if not 0.15 < ratio < 0.97:
+            continue  # edge-on, or seen from straight above: no direction to read
+        major = evecs[:, 1]
+        angle = float(np.degrees(np.arctan2(major[1], major[0])))
+        angle = (angle + 90.0) % 180.0 - 90.0
+        if abs(angle) > max_roll_deg:
+            continue  # taller than wide: a standing object's side, not a circle lying flat
+        ell = np.zeros(m.shape, np.uint8)
+        axes = (round(2 * float(np.sqrt(evals[1]))), round(2 * float(np.sqrt(evals[0]))))
+        cv2.ellipse(ell, (round(float(c[0])), round(float(c[1]))), axes, angle, 0, 360, 1, -1)
+        inter = float((m & (ell > 0)).sum())
+        if inter / float((m | (ell > 0)).sum()) < min_iou:
+            continue
+        r = np.radians(angle)
+        du, dv = c[0] - K[0, 2], c[1] - K[1, 2]
+        # Row offset of the centre in the roll-corrected image: rays further down are steeper.
+        dv_level = -np.sin(r) * du + np.cos(r) * dv
+        elevation = np.degrees(np.arcsin(ratio))
+        pitch = elevation - np.degrees(np.arctan2(dv_level, K[1, 1]))
+        if not 1.0 < pitch < 89.0:
+            continue
+        best = (area, normal_from_pitch_roll(pitch, angle), i)
+    return None if best is None else (best[1], best[2])
