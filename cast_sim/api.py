@@ -10,6 +10,9 @@ folder atomically (a failure leaves nothing half-written).
 
 from __future__ import annotations
 
+import importlib
+import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -59,6 +62,28 @@ def reconstruct_photo(
     return reconstruct(inputs, options or ReconstructOptions(), progress=progress)
 
 
+def _preload(module: str) -> threading.Thread | None:
+    """Import ``module`` in a background thread, or None when it is already imported.
+
+    The correction's optimiser imports torch (about 2 s here). Started before the convex
+    decomposition, the import runs while this thread only waits for the CoACD worker
+    processes, so it costs no wall time. A failed import is left to the stage itself, which
+    imports the module again and raises the real error.
+    """
+    if module in sys.modules:
+        return None
+
+    def run() -> None:
+        try:
+            importlib.import_module(module)
+        except Exception:  # noqa: BLE001 - re-raised by the stage's own import
+            pass
+
+    thread = threading.Thread(target=run, name=f"preload {module}", daemon=True)
+    thread.start()
+    return thread
+
+
 def export_scene(
     scene: Scene,
     out_dir: str | Path,
@@ -98,9 +123,12 @@ def export_scene(
     with atomic_dir(out_dir) as tmp:
         t0 = time.perf_counter()
         say("convex decomposition")
+        preload = _preload("cast_sim.correct.optimize") if correct else None
         scene = compute_collision(scene, export_options, progress=say)
         t_collision = time.perf_counter() - t0
         if correct:
+            if preload is not None:
+                preload.join()
             say("correcting poses")
             # The correction reports (fraction, message); the pipeline shows the message.
             scene = correct_stage(
