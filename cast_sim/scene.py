@@ -477,16 +477,34 @@ def write_visual(o: SceneObject, odir: Path) -> None:
     from PIL import Image
 
     mesh = o.mesh.copy()
-    if o.texture is not None and isinstance(mesh.visual, trimesh.visual.TextureVisuals):
-        mesh.visual.material = trimesh.visual.material.SimpleMaterial(
-            image=Image.fromarray(o.texture), diffuse=[255, 255, 255, 255]
-        )
-        # trimesh names the texture after the material; write it under a stable name too.
-        mesh.export(odir / "visual.obj", file_type="obj", mtl_name="visual.mtl")
-        Image.fromarray(o.texture).save(odir / "texture.png")
+    uv = getattr(mesh.visual, "uv", None)
+    if o.texture is not None and isinstance(mesh.visual, trimesh.visual.TextureVisuals) and uv is not None:
+        _write_textured_obj(odir, mesh, np.asarray(uv, float))
+        Image.fromarray(o.texture).save(odir / "texture.png", compress_level=1)
     else:
         mesh.visual = trimesh.visual.ColorVisuals(mesh)
         mesh.export(odir / "visual.obj", file_type="obj", include_color=False, include_texture=False)
+
+
+def _write_textured_obj(odir: Path, mesh: trimesh.Trimesh, uv: np.ndarray) -> None:
+    """``visual.obj`` + ``visual.mtl`` mapping ``texture.png``: one texture file, named once.
+
+    (trimesh's exporter writes the image again as ``material_0.png``, which doubled the
+    slowest part of saving and left two copies of every texture.) Vertices, UVs and normals
+    share one index, as texture seams already split the vertices.
+    """
+    def block(tag: str, values: np.ndarray) -> str:
+        return "".join(f"{tag} " + " ".join(f"{x:.8g}" for x in row) + "\n" for row in values)
+
+    f = np.asarray(mesh.faces, np.int64) + 1
+    faces = "".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n" for a, b, c in f)
+    (odir / "visual.obj").write_text(
+        "mtllib visual.mtl\nusemtl material_0\n" + block("v", mesh.vertices) + block("vt", uv)
+        + block("vn", mesh.vertex_normals) + faces
+    )
+    (odir / "visual.mtl").write_text(
+        "newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd texture.png\n"
+    )
 
 
 def _load_mesh(path: Path) -> trimesh.Trimesh:
