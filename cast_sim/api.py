@@ -65,9 +65,10 @@ def reconstruct_photo(
 def _preload(module: str) -> threading.Thread | None:
     """Import ``module`` in a background thread, or None when it is already imported.
 
-    The correction's optimiser imports torch (about 2 s here). Started before the convex
-    decomposition, the import runs while this thread only waits for the CoACD worker
-    processes, so it costs no wall time. A failed import is left to the stage itself, which
+    The correction's optimiser imports torch (about 2 s here). Started when the convex
+    decomposition begins to wait for its CoACD worker processes, the import runs while this
+    thread is idle, so it costs no wall time. (Started earlier, or with a warm cache, it
+    competes with the decomposition for the interpreter lock and costs about a second.) A failed import is left to the stage itself, which
     imports the module again and raises the real error.
     """
     if module in sys.modules:
@@ -123,12 +124,18 @@ def export_scene(
     with atomic_dir(out_dir) as tmp:
         t0 = time.perf_counter()
         say("convex decomposition")
-        preload = _preload("cast_sim.correct.optimize") if correct else None
-        scene = compute_collision(scene, export_options, progress=say)
+        preloads: list[threading.Thread] = []
+
+        def preload_optimiser() -> None:
+            if (thread := _preload("cast_sim.correct.optimize")) is not None:
+                preloads.append(thread)
+
+        scene = compute_collision(scene, export_options, progress=say,
+                                  on_wait=preload_optimiser if correct else None)
         t_collision = time.perf_counter() - t0
         if correct:
-            if preload is not None:
-                preload.join()
+            for thread in preloads:
+                thread.join()
             say("correcting poses")
             # The correction reports (fraction, message); the pipeline shows the message.
             scene = correct_stage(

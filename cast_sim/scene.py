@@ -493,14 +493,17 @@ def _write_textured_obj(odir: Path, mesh: trimesh.Trimesh, uv: np.ndarray) -> No
     slowest part of saving and left two copies of every texture.) Vertices, UVs and normals
     share one index, as texture seams already split the vertices.
     """
-    def block(tag: str, values: np.ndarray) -> str:
-        return "".join(f"{tag} " + " ".join(f"{x:.8g}" for x in row) + "\n" for row in values)
+    def rows(line: str, values: np.ndarray) -> str:
+        # One %-format over the whole array: per-row formatting in Python took seconds.
+        return (line * len(values)) % tuple(values.ravel().tolist())
 
-    f = np.asarray(mesh.faces, np.int64) + 1
-    faces = "".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n" for a, b, c in f)
+    faces = np.repeat(np.asarray(mesh.faces, np.int64) + 1, 3, axis=1)
     (odir / "visual.obj").write_text(
-        "mtllib visual.mtl\nusemtl material_0\n" + block("v", mesh.vertices) + block("vt", uv)
-        + block("vn", mesh.vertex_normals) + faces
+        "mtllib visual.mtl\nusemtl material_0\n"
+        + rows("v %.8g %.8g %.8g\n", np.asarray(mesh.vertices, float))
+        + rows("vt %.8g %.8g\n", uv)
+        + rows("vn %.8g %.8g %.8g\n", np.asarray(mesh.vertex_normals, float))
+        + rows("f %d/%d/%d %d/%d/%d %d/%d/%d\n", faces)
     )
     (odir / "visual.mtl").write_text(
         "newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd texture.png\n"

@@ -275,6 +275,7 @@ def decompose_meshes(
     use_cache: bool = True,
     names: Sequence[str] | None = None,
     progress: Progress | None = None,
+    on_wait: Callable[[], None] | None = None,
 ) -> list[Decomposition]:
     """Convex parts of every mesh: cache, else convex skip, else CoACD in workers, else hull.
 
@@ -286,6 +287,9 @@ def decompose_meshes(
         use_cache: Read and write the cache.
         names: Names used in progress and warning messages (default ``mesh_<i>``).
         progress: Called with one line per finished mesh.
+        on_wait: Called once, just before this thread starts waiting on CoACD workers
+            (not at all when every mesh is cached or convex): a caller's chance to use the
+            idle time.
 
     Returns:
         One :class:`Decomposition` per mesh, in order. Failures become ``hull-fallback``
@@ -355,13 +359,16 @@ def decompose_meshes(
                 pool.submit(_run_one, g, params, coacd.timeout_s, threads): idx
                 for idx, g, params, _ in todo
             }
+            if on_wait is not None:
+                on_wait()
             for fut in as_completed(futures):
                 on_done(futures[fut], *fut.result())
     return [r for r in results if r is not None]
 
 
 def compute_collision(
-    scene: Scene, options: ExportOptions = ExportOptions(), progress: Progress | None = None
+    scene: Scene, options: ExportOptions = ExportOptions(), progress: Progress | None = None,
+    on_wait: Callable[[], None] | None = None,
 ) -> Scene:
     """Fill ``collision`` and ``collision_method`` of every object whose ``collision`` is empty.
 
@@ -369,6 +376,7 @@ def compute_collision(
         scene: The scene (meshes in the object frame).
         options: Export options (``coacd``, ``jobs``, ``cache_dir``, ``cache``).
         progress: Called with one line per object.
+        on_wait: See :func:`decompose_meshes`.
 
     Returns:
         The scene with collision parts; CoACD failures are recorded with
@@ -385,6 +393,7 @@ def compute_collision(
         use_cache=options.cache,
         names=[o.name for o in todo],
         progress=progress,
+        on_wait=on_wait,
     )
     by_name = {o.name: d for o, d in zip(todo, decs, strict=True)}
     objects = []
