@@ -185,3 +185,14 @@ def test_cap_parts_merges_the_cheapest_pair_first() -> None:
     (first, second) = sorted(cap_parts(cubes, CoacdOptions(max_hulls=2)), key=lambda p: -p.volume)
     assert np.isclose(first.volume, 2 * cubes[0].volume)
     assert np.isclose(second.volume, cubes[2].volume)
+
+
+def test_on_wait_is_called_only_when_coacd_runs(tmp_path: Path) -> None:
+    calls: list[int] = []
+    box = trimesh.creation.box((0.1, 0.2, 0.05))
+    decompose_meshes([box], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
+    assert calls == []  # convex: no worker to wait for
+    decompose_meshes([_l_shape()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
+    assert calls == [1]
+    decompose_meshes([_l_shape()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
+    assert calls == [1]  # a cache hit waits for nothing either
