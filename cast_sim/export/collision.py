@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import ExportError
 from cast_sim.export.options import CoacdOptions, ExportOptions
 from cast_sim.scene import Scene
@@ -158,24 +159,14 @@ def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions) -> list[tri
 
 def simplified(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     """``mesh`` decimated to ``max_faces`` triangles (quadric error), or ``mesh`` itself when it
-    is already small enough, ``max_faces`` is 0, or the decimation would open it up.
+    is already small enough, ``max_faces`` is 0, or every decimation would open it up.
 
     CoACD is only given watertight meshes without preprocessing; a decimation that breaks
     watertightness would make it remesh (slow) or cut the wrong solid.
     """
     if max_faces <= 0 or len(mesh.faces) <= max_faces:
         return mesh
-    import open3d as o3d
-
-    legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices, float)),
-                                       o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)))
-    small = legacy.simplify_quadric_decimation(int(max_faces))
-    out = trimesh.Trimesh(np.asarray(small.vertices), np.asarray(small.triangles), process=True)
-    if not (out.is_watertight and out.is_winding_consistent and out.is_volume) and mesh.is_watertight:
-        return mesh
-    if out.volume < 0:
-        out.invert()
-    return out
+    return decimate_watertight(mesh, max_faces) or mesh
 
 
 def _cache_key(mesh: trimesh.Trimesh, coacd: CoacdOptions) -> str:

@@ -28,6 +28,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
+from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import InputError, ReconstructError
 from cast_sim.reconstruct.voxels import (
     PIXEL_CENTER,
@@ -558,7 +559,7 @@ def _finish(mesh: trimesh.Trimesh, support: float, max_faces: int, warnings: lis
     if smoothed.is_watertight and smoothed.is_volume:
         mesh = smoothed
     if len(mesh.faces) > max_faces:
-        simplified = _simplify(mesh, max_faces)
+        simplified = decimate_watertight(mesh, max_faces)
         if simplified is not None:
             mesh = simplified
         else:
@@ -572,18 +573,3 @@ def _finish(mesh: trimesh.Trimesh, support: float, max_faces: int, warnings: lis
     if mesh.volume < 0:
         mesh.invert()
     return mesh
-
-
-def _simplify(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh | None:
-    import open3d as o3d
-
-    o3m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
-                                    o3d.utility.Vector3iVector(mesh.faces))
-    for target in (max_faces, int(max_faces * 0.9), int(max_faces * 0.75)):
-        out = o3m.simplify_quadric_decimation(target_number_of_triangles=target)
-        out.remove_degenerate_triangles()
-        out.remove_unreferenced_vertices()
-        result = trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.triangles), process=True)
-        if result.is_watertight and result.is_volume and len(result.faces) <= max_faces:
-            return result
-    return None
