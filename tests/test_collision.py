@@ -79,6 +79,46 @@ def test_capped_hull_keeps_a_valid_hull(rng: np.random.Generator) -> None:
     assert capped_hull(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]]), 64) is None
 
 
+def _rounded_cylinder(radius: float = 0.03, height: float = 0.15, voxel: float = 0.002) -> trimesh.Trimesh:
+    """A cylinder as a completion gives it: marching cubes of a slightly noisy signed distance on
+    a grid it is tilted to (then turned upright), so its base is flat only to a fraction of a
+    voxel and its rim is bevelled."""
+    from scipy.spatial.transform import Rotation
+    from skimage.measure import marching_cubes
+
+    tilt = Rotation.from_euler("xy", (7.0, 4.0), degrees=True).as_matrix()
+    ax = np.arange(-0.1, 0.1, voxel)
+    grid = np.stack(np.meshgrid(ax, ax, ax + 0.075, indexing="ij"), -1) @ tilt  # rows are tilt.T @ p
+    x, y, z = grid[..., 0], grid[..., 1], grid[..., 2]
+    d = np.maximum(np.hypot(x, y) - radius, np.maximum(-z, z - height))
+    d += np.random.default_rng(0).normal(0.0, 0.05 * voxel, d.shape)
+    verts, faces, _, _ = marching_cubes(d, 0.0, spacing=(voxel, voxel, voxel))
+    verts = (verts + (ax[0], ax[0], ax[0] + 0.075)) @ tilt  # into the cylinder's own frame
+    return trimesh.Trimesh(verts, faces[:, ::-1])
+
+
+def test_capped_hull_keeps_a_flat_base_flat() -> None:
+    """The cap keeps a completed cylinder's base flat (it rests without rocking) and its volume."""
+    mesh = _rounded_cylinder()
+    full = mesh.convex_hull
+    assert len(full.vertices) > 200
+    z_full = np.sort(full.vertices[:, 2])
+    assert z_full[20] - z_full[0] > 1e-5  # the input's base is not exactly flat
+    h = capped_hull(mesh.vertices, 64)
+    assert h is not None and len(h.vertices) <= 64 and h.is_convex
+    assert h.volume > 0.96 * full.volume
+    # Inside the full hull: the cap only ever drops vertices.
+    offsets = np.einsum("ij,ij->i", full.face_normals, full.triangles[:, 0])
+    assert (h.vertices @ full.face_normals.T - offsets).max() < 1e-9
+    # What it stands on (the face under its centre of mass) is level and spans the base.
+    down = h.face_normals[:, 2] < -np.cos(np.radians(5.0))
+    hit = h.ray.intersects_first(h.centroid[None], np.array([[0.0, 0.0, -1.0]]))[0]
+    assert hit >= 0 and down[hit]
+    assert np.degrees(np.arccos(-h.face_normals[hit, 2])) < 0.3
+    level = h.face_normals[:, 2] < -np.cos(np.radians(1.0))
+    assert h.area_faces[level].sum() > 0.7 * np.pi * 0.03**2
+
+
 def test_cache_hit_skips_coacd(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
     real = collision._run_one

@@ -35,7 +35,7 @@ def decompose(vertices: np.ndarray, faces: np.ndarray, params: dict[str, Any]) -
         mcts_iterations=params["mcts_iterations"],
         mcts_max_depth=params["mcts_max_depth"],
         merge=bool(params.get("coacd_merge", True)),
-        decimate=True,
+        decimate=False,  # cast-sim caps the vertices itself (collision.capped_hull)
         max_ch_vertex=params["max_hull_vertices"],
         seed=params["seed"],
     )

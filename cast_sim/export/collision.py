@@ -34,7 +34,7 @@ from cast_sim.scene import Scene
 
 log = logging.getLogger(__name__)
 
-_CACHE_VERSION = "coacd-v2"
+_CACHE_VERSION = "coacd-v3"
 _MIN_PART_VOLUME = 1e-10  # m^3: slivers below this are dropped (MuJoCo rejects them)
 
 Progress = Callable[[str], None]
@@ -96,16 +96,63 @@ def _farthest_points(points: np.ndarray, k: int) -> np.ndarray:
     return points[chosen]
 
 
+def _greedy_inner_hull(points: np.ndarray, k: int) -> np.ndarray | None:
+    """Indices of at most ``k`` of ``points`` whose hull approximates theirs best, greedily.
+
+    Starts from a tetrahedron of extremes and adds, one at a time, the point farthest
+    outside the current hull (the largest error). The subset's hull lies inside the full
+    one and its worst deviation shrinks evenly over the surface, so a flat side keeps its
+    corners and stays flat (a bottle's base stays a base). None when qhull fails on the
+    set (degenerate, near-flat), for the caller to fall back.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    centre = points.mean(axis=0)
+    a = int(np.argmax(np.linalg.norm(points - centre, axis=1)))
+    b = int(np.argmax(np.linalg.norm(points - points[a], axis=1)))
+    ab = points[b] - points[a]
+    off_line = np.linalg.norm(np.cross(points - points[a], ab), axis=1)
+    c = int(np.argmax(off_line))
+    n = np.cross(ab, points[c] - points[a])
+    if np.linalg.norm(n) < 1e-15:
+        return None
+    d = int(np.argmax(np.abs((points - points[a]) @ n)))
+    chosen = [a, b, c, d]
+    if len(set(chosen)) < 4:
+        return None
+    try:
+        hull = ConvexHull(points[chosen], incremental=True)
+        while len(chosen) < k:
+            eq = hull.equations
+            dist = (points @ eq[:, :3].T + eq[:, 3]).max(axis=1)
+            dist[chosen] = -np.inf
+            i = int(np.argmax(dist))
+            if dist[i] <= 1e-9:
+                break
+            chosen.append(i)
+            hull.add_points(points[i : i + 1])
+        hull.close()
+    except QhullError:
+        return None
+    return np.asarray(chosen)
+
+
 def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None:
     """Convex hull of ``points`` with at most ``max_vertices`` vertices (None if degenerate).
 
-    Above the cap the hull is rebuilt from a farthest-point subset of its vertices, which
-    keeps the extremities (the subset's hull lies inside the original one).
+    Above the cap the hull is rebuilt from a subset of its vertices chosen greedily by
+    largest error (:func:`_greedy_inner_hull`), so it lies inside the original hull, its
+    worst deviation is as small as the cap allows and a flat side keeps its corners.
+    CoACD's own vertex cap and a farthest-point subset both rounded a bottle's base (its
+    lowest hull vertices 1-10 mm apart in height), which tilted the bottle by up to
+    5 degrees once it was made to rest flush.
     """
     h = _hull(points)
     if h is None or len(h.vertices) <= max_vertices:
         return h
-    return _hull(_farthest_points(np.asarray(h.vertices), max_vertices))
+    vertices = np.asarray(h.vertices, float)
+    keep = _greedy_inner_hull(vertices, max_vertices)
+    return _hull(_farthest_points(vertices, max_vertices) if keep is None else vertices[keep])
 
 
 def _hull_volume(points: np.ndarray) -> float:
