@@ -42,6 +42,30 @@ def test_stack_plane_and_edge_contact() -> None:
     assert all(r.source == "geometry" for r in infer_relations(s))
 
 
+@pytest.mark.parametrize(("cup_base", "sunk"), [(0.003, 0.0025), (0.008, 0.005)])
+def test_cup_sunk_into_a_rimmed_plate_rests_on_it(cup_base: float, sunk: float) -> None:
+    """A cup sunk into the plate's floor (as a reconstruction can leave it) rests on the plate.
+
+    Sunk deep (5 of its 8 mm base), the plate's points inside the cup are nearer the cup's
+    bottom and the cup's inside the plate nearer the plate's bottom, so both sides' normals
+    say "the other holds me"; the lower object is the parent. The correction then lifts the
+    cup onto the floor rather than pushing it through to the table."""
+    profile = np.array([[0.0, 0.0], [0.06, 0.0], [0.06, 0.02], [0.054, 0.02], [0.046, 0.008], [0.0, 0.008]])
+    plate = trimesh.creation.revolve(profile, sections=64)
+    outer = trimesh.creation.cylinder(radius=0.04, height=0.09, sections=48)
+    inner = trimesh.creation.cylinder(radius=0.034, height=0.09, sections=48)
+    inner.apply_translation((0, 0, cup_base))
+    cup = outer.difference(inner, engine="manifold")
+    cup.apply_translation((0, 0, 0.045))
+    s = scene(obj("a_cup", cup, pose((0.0, 0.0, 0.008 - sunk))), obj("b_plate", plate, pose((0, 0, 0))))
+    k = _kinds(infer_relations(s))
+    assert k[("b_plate", "a_cup")] == ("support", "stack")
+    assert (PLANE, "a_cup") not in k
+    out = correct(s)
+    m = out.object("a_cup").world_from_object
+    assert abs(m[2, 3] - 0.008) < 1.5e-3 and np.allclose(m[:2, 3], 0.0, atol=2e-3)
+
+
 def test_contained_spoon_in_mug() -> None:
     spoon = trimesh.creation.box((0.01, 0.01, 0.07))
     spoon.apply_translation((0, 0, 0.035))

@@ -142,6 +142,7 @@ def infer_relations_from_shapes(
     cos_stack = np.cos(np.radians(options.stack_angle_deg))
     tilted = {n: resting_facet(s, poses[n], up).tilt_deg > options.lean_tilt_deg for n, s in shapes.items()}
     names = scene.names
+    bottom = {n: float((p @ up).min()) for n, p in pts.items()}
     rels: list[Relation] = []
     for ia, a in enumerate(names):
         for b in names[ia + 1 :]:
@@ -150,7 +151,7 @@ def infer_relations_from_shapes(
             if np.any(lo - hi > options.contact_tol):
                 continue  # bounding boxes too far apart to touch
             d_ab, g_ab = pair_distances(shapes[a], poses[a], pts[b])
-            d_ba, _ = pair_distances(shapes[b], poses[b], pts[a])
+            d_ba, g_ba = pair_distances(shapes[b], poses[b], pts[a])
             if min(d_ab.min(), d_ba.min()) > options.contact_tol:
                 continue
             in_a = _fraction_inside_hull(shapes[a], poses[a], pts[b])
@@ -161,13 +162,23 @@ def infer_relations_from_shapes(
             if in_b >= options.contained_fraction:
                 rels.append(Relation(b, a, "support", "contained"))
                 continue
-            near = d_ab < options.contact_tol
-            normal = g_ab[near].mean(0)
-            normal /= max(np.linalg.norm(normal), 1e-12)
-            c = float(normal @ up)  # outward normal of a at the contact
-            if c >= cos_stack:
+            # Which of the two tops the other rests on, from each side's surface under the other:
+            # a parent's outward normal faces up where its child touches it. Each side alone can
+            # be fooled: a mug sunk into a rimmed plate has the rim next to its side walls, so
+            # the mug's normals at the plate's points are mostly sideways, while the plate's
+            # normals under the mug point straight up.
+            a_up = _contact_up(g_ab, d_ab, up, options.contact_tol)  # a's surface where b touches it
+            b_up = _contact_up(g_ba, d_ba, up, options.contact_tol)
+            a_holds = a_up >= cos_stack or b_up <= -cos_stack
+            b_holds = b_up >= cos_stack or a_up <= -cos_stack
+            if a_holds and b_holds:
+                # Contradictory, as when one sank deep into the other (points nearer the far
+                # side): a parent stands lower than what it holds; else the clearer side decides.
+                lower = bottom[b] - bottom[a] if abs(bottom[b] - bottom[a]) > 1e-3 else a_up - b_up
+                a_holds, b_holds = lower >= 0.0, lower < 0.0
+            if a_holds:
                 rels.append(Relation(a, b, "support", "stack"))
-            elif c <= -cos_stack:
+            elif b_holds:
                 rels.append(Relation(b, a, "support", "stack"))
             elif tilted[b] and not tilted[a]:
                 rels.append(Relation(a, b, "support", "lean"))
@@ -201,6 +212,16 @@ def infer_relations_from_shapes(
             log.warning(msg)
             warnings.append(msg)
     return fold_directions(rels), warnings
+
+
+def _contact_up(normals: np.ndarray, d: np.ndarray, up: np.ndarray, tol: float) -> float:
+    """Up component of the mean outward normal of a surface where the other object's points
+    are within ``tol`` of it (0 when none are)."""
+    near = d < tol
+    if not near.any():
+        return 0.0
+    n = normals[near].mean(0)
+    return float(n @ up / max(np.linalg.norm(n), 1e-12))
 
 
 def _nearest_below(
