@@ -160,6 +160,18 @@ def test_single_mug_is_not_split(azimuth: float, min_pixels: int) -> None:
     assert best_ious(seg.masks, r.masks, [[1]])[0] > 0.85
 
 
+@pytest.mark.parametrize("azimuth", [20.0, 110.0, 200.0, 290.0])
+def test_l_bracket_is_not_split(azimuth: float) -> None:
+    # Its upright arm rises from the end of its flat arm like a box standing on a book, but
+    # beside the flat arm's top, not within it.
+    flat = box((0.09, 0.05, 0.01), (0.0, 0.0))
+    upright = box((0.01, 0.05, 0.07), (-0.04, 0.0))
+    bracket = flat.union(upright, engine="manifold")
+    seg, r = run([bracket], [(120, 120, 130)], noise=0.0005, azimuth=azimuth, elevation=40.0)
+    assert len(np.unique(seg.masks)) - 1 == 1, seg.warnings
+    assert best_ious(seg.masks, r.masks, [[1]])[0] > 0.85
+
+
 def test_bowl_and_two_tone_cylinder_are_not_split() -> None:
     whole = cylinder(0.04, 0.1, (0.0, 0.0))
     # Cut by a vertical plane through the axis, seen obliquely: the colour seam runs down

@@ -451,6 +451,15 @@ def _split_height(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
         # (a mug handle's top or a bowl's inner floor do not).
         if ring_area < 0.3 * hull_area:
             continue
+        # Something standing on a support stands within its outline, which the visible top
+        # surrounds on several sides; an L-bracket's upright arm rises from the end of its
+        # flat arm, beside the surface rather than within it.
+        try:
+            ring_hull = ConvexHull(p[ring, :2])
+        except QhullError:
+            continue
+        if _in_hull(ring_hull, up_xy, margin=tol).mean() < 0.25:
+            continue
         top = in_column & ~surface
         lower = ~top
         if top.sum() < opts.min_pixels or lower.sum() < opts.min_pixels:
