@@ -460,7 +460,7 @@ def _split_height(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
             continue
         if _in_hull(ring_hull, up_xy, margin=tol).mean() < 0.25:
             continue
-        top = in_column & ~surface
+        top = in_column & ~(surface & _joined_to(ctx, idx, surface, ring))
         lower = ~top
         if top.sum() < opts.min_pixels or lower.sum() < opts.min_pixels:
             continue
@@ -468,6 +468,21 @@ def _split_height(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
             continue
         return [idx[top], idx[lower]]
     return None
+
+
+def _joined_to(ctx: _Context, idx: np.ndarray, region: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """The pixels of ``region`` (a mask over ``idx``) in image components that hold ``seed``.
+
+    A support's top under what stands on it is hidden, so level surface seen inside the
+    standing object's outline and cut off from the visible ring is that object's own (a
+    mug's inner floor, level with the plate's top), not the support's.
+    """
+    image = np.zeros(ctx.shape[0] * ctx.shape[1], bool)
+    image[idx[region]] = True
+    labels, _ = ndimage.label(image.reshape(ctx.shape), structure=np.ones((3, 3), bool))
+    flat = labels.reshape(-1)
+    keep = np.unique(flat[idx[seed & region]])
+    return np.isin(flat[idx], keep[keep > 0])
 
 
 def _gaussian_loglik(x: np.ndarray) -> float:
