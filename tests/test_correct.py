@@ -102,6 +102,16 @@ def test_slightly_tilted_box_ends_flush() -> None:
     assert stats["com_inside_support"] is True and stats["facet_tilt_deg"] < 0.2
 
 
+def test_box_within_the_flush_tolerance_keeps_its_observed_tilt() -> None:
+    """0.3 deg is below what a capped hull's base resolves: turning it would only cost fidelity."""
+    t = pose((0.0, 0.0, 0.0), (0.3, 0.0, 0.0))
+    out = correct(scene(obj("a", box((0.05, 0.05, 0.05)), t)))
+    a = out.object("a")
+    assert tilt_deg(a) == pytest.approx(0.3, abs=0.02)
+    assert "aligned_deg" not in out.correction["objects"]["a"]
+    assert abs(lowest(a)) < 1e-4  # still touching the plane
+
+
 def test_mug_yawed_on_plate_stays_put() -> None:
     plate = trimesh.creation.cylinder(radius=0.1, height=0.01, sections=48)
     plate.apply_translation((0, 0, 0.005))

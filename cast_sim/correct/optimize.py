@@ -14,7 +14,8 @@ of another object):
 
 - its resting facet (the convex-hull face it stands on, with the centre of mass
   over it) is turned flush with the support, so it rests on a patch, not a point
-  or an edge, and does not rock;
+  or an edge, and does not rock (unless it is within a fraction of a degree of
+  flush already: then it only may not tilt further);
 - the near-contact band is pulled flush (the paper's flat-support term);
 - the centre of mass is pulled inside the polygon of contact points when the
   support is smaller than the object (overhang).
@@ -375,8 +376,11 @@ def optimize_poses(
         facets = {}
         for child, normal in flat.items():
             facet = resting_facet(shapes[child], bodies[child].pose0, normal)
-            if facet.tilt_deg <= options.flush_max_tilt_deg:
-                facets[child] = (torch.tensor(facet.normal), torch.tensor(normal))
+            if facet.tilt_deg < options.flush_min_tilt_deg:
+                # Flush already: only kept from tilting further than observed.
+                facets[child] = (torch.tensor(facet.normal), torch.tensor(normal), float(np.radians(facet.tilt_deg)))
+            elif facet.tilt_deg <= options.flush_max_tilt_deg:
+                facets[child] = (torch.tensor(facet.normal), torch.tensor(normal), 0.0)
                 # Start from the nearest stable rest: facet flush, touching the support.
                 obj_stats.setdefault(child, {})["aligned_deg"] = round(bodies[child].align(facet.normal, normal), 3)
             if options.snap:
@@ -465,10 +469,11 @@ def _level_loss(movers, supports, contacts, flat, facets, polygons, bodies, shap
         for a, b in ((r.parent, r.child), (r.child, r.parent)):
             d = sdf_to(a, points(b))
             loss = loss + options.contact_weight * (_penetration(d) + torch.relu(d.min()))
-    for child, (facet_n, support_n) in facets.items():
+    for child, (facet_n, support_n, slack) in facets.items():
         r, _ = bodies[child].rt()
         cos = -(r @ facet_n) @ support_n
-        loss = loss + options.stability_weight * shapes[child].radius * torch.sqrt(2.0 * (1.0 - cos) + 1e-12)
+        tilt = torch.sqrt(2.0 * (1.0 - cos) + 1e-12)  # ~ the angle, radians
+        loss = loss + options.stability_weight * shapes[child].radius * torch.relu(tilt - slack)
     for child, poly in polygons.items():
         if poly is not None:
             basis, a, b = poly

@@ -58,6 +58,10 @@ class CorrectOptions:
         flat_sigma: Width (m) of the near-contact band of the flat-support term.
         flush_max_tilt_deg: A resting facet tilted more than this from a flat support is
             taken as intended (the object leans) and is not turned flush.
+        flush_min_tilt_deg: A resting facet tilted less than this is flush already. Turning
+            it would cost fidelity (the whole object turns about its centre of mass) for a
+            rock that a simulator settles within a fraction of a millimetre: a capped
+            convex hull's base is level only to a few tenths of a degree.
         contact_band: Child points closer than this (m) to a flat support form its
             contact polygon.
         samples_per_object: Surface points sampled per object (plus its hull vertices).
@@ -84,6 +88,7 @@ class CorrectOptions:
     stability_weight: float = 1.0
     flat_sigma: float = 0.005
     flush_max_tilt_deg: float = 15.0
+    flush_min_tilt_deg: float = 0.5
     contact_band: float = 0.002
     samples_per_object: int = 300
     tol: float = 2e-6
