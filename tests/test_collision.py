@@ -79,22 +79,30 @@ def test_capped_hull_keeps_a_valid_hull(rng: np.random.Generator) -> None:
     assert capped_hull(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]]), 64) is None
 
 
-def _rounded_cylinder(radius: float = 0.03, height: float = 0.15, voxel: float = 0.002) -> trimesh.Trimesh:
-    """A cylinder as a completion gives it: marching cubes of a slightly noisy signed distance on
-    a grid it is tilted to (then turned upright), so its base is flat only to a fraction of a
-    voxel and its rim is bevelled."""
+def _completed(sdf, voxel: float = 0.002) -> trimesh.Trimesh:  # noqa: ANN001 - (x, y, z) -> distance
+    """A solid as a completion gives it: marching cubes of a slightly noisy signed distance on a
+    grid it is tilted to (then turned upright), so its flat sides are flat only to tens of
+    micrometres and its edges are bevelled."""
     from scipy.spatial.transform import Rotation
     from skimage.measure import marching_cubes
 
     tilt = Rotation.from_euler("xy", (7.0, 4.0), degrees=True).as_matrix()
     ax = np.arange(-0.1, 0.1, voxel)
     grid = np.stack(np.meshgrid(ax, ax, ax + 0.075, indexing="ij"), -1) @ tilt  # rows are tilt.T @ p
-    x, y, z = grid[..., 0], grid[..., 1], grid[..., 2]
-    d = np.maximum(np.hypot(x, y) - radius, np.maximum(-z, z - height))
-    d += np.random.default_rng(0).normal(0.0, 0.05 * voxel, d.shape)
+    d = sdf(grid[..., 0], grid[..., 1], grid[..., 2])
+    d += np.random.default_rng(0).normal(0.0, 0.02 * voxel, d.shape)
     verts, faces, _, _ = marching_cubes(d, 0.0, spacing=(voxel, voxel, voxel))
-    verts = (verts + (ax[0], ax[0], ax[0] + 0.075)) @ tilt  # into the cylinder's own frame
+    verts = (verts + (ax[0], ax[0], ax[0] + 0.075)) @ tilt  # into the solid's own frame
     return trimesh.Trimesh(verts, faces[:, ::-1])
+
+
+def _rounded_cylinder(radius: float = 0.03, height: float = 0.15) -> trimesh.Trimesh:
+    return _completed(lambda x, y, z: np.maximum(np.hypot(x, y) - radius, np.maximum(-z, z - height)))
+
+
+def _rounded_box(half: tuple[float, float] = (0.05, 0.035), height: float = 0.04) -> trimesh.Trimesh:
+    return _completed(lambda x, y, z: np.maximum(np.maximum(np.abs(x) - half[0], np.abs(y) - half[1]),
+                                                 np.maximum(-z, z - height)))
 
 
 def test_capped_hull_keeps_a_flat_base_flat() -> None:
@@ -111,12 +119,22 @@ def test_capped_hull_keeps_a_flat_base_flat() -> None:
     offsets = np.einsum("ij,ij->i", full.face_normals, full.triangles[:, 0])
     assert (h.vertices @ full.face_normals.T - offsets).max() < 1e-9
     # What it stands on (the face under its centre of mass) is level and spans the base.
-    down = h.face_normals[:, 2] < -np.cos(np.radians(5.0))
     hit = h.ray.intersects_first(h.centroid[None], np.array([[0.0, 0.0, -1.0]]))[0]
-    assert hit >= 0 and down[hit]
-    assert np.degrees(np.arccos(-h.face_normals[hit, 2])) < 0.3
+    assert hit >= 0 and np.degrees(np.arccos(-h.face_normals[hit, 2])) < 0.1
     level = h.face_normals[:, 2] < -np.cos(np.radians(1.0))
     assert h.area_faces[level].sum() > 0.7 * np.pi * 0.03**2
+    assert h.vertices[:, 2].min() - full.vertices[:, 2].min() < 5e-5
+
+
+def test_capped_hull_keeps_a_box_top_at_its_height() -> None:
+    """What stands on a box rests on its top: the cap must not shave it down to the bevel."""
+    mesh = _rounded_box()
+    full = mesh.convex_hull
+    h = capped_hull(mesh.vertices, 64)
+    assert h is not None and len(h.vertices) <= 64
+    assert full.vertices[:, 2].max() - h.vertices[:, 2].max() < 5e-5
+    top = h.face_normals[:, 2] > np.cos(np.radians(0.5))
+    assert h.area_faces[top].sum() > 0.8 * 0.1 * 0.07  # most of the flat top, level
 
 
 def test_cache_hit_skips_coacd(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

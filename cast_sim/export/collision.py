@@ -96,35 +96,96 @@ def _farthest_points(points: np.ndarray, k: int) -> np.ndarray:
     return points[chosen]
 
 
-def _greedy_inner_hull(points: np.ndarray, k: int) -> np.ndarray | None:
-    """Indices of at most ``k`` of ``points`` whose hull approximates theirs best, greedily.
+FLAT_TOL = 1e-4
+"""Hull vertices within this distance (m) of a common plane form a flat side (a base, a top)."""
+FLAT_ANGLE_DEG = 10.0
+"""A hull face joins a flat side only when its normal is within this angle of the side's."""
+FLAT_MIN_AREA = 0.02
+"""Sides with less than this fraction of the hull's area are not kept whole."""
+FLAT_SEEDS = 8
+"""Outline vertices of each flat side that the vertex cap keeps first."""
 
-    Starts from a tetrahedron of extremes and adds, one at a time, the point farthest
-    outside the current hull (the largest error). The subset's hull lies inside the full
-    one and its worst deviation shrinks evenly over the surface, so a flat side keeps its
-    corners and stays flat (a bottle's base stays a base). None when qhull fails on the
-    set (degenerate, near-flat), for the caller to fall back.
+
+def flat_sides(hull: trimesh.Trimesh) -> list[np.ndarray]:
+    """The hull's flat sides large enough to stand on or hold something, largest first.
+
+    A completion's flat base or top is flat only to tens of micrometres once decimated, so
+    qhull splits it into many faces a fraction of a degree apart. A side is grown from the
+    largest face not yet in one, over adjacent faces within :data:`FLAT_ANGLE_DEG` of its
+    area-weighted normal while all its vertices stay within :data:`FLAT_TOL` of a plane.
+
+    Returns:
+        Per side of at least :data:`FLAT_MIN_AREA` of the hull's area, its vertex indices.
+    """
+    vertices = np.asarray(hull.vertices, float)
+    faces = np.asarray(hull.faces)
+    normals = np.asarray(hull.face_normals)
+    areas = np.asarray(hull.area_faces)
+    neighbours: list[list[int]] = [[] for _ in range(len(faces))]
+    for f, g in np.asarray(hull.face_adjacency):
+        neighbours[f].append(int(g))
+        neighbours[g].append(int(f))
+    cos_flat = np.cos(np.radians(FLAT_ANGLE_DEG))
+    grouped = np.zeros(len(faces), bool)
+    sides: list[np.ndarray] = []
+    for seed in np.argsort(-areas):
+        if grouped[seed]:
+            continue
+        grouped[seed] = True
+        side, frontier = [int(seed)], [int(seed)]
+        weighted, n = normals[seed] * areas[seed], normals[seed]
+        members = set(faces[seed].tolist())
+        while frontier:
+            for g in neighbours[frontier.pop()]:
+                if grouped[g] or normals[g] @ n < cos_flat:
+                    continue
+                trial = weighted + normals[g] * areas[g]
+                m = trial / np.linalg.norm(trial)
+                if np.ptp(vertices[np.fromiter(members | set(faces[g].tolist()), int)] @ m) > FLAT_TOL:
+                    continue
+                grouped[g] = True
+                side.append(g)
+                frontier.append(g)
+                weighted, n = trial, m
+                members.update(faces[g].tolist())
+        if areas[side].sum() >= FLAT_MIN_AREA * areas.sum():
+            sides.append(np.fromiter(members, int))
+    return sides
+
+
+def _affine_distance(points: np.ndarray, chosen: list[int]) -> np.ndarray:
+    """Distance of each point from the affine span of ``points[chosen]``."""
+    rel = points - points[chosen[0]]
+    if len(chosen) > 1:
+        q, _ = np.linalg.qr((points[chosen[1:]] - points[chosen[0]]).T)
+        rel = rel - (rel @ q) @ q.T
+    return np.linalg.norm(rel, axis=1)
+
+
+def _greedy_inner_hull(points: np.ndarray, k: int, seeds: Sequence[int] = ()) -> np.ndarray | None:
+    """Indices of at most ``k`` of ``points`` (2-D or 3-D) whose hull approximates theirs best.
+
+    Starts from ``seeds`` (completed to a simplex with the points farthest from their span)
+    and adds, one at a time, the point farthest outside the current hull (the largest error).
+    The subset's hull lies inside the full one and its worst deviation shrinks evenly over
+    the surface. None when qhull fails on the set (degenerate), for the caller to fall back.
     """
     from scipy.spatial import ConvexHull, QhullError
 
-    centre = points.mean(axis=0)
-    a = int(np.argmax(np.linalg.norm(points - centre, axis=1)))
-    b = int(np.argmax(np.linalg.norm(points - points[a], axis=1)))
-    ab = points[b] - points[a]
-    off_line = np.linalg.norm(np.cross(points - points[a], ab), axis=1)
-    c = int(np.argmax(off_line))
-    n = np.cross(ab, points[c] - points[a])
-    if np.linalg.norm(n) < 1e-15:
-        return None
-    d = int(np.argmax(np.abs((points - points[a]) @ n)))
-    chosen = [a, b, c, d]
-    if len(set(chosen)) < 4:
-        return None
+    dim = points.shape[1]
+    chosen = list(dict.fromkeys(int(s) for s in seeds))[:k]
+    if not chosen:
+        chosen = [int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
+    while np.linalg.matrix_rank(points[chosen] - points[chosen[0]], tol=1e-9) < dim:
+        d = _affine_distance(points, chosen)
+        if d.max() < 1e-9:
+            return None
+        chosen.append(int(np.argmax(d)))
     try:
         hull = ConvexHull(points[chosen], incremental=True)
         while len(chosen) < k:
             eq = hull.equations
-            dist = (points @ eq[:, :3].T + eq[:, 3]).max(axis=1)
+            dist = (points @ eq[:, :dim].T + eq[:, dim]).max(axis=1)
             dist[chosen] = -np.inf
             i = int(np.argmax(dist))
             if dist[i] <= 1e-9:
@@ -137,21 +198,38 @@ def _greedy_inner_hull(points: np.ndarray, k: int) -> np.ndarray | None:
     return np.asarray(chosen)
 
 
+def _side_seeds(vertices: np.ndarray, sides: list[np.ndarray], budget: int) -> list[int]:
+    """Up to :data:`FLAT_SEEDS` outline vertices of each flat side, largest side first."""
+    seeds: list[int] = []
+    for idx in sides:
+        if len(seeds) + 3 > budget:
+            break
+        pts = vertices[idx]
+        centred = pts - pts.mean(axis=0)
+        basis = np.linalg.svd(centred, full_matrices=False)[2][:2]
+        keep = _greedy_inner_hull(centred @ basis.T, min(FLAT_SEEDS, budget - len(seeds)))
+        if keep is not None:
+            seeds.extend(int(i) for i in idx[keep])
+    return seeds
+
+
 def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None:
     """Convex hull of ``points`` with at most ``max_vertices`` vertices (None if degenerate).
 
-    Above the cap the hull is rebuilt from a subset of its vertices chosen greedily by
-    largest error (:func:`_greedy_inner_hull`), so it lies inside the original hull, its
-    worst deviation is as small as the cap allows and a flat side keeps its corners.
-    CoACD's own vertex cap and a farthest-point subset both rounded a bottle's base (its
-    lowest hull vertices 1-10 mm apart in height), which tilted the bottle by up to
-    5 degrees once it was made to rest flush.
+    Above the cap the hull is rebuilt from a subset of its vertices: the outline of each
+    flat side (:func:`flat_sides`) first, then greedily the vertex farthest outside
+    (:func:`_greedy_inner_hull`). The capped hull lies inside the full one, keeps each flat
+    side it can stand on or hold something with whole and at its height, and deviates as
+    little as the cap allows elsewhere. CoACD's own vertex cap and a farthest-point subset
+    rounded a bottle's base (its lowest hull vertices 1-10 mm apart in height) and shaved a
+    box's top by the height of its bevel; the correction then tilted the bottle up to
+    5 degrees and sank what stood on the box.
     """
     h = _hull(points)
     if h is None or len(h.vertices) <= max_vertices:
         return h
     vertices = np.asarray(h.vertices, float)
-    keep = _greedy_inner_hull(vertices, max_vertices)
+    keep = _greedy_inner_hull(vertices, max_vertices, _side_seeds(vertices, flat_sides(h), max_vertices // 2))
     return _hull(_farthest_points(vertices, max_vertices) if keep is None else vertices[keep])
 
 
