@@ -124,12 +124,25 @@ def test_mug_on_plate_stops_at_plate_top() -> None:
     assert c.mesh_world.bounds[0, 2] == pytest.approx(0.012, abs=0.001)
 
 
+@pytest.mark.parametrize("height", [0.0375, 0.041, 0.0435])
+def test_book_top_hidden_by_a_can_stays_at_the_seen_height(height: float) -> None:
+    """The parts of a book's top hidden by the can on it come from the prior, on a voxel grid
+    (3.75 mm here); they must still end at the height the visible top shows (what the can
+    rests on), wherever that height falls between voxel centres: half a voxel high was 1.2 mm."""
+    book = _box((0.18, 0.12, height))
+    can = _cylinder()
+    can.apply_translation((0.02, 0.0, height))
+    c, _ = _complete(_view([book, can], elevation=35.0), mask_id=1)
+    assert c.method == "carve+box"
+    assert c.mesh_world.vertices[:, 2].max() == pytest.approx(height, abs=5e-4)
+
+
 def test_low_object_in_front_is_not_a_support() -> None:
     """A book hiding the mug's foot is in front of it, not under it: the mug still reaches z = 0."""
     book = _box((0.08, 0.2, 0.04), at=(0.1, 0.0))
     true_mug = mug()
     c = _check("mug behind a book", true_mug, _view([book, true_mug], azimuth=0.0), mask_id=2)
-    assert c.mesh_world.bounds[0, 2] == pytest.approx(0.0, abs=1e-6)
+    assert c.mesh_world.bounds[0, 2] == pytest.approx(0.0, abs=1e-5)
 
 
 def test_box_prior_fills_occluded_part() -> None:

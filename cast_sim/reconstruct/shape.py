@@ -163,8 +163,12 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
         raise ReconstructError(f"object {mask_id}: completion left fewer than 8 voxels "
                                f"(voxel {view.grid.voxel * 1000:.1f} mm); is the mask right?")
     # Observed voxels keep their partial occupancy so the surface lands between voxel
-    # centres where the view put it; prior-filled ones are solid unless partly seen through.
-    field = np.where(occupied, np.where(view.carve, view.field, 1.0 - view.seen),
+    # centres where the view put it; prior-filled ones are solid unless partly seen through,
+    # and ramp down through the top layer so the surface lands at the seen top height, not
+    # up to half a voxel above it: a 4 mm voxel raised a book's hidden top under the can
+    # standing on it by 2 mm, and the can was lifted onto that.
+    ramp = np.clip(0.5 + (view.top_z - view.grid.axis(2)) / view.grid.voxel, 0.0, 1.0)[None, None, :]
+    field = np.where(occupied, np.where(view.carve, view.field, np.minimum(1.0 - view.seen, ramp)),
                      np.minimum(view.field, 0.49))
     field[~ndimage.binary_dilation(occupied)] = 0.0
     warnings: list[str] = []
