@@ -115,7 +115,8 @@ def flat_sides(hull: trimesh.Trimesh) -> list[np.ndarray]:
     area-weighted normal while all its vertices stay within :data:`FLAT_TOL` of a plane.
 
     Returns:
-        Per side of at least :data:`FLAT_MIN_AREA` of the hull's area, its vertex indices.
+        Per side of at least :data:`FLAT_MIN_AREA` of the hull's area, largest first, its
+        vertex indices.
     """
     vertices = np.asarray(hull.vertices, float)
     faces = np.asarray(hull.faces)
@@ -149,8 +150,8 @@ def flat_sides(hull: trimesh.Trimesh) -> list[np.ndarray]:
                 weighted, n = trial, m
                 members.update(faces[g].tolist())
         if areas[side].sum() >= FLAT_MIN_AREA * areas.sum():
-            sides.append(np.fromiter(members, int))
-    return sides
+            sides.append((float(areas[side].sum()), np.fromiter(members, int)))
+    return [idx for _, idx in sorted(sides, key=lambda a_idx: -a_idx[0])]
 
 
 def _affine_distance(points: np.ndarray, chosen: list[int]) -> np.ndarray:
