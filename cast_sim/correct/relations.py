@@ -164,9 +164,9 @@ def infer_relations_from_shapes(
                 continue
             # Which of the two tops the other rests on, from each side's surface under the other:
             # a parent's outward normal faces up where its child touches it. Each side alone can
-            # be fooled: a mug sunk into a rimmed plate has the rim next to its side walls, so
-            # the mug's normals at the plate's points are mostly sideways, while the plate's
-            # normals under the mug point straight up.
+            # be fooled: with a mug reconstructed 5 mm into its plate, the mug's normals at the
+            # plate's points were a mix of sideways, down (its bottom) and up (its inner floor),
+            # while the plate's normals under the mug pointed straight up.
             a_up = _contact_up(g_ab, d_ab, up, options.contact_tol)  # a's surface where b touches it
             b_up = _contact_up(g_ba, d_ba, up, options.contact_tol)
             a_holds = a_up >= cos_stack or b_up <= -cos_stack
