@@ -104,6 +104,8 @@ FLAT_MIN_AREA = 0.02
 """Sides with less than this fraction of the hull's area are not kept whole."""
 FLAT_SEEDS = 8
 """Outline vertices of each flat side that the vertex cap keeps first."""
+LEVEL_TOL = 3e-4
+"""Vertices within this distance (m) of an object's lowest (highest) height form its base (top)."""
 
 
 def flat_sides(hull: trimesh.Trimesh) -> list[np.ndarray]:
@@ -149,9 +151,20 @@ def flat_sides(hull: trimesh.Trimesh) -> list[np.ndarray]:
                 frontier.append(g)
                 weighted, n = trial, m
                 members.update(faces[g].tolist())
-        if areas[side].sum() >= FLAT_MIN_AREA * areas.sum():
-            sides.append((float(areas[side].sum()), np.fromiter(members, int)))
-    return [idx for _, idx in sorted(sides, key=lambda a_idx: -a_idx[0])]
+        sides.append((float(areas[side].sum()), n, np.fromiter(members, int)))
+    # One flat side can come out in pieces where a noisy strip breaks the growth (a box's
+    # base in two halves): pieces in one plane are joined.
+    merged: list[tuple[float, np.ndarray, np.ndarray]] = []
+    for area, n, idx in sorted(sides, key=lambda side: -side[0]):
+        for k, (area_k, n_k, idx_k) in enumerate(merged):
+            both = np.union1d(idx_k, idx)
+            if n @ n_k >= cos_flat and np.ptp(vertices[both] @ n_k) <= 2.0 * FLAT_TOL:
+                merged[k] = (area_k + area, n_k, both)
+                break
+        else:
+            merged.append((area, n, idx))
+    large = [side for side in merged if side[0] >= FLAT_MIN_AREA * areas.sum()]
+    return [idx for _, _, idx in sorted(large, key=lambda side: -side[0])]
 
 
 def _affine_distance(points: np.ndarray, chosen: list[int]) -> np.ndarray:
@@ -214,11 +227,25 @@ def _side_seeds(vertices: np.ndarray, sides: list[np.ndarray], budget: int) -> l
     return seeds
 
 
+def _level_sides(vertices: np.ndarray) -> list[np.ndarray]:
+    """The vertices within :data:`LEVEL_TOL` of the lowest and of the highest height.
+
+    Objects are built upright (object frame z up, the bottom on the support), so what they
+    stand on and what holds things up are level in their own frame; a completion's base is
+    level only to a fraction of a millimetre once smoothed and decimated, and qhull may then
+    split it into pieces no flat side joins.
+    """
+    z = vertices[:, 2]
+    sides = [np.nonzero(z <= z.min() + LEVEL_TOL)[0], np.nonzero(z >= z.max() - LEVEL_TOL)[0]]
+    return [idx for idx in sides if len(idx) >= 3]
+
+
 def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None:
     """Convex hull of ``points`` with at most ``max_vertices`` vertices (None if degenerate).
 
-    Above the cap the hull is rebuilt from a subset of its vertices: the outline of each
-    flat side (:func:`flat_sides`) first, then greedily the vertex farthest outside
+    Above the cap the hull is rebuilt from a subset of its vertices: the outline of the base
+    and the top (:func:`_level_sides`) and of each flat side (:func:`flat_sides`) first,
+    then greedily the vertex farthest outside
     (:func:`_greedy_inner_hull`). The capped hull lies inside the full one, keeps each flat
     side it can stand on or hold something with whole and at its height, and deviates as
     little as the cap allows elsewhere. CoACD's own vertex cap and a farthest-point subset
@@ -230,7 +257,8 @@ def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None
     if h is None or len(h.vertices) <= max_vertices:
         return h
     vertices = np.asarray(h.vertices, float)
-    keep = _greedy_inner_hull(vertices, max_vertices, _side_seeds(vertices, flat_sides(h), max_vertices // 2))
+    sides = [*_level_sides(vertices), *flat_sides(h)]
+    keep = _greedy_inner_hull(vertices, max_vertices, _side_seeds(vertices, sides, max_vertices // 2))
     return _hull(_farthest_points(vertices, max_vertices) if keep is None else vertices[keep])
 
 
