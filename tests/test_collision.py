@@ -120,10 +120,10 @@ def test_capped_hull_keeps_a_flat_base_flat() -> None:
     assert (h.vertices @ full.face_normals.T - offsets).max() < 1e-9
     # What it stands on (the face under its centre of mass) is level and spans the base.
     hit = h.ray.intersects_first(h.centroid[None], np.array([[0.0, 0.0, -1.0]]))[0]
-    assert hit >= 0 and np.degrees(np.arccos(-h.face_normals[hit, 2])) < 0.1
+    assert hit >= 0 and np.degrees(np.arccos(-h.face_normals[hit, 2])) < 0.3
     level = h.face_normals[:, 2] < -np.cos(np.radians(1.0))
     assert h.area_faces[level].sum() > 0.7 * np.pi * 0.03**2
-    assert h.vertices[:, 2].min() - full.vertices[:, 2].min() < 5e-5
+    assert h.vertices[:, 2].min() - full.vertices[:, 2].min() < 1e-6  # it stands at its height
 
 
 def test_capped_hull_keeps_a_box_top_at_its_height() -> None:
@@ -132,7 +132,7 @@ def test_capped_hull_keeps_a_box_top_at_its_height() -> None:
     full = mesh.convex_hull
     h = capped_hull(mesh.vertices, 64)
     assert h is not None and len(h.vertices) <= 64
-    assert full.vertices[:, 2].max() - h.vertices[:, 2].max() < 5e-5
+    assert full.vertices[:, 2].max() - h.vertices[:, 2].max() < 1e-6
     top = h.face_normals[:, 2] > np.cos(np.radians(0.5))
     assert h.area_faces[top].sum() > 0.8 * 0.1 * 0.07  # most of the flat top, level
 

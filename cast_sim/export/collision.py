@@ -240,6 +240,11 @@ def _level_sides(vertices: np.ndarray) -> list[np.ndarray]:
     return [idx for idx in sides if len(idx) >= 3]
 
 
+def _extremes(vertices: np.ndarray) -> list[int]:
+    """The lowest and the highest vertex: kept, the capped hull keeps the object's height."""
+    return [int(np.argmin(vertices[:, 2])), int(np.argmax(vertices[:, 2]))]
+
+
 def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None:
     """Convex hull of ``points`` with at most ``max_vertices`` vertices (None if degenerate).
 
@@ -258,7 +263,8 @@ def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None
         return h
     vertices = np.asarray(h.vertices, float)
     sides = [*_level_sides(vertices), *flat_sides(h)]
-    keep = _greedy_inner_hull(vertices, max_vertices, _side_seeds(vertices, sides, max_vertices // 2))
+    seeds = [*_extremes(vertices), *_side_seeds(vertices, sides, max_vertices // 2)]
+    keep = _greedy_inner_hull(vertices, max_vertices, seeds)
     return _hull(_farthest_points(vertices, max_vertices) if keep is None else vertices[keep])
 
 
