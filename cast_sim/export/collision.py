@@ -130,28 +130,28 @@ def flat_sides(hull: trimesh.Trimesh) -> list[np.ndarray]:
         neighbours[g].append(int(f))
     cos_flat = np.cos(np.radians(FLAT_ANGLE_DEG))
     grouped = np.zeros(len(faces), bool)
-    sides: list[np.ndarray] = []
+    sides: list[tuple[float, np.ndarray, np.ndarray]] = []
     for seed in np.argsort(-areas):
         if grouped[seed]:
             continue
         grouped[seed] = True
-        side, frontier = [int(seed)], [int(seed)]
-        weighted, n = normals[seed] * areas[seed], normals[seed]
-        members = set(faces[seed].tolist())
+        frontier = [int(seed)]
+        weighted, n, area = normals[seed] * areas[seed], normals[seed], float(areas[seed])
+        members = list(faces[seed])
         while frontier:
             for g in neighbours[frontier.pop()]:
                 if grouped[g] or normals[g] @ n < cos_flat:
                     continue
                 trial = weighted + normals[g] * areas[g]
                 m = trial / np.linalg.norm(trial)
-                if np.ptp(vertices[np.fromiter(members | set(faces[g].tolist()), int)] @ m) > FLAT_TOL:
+                if np.ptp(vertices[[*members, *faces[g]]] @ m) > FLAT_TOL:
                     continue
                 grouped[g] = True
-                side.append(g)
                 frontier.append(g)
-                weighted, n = trial, m
-                members.update(faces[g].tolist())
-        sides.append((float(areas[side].sum()), n, np.fromiter(members, int)))
+                weighted, n, area = trial, m, area + float(areas[g])
+                members.extend(faces[g])
+        if area >= 0.25 * FLAT_MIN_AREA * areas.sum():  # smaller pieces cannot add up to a side
+            sides.append((area, n, np.unique(members)))
     # One flat side can come out in pieces where a noisy strip breaks the growth (a box's
     # base in two halves): pieces in one plane are joined.
     merged: list[tuple[float, np.ndarray, np.ndarray]] = []
