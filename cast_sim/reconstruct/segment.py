@@ -477,9 +477,7 @@ def _joined_to(ctx: _Context, idx: np.ndarray, region: np.ndarray, seed: np.ndar
     standing object's outline and cut off from the visible ring is that object's own (a
     mug's inner floor, level with the plate's top), not the support's.
     """
-    image = np.zeros(ctx.shape[0] * ctx.shape[1], bool)
-    image[idx[region]] = True
-    labels, _ = ndimage.label(image.reshape(ctx.shape), structure=np.ones((3, 3), bool))
+    labels, _ = ndimage.label(_mask_of(ctx, idx[region]), structure=np.ones((3, 3), bool))
     flat = labels.reshape(-1)
     keep = np.unique(flat[idx[seed & region]])
     return np.isin(flat[idx], keep[keep > 0])
