@@ -19,7 +19,8 @@ EXAMPLE_DIR = Path(__file__).resolve().parent.parent / "assets" / "example"
 
 def _suits(scene: GTScene) -> bool:
     labels = {o.name: o.label for o in scene.objects}
-    mug_on_plate = any(labels[r["parent"]] == "plate" and labels[r["child"]] == "mug" for r in scene.relations)
+    mug_on_plate = any(labels[r["parent"]] == "plate" and labels[r["child"]] == "mug"
+                       for r in scene.relations if r["kind"] == "support")
     concave = sum(o.label in ("mug", "bowl") for o in scene.objects) >= 2
     distinct = len(set(labels.values())) >= 5
     return len(scene.objects) == 6 and mug_on_plate and concave and distinct
@@ -27,7 +28,8 @@ def _suits(scene: GTScene) -> bool:
 
 def find_example(max_seed: int = 500) -> GTScene:
     """The first scene (by seed) that suits the example."""
-    opts = SceneOptions(min_objects=6, max_objects=6)
+    # The bundled example predates touching clutter; this keeps it reproducible.
+    opts = SceneOptions(min_objects=6, max_objects=6, touch_probability=0.0)
     for seed in range(max_seed):
         scene = generate_scene(seed, opts)
         if _suits(scene):

@@ -1,10 +1,10 @@
 """Procedural tabletop scenes with exact ground truth, settled and rendered in MuJoCo.
 
 A scene is 3 to 7 household objects (:mod:`benchmarks.shapes`, each a set of convex
-pieces) placed without overlap on a textured table, settled in MuJoCo until at rest
-(that resting state is the ground truth), then rendered from a random camera with
-MuJoCo's offscreen renderer: RGB, metric depth, instance masks. Everything is
-deterministic from the seed.
+pieces) placed without overlap on a textured table, some stacked and some pushed
+against each other as clutter is, settled in MuJoCo until at rest (that resting state
+is the ground truth), then rendered from a random camera with MuJoCo's offscreen
+renderer: RGB, metric depth, instance masks. Everything is deterministic from the seed.
 """
 
 from __future__ import annotations
@@ -23,6 +23,9 @@ import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
+from shapely import MultiPoint, Polygon  # noqa: E402
+from shapely.affinity import translate  # noqa: E402
+from shapely.ops import unary_union  # noqa: E402
 
 from benchmarks import shapes  # noqa: E402
 from cast_sim.errors import CastSimError  # noqa: E402
@@ -57,6 +60,14 @@ class SceneOptions:
     """Most objects in a scene (a stack counts as two)."""
     stack_probability: float = 0.5
     """Chance that each placement unit is a stack rather than a single object."""
+    touch_probability: float = 0.5
+    """Chance that each placement unit after the first is put against one already placed
+    (``touch_gap`` apart, as clutter on a real table touches) instead of ``clearance`` from all."""
+    touch_gap: tuple[float, float] = (0.0005, 0.002)
+    """Range of the horizontal gap between the footprints of touching units, metres (settling
+    closes or keeps it; placing them overlapping would make MuJoCo throw them apart)."""
+    clearance: float = 0.012
+    """Least gap between the footprint circles of units that are not put against each other, metres."""
     elevation_deg: tuple[float, float] = (25.0, 60.0)
     """Range of the camera elevation above the table, degrees."""
     table_half_size: float = 1.5
@@ -112,7 +123,9 @@ class GTScene:
         intrinsics: ``{fx, fy, cx, cy, width, height}`` (OpenCV, pixel centres at integers).
         world_from_camera: 4x4 OpenCV camera pose in the MuJoCo world (z up, table at z = 0).
         objects: The objects, ``mask_id`` = index + 1.
-        relations: ``{"parent", "child"}`` for each stack as built (before settling).
+        relations: As built (before settling): ``{"parent", "child", "kind": "support", "detail":
+            "stack"}`` for each stack and ``{..., "kind": "contact", "detail": "touching"}`` for each
+            unit put against another (its bottom objects).
         settle_time: Simulated seconds until everything was at rest.
         attempts: Layouts tried.
         timings: Wall seconds per phase (build, settle, render).
@@ -155,8 +168,65 @@ def _yaw(theta: float, xyz: tuple[float, float, float]) -> np.ndarray:
     return m
 
 
-def _layout(rng: np.random.Generator, opts: SceneOptions) -> list[_Placed]:
-    """Objects placed without overlap, a few millimetres above their support."""
+def _footprint(shape: shapes.Shape, world_from_object: np.ndarray) -> Polygon:
+    """Convex outline of a shape on the table (conservative for concave shapes)."""
+    v = np.concatenate([p.vertices for p in shape.pieces])
+    xy = v @ world_from_object[:3, :3].T[:, :2] + world_from_object[:2, 3]
+    return MultiPoint(xy).convex_hull
+
+
+def _against(rng: np.random.Generator, unit: list[_Placed], anchor: Polygon, others: list[Polygon],
+             opts: SceneOptions) -> np.ndarray | None:
+    """A shift putting ``unit`` (laid out around the origin) ``touch_gap`` from ``anchor``.
+
+    The unit slides in from a random direction until its outline is the drawn gap away;
+    None when it would then come closer than the least touch gap to any other unit.
+    """
+    outline = unary_union([_footprint(p.shape, p.world_from_object) for p in unit]).convex_hull
+    gap = float(rng.uniform(*opts.touch_gap))
+    theta = rng.uniform(0, 2 * np.pi)
+    direction = np.array([np.cos(theta), np.sin(theta)])
+    centre = np.asarray(anchor.centroid.coords[0])
+    far = np.sqrt(anchor.area) + np.sqrt(outline.area) + 1.0
+
+    def distance(t: float) -> float:
+        x, y = centre + t * direction
+        return float(translate(outline, x, y).distance(anchor))
+
+    lo, hi = 0.0, far
+    # Two convex outlines separate monotonically along a ray from inside one of them.
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if distance(mid) >= gap else (mid, hi)
+    shift = centre + hi * direction
+    moved = translate(outline, *shift)
+    if any(moved.distance(o) < opts.touch_gap[0] for o in others):
+        return None
+    return shift
+
+
+def _unit_members(rng: np.random.Generator, unit: list[shapes.Shape], first: int) -> list[_Placed]:
+    """A unit laid out around the origin: its bottom at a random yaw, a top offset on it.
+
+    ``first`` is the index the bottom will have in the scene (the top's parent).
+    """
+    members = [_Placed(unit[0], _yaw(rng.uniform(0, 2 * np.pi), (0.0, 0.0, 0.002)), None)]
+    if len(unit) == 2:
+        bottom, top = unit
+        slack = max(0.0, bottom.support_radius - top.footprint_radius) * 0.5
+        off = rng.uniform(-slack, slack, 2) if slack > 0 else np.zeros(2)
+        z = 0.002 + float(bottom.support_height) + 0.003
+        members.append(_Placed(top, _yaw(rng.uniform(0, 2 * np.pi), (off[0], off[1], z)), first))
+    return members
+
+
+def _layout(rng: np.random.Generator, opts: SceneOptions) -> tuple[list[_Placed], list[tuple[int, int]]]:
+    """Objects placed without overlap, a few millimetres above their support.
+
+    Returns:
+        The placed objects and the (earlier, later) indices of bottom objects put against
+        each other.
+    """
     target = int(rng.integers(opts.min_objects, opts.max_objects + 1))
     units: list[list[shapes.Shape]] = []
     count = 0
@@ -176,28 +246,41 @@ def _layout(rng: np.random.Generator, opts: SceneOptions) -> list[_Placed]:
             units.append([shapes.SINGLES[rng.choice(sorted(shapes.SINGLES))](rng)])
             count += 1
     placed: list[_Placed] = []
+    touching: list[tuple[int, int]] = []
     centres: list[tuple[np.ndarray, float]] = []
+    outlines: list[tuple[int, Polygon]] = []  # (index of the unit's bottom in placed, outline)
     half = 0.10 + 0.035 * count
     for unit in units:
         radius = max(s.footprint_radius for s in unit)
-        for _ in range(200):
-            xy = rng.uniform(-half, half, 2)
-            if all(np.linalg.norm(xy - c) > radius + r + 0.012 for c, r in centres):
-                break
-        else:
-            half *= 1.15
-            continue
+        members: list[_Placed] | None = None
+        xy = None
+        if outlines and opts.touch_probability > 0 and rng.random() < opts.touch_probability:
+            members = _unit_members(rng, unit, len(placed))
+            for _ in range(20):
+                k = int(rng.integers(len(outlines)))
+                shift = _against(rng, members, outlines[k][1], [o for j, (_, o) in enumerate(outlines) if j != k], opts)
+                if shift is not None and np.abs(shift).max() < opts.table_half_size - 0.3:
+                    xy = shift
+                    touching.append((outlines[k][0], len(placed)))
+                    break
+        if xy is None:
+            for _ in range(200):
+                xy = rng.uniform(-half, half, 2)
+                if all(np.linalg.norm(xy - c) > radius + r + opts.clearance for c, r in centres):
+                    break
+            else:
+                half *= 1.15
+                continue
+            if members is None:
+                members = _unit_members(rng, unit, len(placed))
         centres.append((xy, radius))
-        bottom = unit[0]
-        placed.append(_Placed(bottom, _yaw(rng.uniform(0, 2 * np.pi), (xy[0], xy[1], 0.002)), None))
-        if len(unit) == 2:
-            top = unit[1]
-            slack = max(0.0, bottom.support_radius - top.footprint_radius) * 0.5
-            off = rng.uniform(-slack, slack, 2) if slack > 0 else np.zeros(2)
-            z = 0.002 + float(bottom.support_height) + 0.003
-            placed.append(_Placed(top, _yaw(rng.uniform(0, 2 * np.pi), (xy[0] + off[0], xy[1] + off[1], z)),
-                                  len(placed) - 1))
-    return placed
+        for m in members:
+            pose = m.world_from_object.copy()
+            pose[:2, 3] += xy
+            placed.append(_Placed(m.shape, pose, m.parent))
+        outlines.append((len(placed) - len(members), unary_union(
+            [_footprint(p.shape, p.world_from_object) for p in placed[-len(members):]]).convex_hull))
+    return placed, touching
 
 
 # ------------------------------------------------------------------------- MuJoCo model
@@ -410,7 +493,7 @@ def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
     timings = {"build": 0.0, "settle": 0.0, "render": 0.0}
     for attempt in range(1, opts.max_attempts + 1):
         t0 = time.perf_counter()
-        placed = _layout(rng, opts)
+        placed, touching = _layout(rng, opts)
         rgba = [_random_rgba(rng) for _ in placed]
         densities = [float(rng.uniform(400, 900)) for _ in placed]
         spec = _build_spec(placed, rgba, densities, rng, opts)
@@ -464,7 +547,9 @@ def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
                 density=densities[i], visible_pixels=int(counts[i]),
             ))
         relations = tuple({"parent": objects[p.parent].name, "child": objects[i].name, "kind": "support",
-                           "detail": "stack"} for i, p in enumerate(placed) if p.parent is not None)
+                           "detail": "stack"} for i, p in enumerate(placed) if p.parent is not None) + tuple(
+            {"parent": objects[a].name, "child": objects[b].name, "kind": "contact", "detail": "touching"}
+            for a, b in touching)
         return GTScene(seed=seed, rgb=rgb, depth=depth, masks=masks, intrinsics=intr,
                        world_from_camera=world_from_camera, objects=tuple(objects), relations=relations,
                        settle_time=settle_time, attempts=attempt,

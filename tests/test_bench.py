@@ -123,3 +123,25 @@ def test_tiny_scene_depth_lies_on_the_meshes(tmp_path: Path) -> None:
     out = write_scene(scene, tmp_path / "scene")
     for name in ("rgb.png", "depth.png", "masks.png", "intrinsics.json", "labels.json", "ground_truth.json"):
         assert (out / name).is_file()
+
+
+def test_clutter_units_are_put_against_each_other() -> None:
+    """With touch_probability 1 every unit after the first is laid against an earlier one: after
+    settling, each such pair is within a few millimetres and does not interpenetrate."""
+    opts = SceneOptions(width=160, height=120, min_objects=4, max_objects=4, stack_probability=0.0,
+                        touch_probability=1.0, min_visible_pixels=20)
+    scene = generate_scene(5, opts)
+    by_name = {o.name: o for o in scene.objects}
+    touching = [r for r in scene.relations if r["kind"] == "contact"]
+    assert len(touching) == len(scene.objects) - 1
+    for r in touching:
+        a, b = (by_name[r[k]].mesh.copy().apply_transform(by_name[r[k]].world_from_object) for k in ("parent", "child"))
+        pts = np.concatenate([b.sample(4000, seed=1), b.vertices])
+        gap = np.abs(trimesh.proximity.signed_distance(a, pts)).min()
+        assert gap < 0.004, (r, gap)
+        inside = trimesh.proximity.signed_distance(a, b.vertices)  # positive inside a
+        assert inside.max() < 1e-3, (r, inside.max())
+    # Without touching, no unit is laid against another.
+    apart = generate_scene(5, SceneOptions(width=160, height=120, min_objects=4, max_objects=4,
+                                           stack_probability=0.0, touch_probability=0.0, min_visible_pixels=20))
+    assert not [r for r in apart.relations if r["kind"] == "contact"]

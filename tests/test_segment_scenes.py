@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.scenes import generate_scene
+from benchmarks.scenes import SceneOptions, generate_scene
 from cast_sim.reconstruct.plane import backproject, fit_support_plane, world_from_camera_for_plane
 from cast_sim.reconstruct.segment import segment_rgbd
 
@@ -25,8 +25,8 @@ def _world_points(scene) -> np.ndarray:  # noqa: ANN001 - a benchmarks GTScene
 def test_benchmark_scene_objects_are_each_one_segment(seed: int, name: str, least_iou: float) -> None:
     """Seed 1005's L-bracket once came out as an upright arm standing on a flat one; seed
     1008's mug stands on a rimmed plate, and its inner floor, level with the rim, once went
-    to the plate."""
-    scene = generate_scene(seed)
+    to the plate. (Both as laid out before touching clutter was added to the generator.)"""
+    scene = generate_scene(seed, SceneOptions(touch_probability=0.0))
     masks = segment_rgbd(_world_points(scene), scene.rgb).masks
     assert masks.max() == len(scene.objects)
     for o in scene.objects:
