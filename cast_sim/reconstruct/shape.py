@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from scipy import ndimage
+from skimage.morphology import convex_hull_image
 
 from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import InputError, ReconstructError
@@ -255,7 +256,11 @@ def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, vo
     cells = np.floor((points[:, :2] - lo) / voxel).astype(int)
     foot = np.zeros(tuple(np.floor((hi - lo) / voxel).astype(int) + 1), bool)
     foot[cells[:, 0], cells[:, 1]] = True
-    inner = ndimage.binary_fill_holes(ndimage.binary_closing(foot))
+    # The footprint's convex hull, not just its filled holes: where an object standing on
+    # this one hides it (a mug on a plate) and something beside it hides its rim (a bottle
+    # touching the plate), the hidden part is no hole, and the mug's lower wall, all around
+    # the plate's centre, counted as a support under the plate.
+    inner = ndimage.binary_fill_holes(ndimage.binary_closing(foot)) | convex_hull_image(foot)
     foot = ndimage.binary_dilation(inner, iterations=ring)
     oc = np.floor((others[near, :2] - lo) / voxel).astype(int)
     ok = np.all((oc >= 0) & (oc < foot.shape), axis=1)
