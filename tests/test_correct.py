@@ -144,6 +144,65 @@ def test_stack_of_three_is_solved_bottom_up() -> None:
     assert np.allclose(oc.world_from_object[:2, 3], (0, 0.003), atol=1e-3)
 
 
+def mujoco_penetration(*objects: SceneObject) -> float:
+    """Deepest penetration (m) between the objects' convex meshes, as MuJoCo sees it at t = 0."""
+    import mujoco
+
+    spec = mujoco.MjSpec()
+    for o in objects:
+        mesh = spec.add_mesh(name=o.name)
+        mesh.uservert = o.mesh.vertices.astype(np.float32).ravel().tolist()
+        mesh.userface = o.mesh.faces.astype(np.int32).ravel().tolist()
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, o.world_from_object[:3, :3].ravel())
+        body = spec.worldbody.add_body(name=o.name, pos=o.world_from_object[:3, 3].tolist(), quat=quat.tolist())
+        body.add_freejoint()
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=o.name)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    return max([0.0, *(-c.dist for c in data.contact[: data.ncon])])
+
+
+def test_boxes_seen_apart_stay_where_they_are() -> None:
+    """4 mm apart is what the view shows: no contact relation pulls them together."""
+    a = obj("a", box((0.05, 0.05, 0.05)), pose((0.0, 0.0, 0.0)))
+    b = obj("b", box((0.04, 0.04, 0.06)), pose((0.049, 0.0, 0.0)))
+    out = correct(scene(a, b))
+    assert {(r.parent, r.child) for r in out.relations} == {(PLANE, "a"), (PLANE, "b")}
+    for o, before in ((out.object("a"), a), (out.object("b"), b)):
+        assert np.allclose(o.world_from_object, before.world_from_object, atol=1e-5)
+    assert pair_gap(out.object("a"), out.object("b"))[1] == pytest.approx(0.004, abs=2e-4)
+
+
+def test_corner_through_side_is_pushed_apart() -> None:
+    """A box turned 45 degrees with its upright edge 1 mm into a book's side, both on the table.
+
+    No vertex of either is inside the other by more than a hair (the edge's lower end lies on
+    the book's bottom plane, its upper end above the book), and random surface samples rarely
+    fall in the thin overlap; the edge points do, and the separation clears what MuJoCo sees.
+    """
+    book = obj("book", box((0.15, 0.1, 0.03)), pose((0.0, 0.0, 0.0)))
+    x = 0.075 + 0.025 * np.sqrt(2.0) - 0.001
+    cube = obj("cube", box((0.05, 0.05, 0.05)), pose((x, 0.0, 0.0), (0, 0, 45)))
+    assert mujoco_penetration(book, cube) == pytest.approx(0.001, abs=1e-4)
+    for a, b in ((book, cube), (cube, book)):  # no vertex is deeper than a hair
+        d, _ = pair_distances(object_shape(b, 10), b.world_from_object, a.world_mesh.vertices)
+        assert d.min() > -1e-4
+    out = correct(scene(book, cube))
+    kinds = {(r.parent, r.child): (r.kind, r.detail) for r in out.relations}
+    assert kinds[("book", "cube")] == ("contact", "edge")
+    assert mujoco_penetration(out.object("book"), out.object("cube")) < 1e-4
+    report = {r["relation"]: r for r in out.correction["relations"]}
+    assert report["book<->cube"]["penetration_mm_before"] == pytest.approx(1.0, abs=0.1)
+    assert report["book<->cube"]["penetration_mm_after"] < 0.1
+    # Pushed apart across the table, each half way, and still standing on it.
+    moved = out.object("cube").world_from_object[:3, 3] - cube.world_from_object[:3, 3]
+    assert moved[0] > 0 and abs(moved[2]) < 1e-4 and np.linalg.norm(moved) < 2e-3
+    for o in out.objects:
+        assert abs(lowest(o)) < 1e-4
+
+
 def test_unrelated_object_does_not_move() -> None:
     far = obj("far", box((0.03, 0.03, 0.03)), pose((0.5, 0.0, 0.2), (10, 0, 0)))
     near = obj("near", box((0.03, 0.03, 0.03)), pose((0.0, 0.0, 0.003)))

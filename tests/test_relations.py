@@ -42,6 +42,21 @@ def test_stack_plane_and_edge_contact() -> None:
     assert all(r.source == "geometry" for r in infer_relations(s))
 
 
+@pytest.mark.parametrize(("gap", "related"), [(0.0015, True), (0.004, False), (0.008, False)])
+def test_side_by_side_objects_touch_only_when_close(gap: float, related: bool) -> None:
+    """Two boxes standing side by side are in edge contact only within touch_tol: a gap the
+    view shows is real, and a contact would pull them together."""
+    s = scene(
+        obj("a", box((0.05, 0.05, 0.05)), pose((0, 0, 0))),
+        obj("b", box((0.04, 0.04, 0.06)), pose((0.045 + gap, 0, 0))),
+    )
+    k = _kinds(infer_relations(s))
+    assert (("a", "b") in k) is related
+    if related:
+        assert k[("a", "b")] == ("contact", "edge")
+    assert k[(PLANE, "a")] == k[(PLANE, "b")] == ("support", "stack")
+
+
 @pytest.mark.parametrize(("cup_base", "sunk"), [(0.003, 0.0025), (0.008, 0.005)])
 def test_cup_sunk_into_a_rimmed_plate_rests_on_it(cup_base: float, sunk: float) -> None:
     """A cup sunk into the plate's floor (as a reconstruction can leave it) rests on the plate.

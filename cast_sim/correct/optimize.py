@@ -20,9 +20,15 @@ of another object):
 - the centre of mass is pulled inside the polygon of contact points when the
   support is smaller than the object (overhang).
 
+Objects near each other with no relation (seen apart, closer than the relation
+tolerance) are only kept from interpenetrating: no term pulls them together.
+
 A final snap translates each supported object along the support normal so its
 lowest point touches the support exactly (the optimiser stops within a fraction
-of a millimetre; the snap makes the contact exact, up to the sampling).
+of a millimetre; the snap makes the contact exact, up to the sampling), and a
+separation pushes apart, across the support normal, every pair still
+interpenetrating, measured on edge points too (what sampled surface points miss
+when two boxes cross corner through side).
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from cast_sim.correct.relations import (
     load_relations,
     merge_relations,
     pair_distances,
+    penetration,
     plane_normal,
     resting_facet,
     world_points,
@@ -54,6 +61,9 @@ from cast_sim.errors import CorrectError
 from cast_sim.scene import PLANE, Relation, Scene
 
 log = logging.getLogger(__name__)
+
+SEPARATION_TOL = 5e-5
+"""Pairs interpenetrating less than this (m) after the optimiser are left as they are."""
 
 Progress = Callable[[float, str], None]
 """Progress callback: ``(fraction done in [0, 1], message)``."""
@@ -372,6 +382,8 @@ def optimize_poses(
             and levels[r.parent] <= level
             and levels[r.child] <= level
         ]
+        neighbours = _neighbours(movers, levels, level, relations, bodies, shapes,
+                                 options.relation_options.contact_tol)
         flat = _flat_supports(supports, bodies, shapes, up, offset, options)
         facets = {}
         for child, normal in flat.items():
@@ -404,7 +416,8 @@ def optimize_poses(
                     c: _support_polygon(c, n, supports, bodies, shapes, up, offset, options)
                     for c, n in flat.items()
                 }
-            loss = _level_loss(movers, supports, contacts, flat, facets, polygons, bodies, shapes, world, sdf_to, options)
+            loss = _level_loss(movers, supports, contacts, neighbours, flat, facets, polygons, bodies, shapes,
+                               world, sdf_to, options)
             loss.backward()
             value = float(loss.detach())
             if value < best[0]:
@@ -430,6 +443,10 @@ def optimize_poses(
                 parents = [r.parent for r in supports if r.child == child]
                 if parents:
                     snapped[child] = _snap(child, parents, bodies, shapes, up, offset, warnings)
+        if options.separate:
+            pairs = [(r.parent, r.child) for r in (*supports, *contacts) if r.parent != PLANE] + neighbours
+            for n, shift in _separate(movers, pairs, relations, bodies, shapes, up, warnings).items():
+                obj_stats.setdefault(n, {})["separated_mm"] = round(shift * 1e3, 3)
         for child, normal in flat.items():
             obj_stats.setdefault(child, {}).update(_stability(child, normal, supports, bodies, shapes, up, offset, options))
             if child in snapped:
@@ -443,7 +460,8 @@ def optimize_poses(
     return poses, {"levels": level_stats, "iterations": total_iters, "objects": obj_stats, "warnings": warnings}
 
 
-def _level_loss(movers, supports, contacts, flat, facets, polygons, bodies, shapes, world, sdf_to, options) -> torch.Tensor:  # noqa: ANN001
+def _level_loss(movers, supports, contacts, neighbours, flat, facets, polygons, bodies, shapes, world, sdf_to,  # noqa: ANN001
+                options) -> torch.Tensor:
     loss = torch.zeros((), dtype=torch.float64)
     pts = {n: world(n) for n in movers}
 
@@ -469,6 +487,8 @@ def _level_loss(movers, supports, contacts, flat, facets, polygons, bodies, shap
         for a, b in ((r.parent, r.child), (r.child, r.parent)):
             d = sdf_to(a, points(b))
             loss = loss + options.contact_weight * (_penetration(d) + torch.relu(d.min()))
+    for a, b in neighbours:
+        loss = loss + options.contact_weight * (_penetration(sdf_to(a, points(b))) + _penetration(sdf_to(b, points(a))))
     for child, (facet_n, support_n, slack) in facets.items():
         r, _ = bodies[child].rt()
         cos = -(r @ facet_n) @ support_n
@@ -483,6 +503,82 @@ def _level_loss(movers, supports, contacts, flat, facets, polygons, bodies, shap
     for n in movers:
         loss = loss + options.prior_weight * bodies[n].prior()
     return loss
+
+
+def _neighbours(movers, levels, level, relations, bodies, shapes, tol) -> list[tuple[str, str]]:  # noqa: ANN001
+    """Unrelated pairs with a mover whose bounding boxes come within ``tol``: kept apart only.
+
+    Objects of higher levels are left out: they move later, against this level held still.
+    """
+    related = {frozenset((r.parent, r.child)) for r in relations}
+    boxes = {}
+    for n, b in bodies.items():
+        if levels.get(n, 0) <= level:
+            p = world_points(shapes[n], b.pose0)
+            boxes[n] = (p.min(0), p.max(0))
+    out: list[tuple[str, str]] = []
+    names = list(boxes)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            if (a not in movers and b not in movers) or frozenset((a, b)) in related:
+                continue
+            (lo_a, hi_a), (lo_b, hi_b) = boxes[a], boxes[b]
+            if np.all(np.maximum(lo_a, lo_b) - np.minimum(hi_a, hi_b) <= tol):
+                out.append((a, b))
+    return out
+
+
+def _descendants(name: str, relations: tuple[Relation, ...]) -> list[str]:
+    """Everything resting on ``name``, directly or through others."""
+    out: list[str] = []
+    todo = [name]
+    while todo:
+        n = todo.pop()
+        for r in relations:
+            if r.kind == "support" and r.parent == n and r.child not in out:
+                out.append(r.child)
+                todo.append(r.child)
+    return out
+
+
+def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: int = 10) -> dict[str, float]:  # noqa: ANN001
+    """Push apart, across ``up``, the pairs still interpenetrating; the shift per object (m).
+
+    A mover of a pair moves (both half way when both are movers), and what rests on
+    it moves along, so a stack stays a stack. Penetration along ``up`` is the snap's.
+    """
+    shifted: dict[str, np.ndarray] = {}
+    worst = 0.0
+    for _ in range(rounds):
+        worst = 0.0
+        for a, b in pairs:
+            moving = [n for n in (a, b) if n in movers]
+            if not moving:
+                continue
+            depth, direction = penetration(shapes[a], bodies[a].pose0, shapes[b], bodies[b].pose0)
+            if depth <= SEPARATION_TOL:
+                continue
+            across = direction - (direction @ up) * up
+            reach = float(np.linalg.norm(across))
+            if reach < 0.3:
+                continue  # mostly along the support normal: the snap's job
+            worst = max(worst, depth)
+            # Moving across by depth / reach clears a penetration of that depth along the normal.
+            step = across / reach * (min(depth / reach, 3.0 * depth) + SEPARATION_TOL / 2) / len(moving)
+            for n, sign in ((a, 1.0), (b, -1.0)):
+                if n not in moving:
+                    continue
+                for m in (n, *_descendants(n, relations)):
+                    bodies[m].pose0[:3, 3] += sign * step
+                    bodies[m].reset()
+                    shifted[m] = shifted.get(m, np.zeros(3)) + sign * step
+        if worst == 0.0:
+            break
+    if worst > 0.0 and warnings is not None:
+        msg = f"correct: a pair still interpenetrates by {worst * 1000:.2f} mm after separating"
+        log.warning(msg)
+        warnings.append(msg)
+    return {n: float(np.linalg.norm(v)) for n, v in shifted.items()}
 
 
 def _plane_basis(normal: np.ndarray) -> np.ndarray:

@@ -15,7 +15,13 @@ class RelationOptions:
     """How relations are inferred from geometry.
 
     Attributes:
-        contact_tol: Surfaces closer than this (m) touch; penetrating ones always do.
+        contact_tol: Surfaces closer than this (m) may touch (a stack, a lean, or a
+            container); penetrating ones always do.
+        touch_tol: Two objects side by side, neither resting on the other, are in edge
+            contact only when their surfaces come within this (m). The reconstruction is
+            pixel-aligned: a gap the view shows is real, and pulling the pair together
+            (the contact term) would move both away from where the photo has them.
+            Nearer than ``contact_tol`` they are still kept from interpenetrating.
         stack_angle_deg: A contact whose mean normal is within this angle of the
             support plane's normal is a stack (the lower object supports the upper).
         contained_fraction: A child with at least this fraction of its surface
@@ -30,6 +36,7 @@ class RelationOptions:
     """
 
     contact_tol: float = 0.01
+    touch_tol: float = 0.002
     stack_angle_deg: float = 35.0
     contained_fraction: float = 0.6
     lean_tilt_deg: float = 20.0
@@ -68,6 +75,8 @@ class CorrectOptions:
         tol: Early stop when the loss improved by less than this (m) over ``patience`` steps.
         patience: Steps over which the improvement is measured for early stopping.
         snap: Translate supported objects along the support normal to touch it exactly.
+        separate: Push apart, across the support normal, pairs still interpenetrating after
+            the optimiser (measured on edge points as well as surface samples).
         seed: Seed of the surface sampling and of torch.
         relations_file: Optional user relations file (JSON list of ``{parent, child, kind}``)
             overriding the inferred relations pair by pair.
@@ -94,6 +103,7 @@ class CorrectOptions:
     tol: float = 2e-6
     patience: int = 8
     snap: bool = True
+    separate: bool = True
     seed: int = 0
     relations_file: Path | None = None
     relation_options: RelationOptions = field(default_factory=RelationOptions)

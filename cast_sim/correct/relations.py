@@ -47,6 +47,49 @@ def pair_distances(
     return d, g @ r.T
 
 
+def penetration(
+    a: ObjectShape, world_from_a: np.ndarray, b: ObjectShape, world_from_b: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """How deep ``a`` and ``b`` interpenetrate, and which way ``a`` should move out.
+
+    Measured on both shapes' surface samples and edge points (only those inside the
+    other's bounding box are queried), as the deepest point of either inside the other.
+
+    Returns:
+        ``(depth, direction)``: depth in metres (0 when apart) and the world unit vector
+        along which moving ``a`` (or ``b`` the other way) separates them, from the
+        other's outward normals at the penetrating points, weighted by depth (zero when
+        apart).
+    """
+    depth, push = 0.0, np.zeros(3)
+    for sign, (s, pose, t, target_pose) in ((1.0, (a, world_from_a, b, world_from_b)),
+                                             (-1.0, (b, world_from_b, a, world_from_a))):
+        pts = world_points_all(s, pose)
+        lo, hi = _world_bounds(t, target_pose)
+        pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+        if not len(pts):
+            continue
+        d, g = pair_distances(t, target_pose, pts)
+        inside = d < 0
+        if inside.any():
+            depth = max(depth, float(-d.min()))
+            push += sign * (g[inside] * -d[inside, None]).sum(0)
+    norm = float(np.linalg.norm(push))
+    return depth, (push / norm if norm > 0 else push)
+
+
+def world_points_all(shape: ObjectShape, world_from_object: np.ndarray) -> np.ndarray:
+    """The shape's surface samples and edge points in the world frame."""
+    pts = np.concatenate([shape.points, shape.edge_points]) if len(shape.edge_points) else shape.points
+    return pts @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+
+
+def _world_bounds(shape: ObjectShape, world_from_object: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    corners = np.array(np.meshgrid(*zip(*shape.hull.bounds), indexing="ij")).reshape(3, -1).T
+    w = corners @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+    return w.min(0), w.max(0)
+
+
 @dataclass(frozen=True)
 class RestingFacet:
     """The convex-hull facet an object would rest on over a flat support.
@@ -152,7 +195,8 @@ def infer_relations_from_shapes(
                 continue  # bounding boxes too far apart to touch
             d_ab, g_ab = pair_distances(shapes[a], poses[a], pts[b])
             d_ba, g_ba = pair_distances(shapes[b], poses[b], pts[a])
-            if min(d_ab.min(), d_ba.min()) > options.contact_tol:
+            nearest = float(min(d_ab.min(), d_ba.min()))
+            if nearest > options.contact_tol:
                 continue
             in_a = _fraction_inside_hull(shapes[a], poses[a], pts[b])
             in_b = _fraction_inside_hull(shapes[b], poses[b], pts[a])
@@ -184,7 +228,7 @@ def infer_relations_from_shapes(
                 rels.append(Relation(a, b, "support", "lean"))
             elif tilted[a] and not tilted[b]:
                 rels.append(Relation(b, a, "support", "lean"))
-            else:
+            elif nearest <= options.touch_tol:
                 rels.append(Relation(a, b, "contact", "edge"))
 
     heights = {n: float((p @ up).min() - offset) for n, p in pts.items()}

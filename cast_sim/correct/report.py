@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from cast_sim.correct.relations import pair_distances, plane_normal, world_points
+from cast_sim.correct.relations import pair_distances, penetration, plane_normal, world_points
 from cast_sim.correct.sdf import ObjectShape
 from cast_sim.scene import PLANE, Relation, Scene
 
@@ -16,8 +16,9 @@ def relation_distances(
 ) -> tuple[float, float]:
     """``(penetration, gap)`` of a related pair in metres (each >= 0, at most one > 0).
 
-    Penetration is the deepest sample of either object inside the other; the gap
-    is the smallest distance between the surfaces when they do not touch.
+    Penetration is the deepest point (surface sample or edge point) of either object
+    inside the other; the gap is the smallest distance between the surfaces' samples
+    when they do not touch.
     """
     child = world_points(shapes[rel.child], poses[rel.child])
     if rel.parent == PLANE:
@@ -28,6 +29,9 @@ def relation_distances(
         parent = world_points(shapes[rel.parent], poses[rel.parent])
         d_cp, _ = pair_distances(shapes[rel.child], poses[rel.child], parent)
         lowest = float(min(d_pc.min(), d_cp.min()))
+        depth, _ = penetration(shapes[rel.parent], poses[rel.parent], shapes[rel.child], poses[rel.child])
+        if depth > 0.0:
+            return depth, 0.0
     return max(0.0, -lowest), max(0.0, lowest)
 
 

@@ -18,7 +18,7 @@ minimum over the parts.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
@@ -29,6 +29,9 @@ from cast_sim.scene import SceneObject
 
 _ON_SURFACE = 1e-7
 """Below this distance (m) the query is on the surface and the face normal is the gradient."""
+
+EDGE_SPACING = 0.002
+"""Spacing (m) of the points laid along the collision parts' edges (see ``ObjectShape.edge_points``)."""
 
 
 class MeshSDF:
@@ -178,6 +181,11 @@ class ObjectShape:
         com: Centre of mass.
         radius: Largest distance of a sample from the centre of mass (scales rotations to metres).
         source: ``collision`` or ``visual``: which geometry was used.
+        edge_points: Points every ``EDGE_SPACING`` along the sharp edges of the collision
+            parts (or of the visual mesh without parts), and their vertices. Two polytopes crossing edge to edge (a
+            box's corner through a book's side, both flat on the table) overlap where no
+            vertex is and few surface samples fall; an edge point always lies in the
+            overlap, so the deepest penetration is measured on these.
     """
 
     name: str
@@ -188,6 +196,7 @@ class ObjectShape:
     com: np.ndarray
     radius: float
     source: str
+    edge_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def object_shape(obj: SceneObject, samples: int, seed: int = 0) -> ObjectShape:
@@ -228,7 +237,20 @@ def object_shape(obj: SceneObject, samples: int, seed: int = 0) -> ObjectShape:
         else:
             com = np.asarray(hull.centroid, dtype=float)
     radius = float(np.linalg.norm(points - com, axis=1).max())
+    edges = np.concatenate([_edge_points(p, EDGE_SPACING) for p in parts])
     return ObjectShape(
         name=obj.name, sdf=sdf, points=points, normals=normals, hull=hull, com=com, radius=radius,
-        source="collision" if convex else "visual",
+        source="collision" if convex else "visual", edge_points=edges,
     )
+
+
+def _edge_points(mesh: trimesh.Trimesh, spacing: float) -> np.ndarray:
+    """The vertices of ``mesh`` and points at most ``spacing`` apart along its sharp edges."""
+    v = np.asarray(mesh.vertices, dtype=float)
+    # Edges between coplanar triangles of a hull face are no edges of the solid.
+    e = mesh.face_adjacency_edges[mesh.face_adjacency_angles > np.radians(1.0)]
+    a, b = v[e[:, 0]], v[e[:, 1]]
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(int), 1)
+    seg = np.repeat(np.arange(len(e)), n - 1)
+    t = (np.arange(int((n - 1).sum())) - np.repeat(np.cumsum(n - 1) - (n - 1), n - 1) + 1) / np.repeat(n, n - 1)
+    return np.concatenate([v, a[seg] + t[:, None] * (b[seg] - a[seg])])
