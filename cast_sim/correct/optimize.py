@@ -548,7 +548,7 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
     it moves along, so a stack stays a stack. Penetration along ``up`` is the snap's.
     """
     shifted: dict[str, np.ndarray] = {}
-    worst = 0.0
+    worst, worst_pair = 0.0, ("", "")
     for _ in range(rounds):
         worst = 0.0
         for a, b in pairs:
@@ -562,7 +562,8 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
             reach = float(np.linalg.norm(across))
             if reach < 0.3:
                 continue  # mostly along the support normal: the snap's job
-            worst = max(worst, depth)
+            if depth > worst:
+                worst, worst_pair = depth, (a, b)
             # Moving across by depth / reach clears a penetration of that depth along the normal.
             step = across / reach * (min(depth / reach, 3.0 * depth) + SEPARATION_TOL / 2) / len(moving)
             for n, sign in ((a, 1.0), (b, -1.0)):
@@ -575,7 +576,8 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
         if worst == 0.0:
             break
     if worst > 0.0 and warnings is not None:
-        msg = f"correct: a pair still interpenetrates by {worst * 1000:.2f} mm after separating"
+        msg = (f"correct: {worst_pair[0]} and {worst_pair[1]} still interpenetrate by {worst * 1000:.2f} mm "
+               f"after {rounds} rounds of separation (boxed in by their neighbours?)")
         log.warning(msg)
         warnings.append(msg)
     return {n: float(np.linalg.norm(v)) for n, v in shifted.items()}
