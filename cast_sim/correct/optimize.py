@@ -547,6 +547,8 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
     A mover of a pair moves (both half way when both are movers), and what rests on
     it moves along, so a stack stays a stack. Penetration along ``up`` is the snap's.
     """
+    # What moves with each mover: itself and everything resting on it.
+    carried = {n: (n, *_descendants(n, relations)) for n in movers}
     shifted: dict[str, np.ndarray] = {}
     worst, worst_pair = 0.0, ("", "")
     for _ in range(rounds):
@@ -569,7 +571,7 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
             for n, sign in ((a, 1.0), (b, -1.0)):
                 if n not in moving:
                     continue
-                for m in (n, *_descendants(n, relations)):
+                for m in carried[n]:
                     bodies[m].pose0[:3, 3] += sign * step
                     bodies[m].reset()
                     shifted[m] = shifted.get(m, np.zeros(3)) + sign * step

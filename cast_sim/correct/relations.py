@@ -80,7 +80,7 @@ def penetration(
 
 def world_points_all(shape: ObjectShape, world_from_object: np.ndarray) -> np.ndarray:
     """The shape's surface samples and edge points in the world frame."""
-    pts = np.concatenate([shape.points, shape.edge_points]) if len(shape.edge_points) else shape.points
+    pts = np.concatenate([shape.points, shape.edge_points])
     return pts @ world_from_object[:3, :3].T + world_from_object[:3, 3]
 
 

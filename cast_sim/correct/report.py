@@ -25,13 +25,13 @@ def relation_distances(
         d = child @ plane_normal(scene) - float(scene.support_plane.offset)
         lowest = float(d.min())
     else:
+        depth, _ = penetration(shapes[rel.parent], poses[rel.parent], shapes[rel.child], poses[rel.child])
+        if depth > 0.0:
+            return depth, 0.0
         d_pc, _ = pair_distances(shapes[rel.parent], poses[rel.parent], child)
         parent = world_points(shapes[rel.parent], poses[rel.parent])
         d_cp, _ = pair_distances(shapes[rel.child], poses[rel.child], parent)
         lowest = float(min(d_pc.min(), d_cp.min()))
-        depth, _ = penetration(shapes[rel.parent], poses[rel.parent], shapes[rel.child], poses[rel.child])
-        if depth > 0.0:
-            return depth, 0.0
     return max(0.0, -lowest), max(0.0, lowest)
 
 

@@ -18,7 +18,7 @@ minimum over the parts.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
@@ -182,10 +182,10 @@ class ObjectShape:
         radius: Largest distance of a sample from the centre of mass (scales rotations to metres).
         source: ``collision`` or ``visual``: which geometry was used.
         edge_points: Points every ``EDGE_SPACING`` along the sharp edges of the collision
-            parts (or of the visual mesh without parts), and their vertices. Two polytopes crossing edge to edge (a
-            box's corner through a book's side, both flat on the table) overlap where no
-            vertex is and few surface samples fall; an edge point always lies in the
-            overlap, so the deepest penetration is measured on these.
+            parts (or of the visual mesh without parts), and their vertices. Two polytopes
+            crossing edge to edge (a box's corner through a book's side, both flat on the
+            table) overlap where no vertex is and few surface samples fall; an edge point
+            always lies in the overlap, so the deepest penetration is measured on these.
     """
 
     name: str
@@ -196,7 +196,7 @@ class ObjectShape:
     com: np.ndarray
     radius: float
     source: str
-    edge_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    edge_points: np.ndarray
 
 
 def object_shape(obj: SceneObject, samples: int, seed: int = 0) -> ObjectShape:
@@ -250,7 +250,9 @@ def _edge_points(mesh: trimesh.Trimesh, spacing: float) -> np.ndarray:
     # Edges between coplanar triangles of a hull face are no edges of the solid.
     e = mesh.face_adjacency_edges[mesh.face_adjacency_angles > np.radians(1.0)]
     a, b = v[e[:, 0]], v[e[:, 1]]
-    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(int), 1)
-    seg = np.repeat(np.arange(len(e)), n - 1)
-    t = (np.arange(int((n - 1).sum())) - np.repeat(np.cumsum(n - 1) - (n - 1), n - 1) + 1) / np.repeat(n, n - 1)
+    pieces = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(int), 1)
+    inner = pieces - 1  # points strictly between the two ends of each edge
+    seg = np.repeat(np.arange(len(e)), inner)
+    k = np.arange(int(inner.sum())) - np.repeat(np.cumsum(inner) - inner, inner) + 1  # 1 .. inner per edge
+    t = k / pieces[seg]
     return np.concatenate([v, a[seg] + t[:, None] * (b[seg] - a[seg])])
