@@ -202,3 +202,18 @@ def test_round_outline_gives_pitch_and_roll(pitch: float, roll: float) -> None:
     assert found is not None and found[1] == 1
     p, r = pitch_roll_deg(found[0])
     assert p == pytest.approx(pitch, abs=3.0) and r == pytest.approx(roll, abs=3.0)
+
+
+@pytest.mark.parametrize("on_top", [False, True])
+def test_can_behind_a_book_stands_on_the_table(on_top: bool) -> None:
+    """A can touching a book from behind shows its bottom edge only along the book's far top
+    edge, as a can standing at that edge would; a footprint fitted there lies behind the book,
+    where nothing could hold it, so the can stands on the table. On the book, it stands on it."""
+    book = _box((0.10, 0.16, 0.04), 0.0, 0.0, 0.0)
+    can = _cylinder(0.035, 0.10, 0.0, 0.0, z0=0.04) if on_top else _cylinder(0.035, 0.10, 0.0865, 0.0)
+    r = synth.render([book, can], [(40, 60, 200), (220, 60, 40)], synth.orbit_camera(35, 180, 0.6), W, H, 60)
+    est = estimate_from_photo(_tiles(r), options=PhotoOnlyOptions(camera_height=float(r.world_from_camera[2, 3])))
+    book_id, can_id = _match(est.masks, r.masks, 1), _match(est.masks, r.masks, 2)
+    assert book_id != can_id and _iou(est.masks == can_id, r.masks == 2) > 0.6
+    by_id = {o["mask_id"]: o for o in est.assumptions["objects"]}
+    assert by_id[can_id]["stands_on"] == (book_id if on_top else 0)

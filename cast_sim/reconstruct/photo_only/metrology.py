@@ -181,6 +181,35 @@ def _fit_footprint(q: np.ndarray, view: np.ndarray) -> tuple[str, np.ndarray]:
     return "box", np.array([a, corner, b, a + (b - corner)])
 
 
+def _along_top_edge(parent: np.ndarray, cols: np.ndarray, rows: np.ndarray, tol_px: float = 2.0) -> bool:
+    """Whether an object's lowest pixels over ``parent`` run along the parent's upper outline.
+
+    Standing on a parent's top, an object's bottom lies inside the top face: beside the
+    object the parent's outline (the top's far edge) shows higher in the image. Touching
+    the parent from behind, the object's bottom is hidden by the parent and its lowest
+    pixels are the parent's outline itself, which then continues level with them on
+    either side (a can behind a book). Undecided (False) when the parent shows on
+    neither side.
+    """
+    if len(cols) < 3:
+        return False
+    width = int(cols.max() - cols.min() + 1)
+    reach = max(3, width // 4)
+    side = np.r_[np.arange(cols.min() - reach - 1, cols.min() - 1), np.arange(cols.max() + 2, cols.max() + reach + 2)]
+    side = side[(side >= 0) & (side < parent.shape[1])]
+    side = side[parent[:, side].any(0)]
+    if len(side) < 3:
+        return False
+    tops = np.argmax(parent[:, side], axis=0).astype(float)
+    # The outline through both sides (a line), or level with the one side that shows.
+    if side.min() < cols.min() and side.max() > cols.max():
+        slope, icpt = np.polyfit(side.astype(float), tops, 1)
+        edge = slope * cols + icpt
+    else:
+        edge = np.full(len(cols), np.median(tops))
+    return bool(np.median(rows - edge) < tol_px)
+
+
 def _visible_top(m: np.ndarray, mask_id: int, masks: np.ndarray | None = None) -> float:
     """Top row of the mask over the columns whose top is not hidden by another object."""
     cols = np.flatnonzero(m.any(0))
@@ -384,6 +413,8 @@ def _estimate_object(mask_id: int, m: np.ndarray, masks_all: np.ndarray, cols: n
         grown = c + (outline - c) * (1.15 if on_parent < 0.8 else 1.6)
         ok = np.isfinite(t)
         inside = points_in_poly(pts[ok, :2], grown) if ok.any() else np.zeros(0, bool)
+        if _along_top_edge(masks_all == parent, cols[below == parent], rows[below == parent]):
+            inside = np.zeros(0, bool)  # behind it, touching it: see _along_top_edge
         if not len(inside) or inside.mean() < 0.5:
             msg = (f"photo-only: object {mask_id}'s bottom is hidden behind object {parent}; "
                    "its distance is a guess (it is placed just behind it)")
