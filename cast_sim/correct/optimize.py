@@ -54,6 +54,7 @@ from cast_sim.correct.relations import (
     plane_normal,
     resting_facet,
     world_points,
+    world_points_all,
 )
 from cast_sim.correct.report import motion, relation_distances, relation_key
 from cast_sim.correct.sdf import ObjectShape, object_shape
@@ -643,7 +644,7 @@ def _flat_supports(supports, bodies, shapes, up, offset, options) -> dict[str, n
         d, g = pair_distances(shapes[r.parent], bodies[r.parent].pose0, child)
         near = d < min(d.min(), 0.0) + options.flat_sigma
         upward = g[near][g[near] @ up >= cos_stack]
-        if len(upward) < 0.5 * near.sum():
+        if not len(upward) or len(upward) < 0.5 * near.sum():
             continue  # mostly side contacts: not resting on a top surface
         n = upward.mean(0)
         n /= max(np.linalg.norm(n), 1e-12)
@@ -721,7 +722,8 @@ def _snap(child, parents, bodies, shapes, up, offset, warnings) -> float:  # noq
     """Translate ``child`` along ``up`` until its nearest support just touches; the shift (m)."""
     total = 0.0
     for _ in range(4):
-        pts = world_points(shapes[child], bodies[child].pose0)
+        # Edge points too: a box's edge can sink into a parent's top between its samples.
+        pts = world_points_all(shapes[child], bodies[child].pose0)
         dmin = min(
             float((pts @ up - offset).min()) if p == PLANE else float(pair_distances(shapes[p], bodies[p].pose0, pts)[0].min())
             for p in parents
