@@ -160,6 +160,31 @@ def test_box_prior_fills_occluded_part() -> None:
     assert err < 0.5 * err_carve
 
 
+@pytest.mark.parametrize("size", [(0.012, 0.012, 0.05), (0.08, 0.06, 0.05)], ids=["column", "box"])
+def test_completed_base_is_flat_and_stands(size: tuple[float, float, float]) -> None:
+    import mujoco
+
+    box = _box(size)
+    m = _complete(_view([box]))[0].mesh_world
+    hull = m.convex_hull
+    down = hull.face_normals[:, 2] < -np.cos(np.radians(0.1))
+    # The base the object rests on is one flat face at the support covering most of the true base.
+    assert np.allclose(hull.triangles[down][..., 2], 0.0, atol=1e-9)
+    assert hull.area_faces[down].sum() > 0.6 * size[0] * size[1]
+    # And it stands: a one-second drop-free settle on a plane neither tips nor slides it.
+    xml = f"""<mujoco><option timestep="0.002"/><asset>
+      <mesh name="m" vertex="{' '.join(map(str, m.vertices.ravel()))}" face="{' '.join(map(str, m.faces.ravel()))}"/>
+      </asset><worldbody><geom type="plane" size="1 1 .1"/>
+      <body name="o"><freejoint/><geom type="mesh" mesh="m" density="500"/></body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    x0 = data.xpos[1].copy()
+    mujoco.mj_step(model, data, nstep=500)
+    tilt = np.degrees(np.arccos(np.clip(data.xmat[1][8], -1.0, 1.0)))
+    assert tilt < 1.0 and np.linalg.norm(data.xpos[1] - x0) < 0.001
+
+
 def test_fixed_voxel_size_and_face_budget() -> None:
     cyl = _cylinder()
     c, _ = _complete(_view([cyl]), voxel_size=0.004, max_faces=800)

@@ -50,6 +50,9 @@ PRIORS = ("rotational", "mirror", "box", "extrude")
 MAX_VOXELS = 8_000_000
 """Largest voxel grid one object may use (memory and time stay bounded)."""
 
+BASE_BAND = 0.6
+"""Downward-facing surface within this many voxels of the support is its flat base."""
+
 MIN_POINTS = 30
 """Fewer visible depth points than this cannot be completed meaningfully."""
 
@@ -173,7 +176,7 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
                      np.minimum(view.field, 0.49))
     field[~ndimage.binary_dilation(occupied)] = 0.0
     warnings: list[str] = []
-    mesh = _finish(to_mesh(field, view.grid), view.grid.origin[2], options.max_faces, warnings)
+    mesh = _finish(to_mesh(field, view.grid), view.grid.origin[2], view.grid.voxel, options.max_faces, warnings)
     if warnings:
         warnings = [f"object {mask_id}: {w}" for w in warnings]
     return Completion(mesh_world=mesh, method=method, visible_points=len(view.points), score=float(score),
@@ -559,8 +562,9 @@ def _score(view: _View, occupied: np.ndarray, raw: np.ndarray | None, rng: np.ra
 # ----------------------------------------------------------------------------- meshing
 
 
-def _finish(mesh: trimesh.Trimesh, support: float, max_faces: int, warnings: list[str]) -> trimesh.Trimesh:
-    """Smooth lightly, simplify to ``max_faces`` if that keeps it watertight, sit it on its support."""
+def _finish(mesh: trimesh.Trimesh, support: float, voxel: float, max_faces: int,
+            warnings: list[str]) -> trimesh.Trimesh:
+    """Smooth lightly, simplify to ``max_faces`` if that keeps it watertight, sit it flat on its support."""
     if not mesh.is_watertight:
         raise ReconstructError("marching cubes produced a mesh that is not watertight")
     smoothed = mesh.copy()
@@ -578,7 +582,17 @@ def _finish(mesh: trimesh.Trimesh, support: float, max_faces: int, warnings: lis
             warnings.append(msg)
     v = mesh.vertices.copy()
     v[:, 2] = np.maximum(v[:, 2], support)  # smoothing may push the bottom a hair below its support
-    mesh = trimesh.Trimesh(v, mesh.faces, process=True)
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
+    # The carving fills every column down to the support, so the base is flat; the iso-surface
+    # and the smoothing leave it wavy by up to half a voxel, and the object then stands on a
+    # few bumps and rocks (a 12 mm column on a 2 mm voxel had a dome for a base and fell).
+    # Only z changes, so no face turns over.
+    flat = v.copy()
+    flat[(v[:, 2] < support + BASE_BAND * voxel) & (mesh.vertex_normals[:, 2] < -0.5), 2] = support
+    # Two base vertices one above the other would merge when flattened: then keep the wavy base.
+    for verts in (flat, v):
+        out = trimesh.Trimesh(verts, mesh.faces, process=True)
+        if out.volume < 0:
+            out.invert()
+        if out.is_watertight and out.is_volume:
+            break
+    return out
