@@ -175,6 +175,24 @@ def test_boxes_seen_apart_stay_where_they_are() -> None:
     assert pair_gap(out.object("a"), out.object("b"))[1] == pytest.approx(0.004, abs=2e-4)
 
 
+@pytest.mark.parametrize("stated", [False, True], ids=["inferred", "stated by the user"])
+def test_edge_contact_gap_is_closed_only_when_stated(stated: bool) -> None:
+    """1.5 mm apart: an edge contact either way, but only a stated one is pulled shut."""
+    a = obj("a", box((0.05, 0.05, 0.05)), pose((0.0, 0.0, 0.0)))
+    b = obj("b", box((0.04, 0.04, 0.06)), pose((0.0465, 0.0, 0.0)))
+    stated_rel = (Relation("a", "b", "contact", "edge", source="user"),) if stated else ()
+    out = correct(scene(a, b, relations=stated_rel))
+    rel = next(r for r in out.relations if {r.parent, r.child} == {"a", "b"})
+    assert (rel.kind, rel.source) == ("contact", "user" if stated else "geometry")
+    pen, gap = pair_gap(out.object("a"), out.object("b"))
+    if stated:
+        assert pen < 3e-4 and gap < 3e-4
+    else:
+        assert gap == pytest.approx(0.0015, abs=2e-4)
+        for o, before in ((out.object("a"), a), (out.object("b"), b)):
+            assert np.allclose(o.world_from_object, before.world_from_object, atol=1e-5)
+
+
 def test_corner_through_side_is_pushed_apart() -> None:
     """A box turned 45 degrees with its upright edge 1 mm into a book's side, both on the table.
 

@@ -20,8 +20,11 @@ of another object):
 - the centre of mass is pulled inside the polygon of contact points when the
   support is smaller than the object (overhang).
 
-Objects near each other with no relation (seen apart, closer than the relation
-tolerance) are only kept from interpenetrating: no term pulls them together.
+The paper's contact term pulls the closest points of a pair shut. A contact
+the user or the VLM states is closed so; an inferred one is pulled only back to
+the gap it was observed at (none if interpenetrating): a gap the pixel-aligned
+depth shows is real, and closing it would move both objects away from where the
+photo has them for no gain in stability.
 
 A final snap translates each supported object along the support normal so its
 lowest point touches the support exactly (the optimiser stops within a fraction
@@ -287,17 +290,22 @@ class _Body:
 
 
 class _Adam:
-    """Adam (Kingma & Ba) with an exponentially decaying step size, over a few tensors.
+    """Adam (Kingma & Ba) with an exponentially decaying step size, over pose parameters.
 
-    ``torch.optim.Adam`` would do, but its first construction imports ``torch._dynamo``,
-    which costs seconds (more than the whole correction) on a loaded machine.
+    The second moment is shared by each 3-vector (a rotation, a translation), so a step
+    follows the gradient's direction: per-coordinate Adam steps every coordinate by about
+    the learning rate whatever its share of the gradient, and two boxes pushed apart along
+    x also slid 2.7 mm along y on the sampling's slight asymmetry.
+
+    ``torch.optim.Adam`` would not do this, and its first construction imports
+    ``torch._dynamo``, which costs seconds (more than the whole correction) on a loaded machine.
     """
 
     def __init__(self, params: list[torch.Tensor], lr: float, decay: float,
                  betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
         self.params, self.lr, self.decay, self.betas, self.eps = params, lr, decay, betas, eps
         self.m = [torch.zeros_like(p) for p in params]
-        self.v = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros((p.numel() // 3, 1), dtype=p.dtype) for p in params]
         self.steps = 0
 
     def zero_grad(self) -> None:
@@ -312,9 +320,10 @@ class _Adam:
         for p, m, v in zip(self.params, self.m, self.v):
             if p.grad is None:
                 continue
+            g = p.grad.view(-1, 3)
             m.mul_(b1).add_(p.grad, alpha=1.0 - b1)
-            v.mul_(b2).addcmul_(p.grad, p.grad, value=1.0 - b2)
-            p.sub_(self.lr * (m / c1) / ((v / c2).sqrt() + self.eps))
+            v.mul_(b2).add_((g * g).sum(dim=1, keepdim=True), alpha=1.0 - b2)
+            p.sub_((self.lr * (m.view(-1, 3) / c1) / ((v / c2).sqrt() + self.eps)).view(-1))
         self.lr *= self.decay
 
 
@@ -399,6 +408,12 @@ def optimize_poses(
             if options.snap:
                 parents = [r.parent for r in supports if r.child == child]
                 _snap(child, parents, bodies, shapes, up, offset, None)
+        with torch.no_grad():  # after the turn and snap that start each level
+            contact_terms = [
+                (a, b, 0.0 if r.source != "geometry" else max(0.0, float(sdf_to(a, world(b)).min())))
+                for r in contacts
+                for a, b in ((r.parent, r.child), (r.child, r.parent))
+            ]
         for n in movers:
             bodies[n].params = torch.zeros(6, dtype=torch.float64, requires_grad=True)
         params = [bodies[n].params for n in movers]
@@ -417,7 +432,7 @@ def optimize_poses(
                     c: _support_polygon(c, n, supports, bodies, shapes, up, offset, options)
                     for c, n in flat.items()
                 }
-            loss = _level_loss(movers, supports, contacts, neighbours, flat, facets, polygons, bodies, shapes,
+            loss = _level_loss(movers, supports, contact_terms, neighbours, flat, facets, polygons, bodies, shapes,
                                world, sdf_to, options)
             loss.backward()
             value = float(loss.detach())
@@ -484,10 +499,9 @@ def _level_loss(movers, supports, contacts, neighbours, flat, facets, polygons, 
             band = d[(d > 0) & (d < options.flat_sigma) & (facing > 0.7)]
             if len(band):
                 loss = loss + options.flat_weight * band.mean()
-    for r in contacts:
-        for a, b in ((r.parent, r.child), (r.child, r.parent)):
-            d = sdf_to(a, points(b))
-            loss = loss + options.contact_weight * (_penetration(d) + torch.relu(d.min()))
+    for a, b, gap in contacts:
+        d = sdf_to(a, points(b))
+        loss = loss + options.contact_weight * (_penetration(d) + torch.relu(d.min() - gap))
     for a, b in neighbours:
         loss = loss + options.contact_weight * (_penetration(sdf_to(a, points(b))) + _penetration(sdf_to(b, points(a))))
     for child, (facet_n, support_n, slack) in facets.items():

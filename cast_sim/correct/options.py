@@ -18,10 +18,11 @@ class RelationOptions:
         contact_tol: Surfaces closer than this (m) may touch (a stack, a lean, or a
             container); penetrating ones always do.
         touch_tol: Two objects side by side, neither resting on the other, are in edge
-            contact only when their surfaces come within this (m). The reconstruction is
-            pixel-aligned: a gap the view shows is real, and pulling the pair together
-            (the contact term) would move both away from where the photo has them.
-            Nearer than ``contact_tol`` they are still kept from interpenetrating.
+            contact (reported in ``scene.json``) when their surfaces come within this (m).
+            Inferred contacts, and any pair nearer than ``contact_tol``, are kept from
+            interpenetrating; an inferred contact is pulled back no further than the gap
+            it was observed at, a stated one (the user's, the VLM's) shut: the
+            reconstruction is pixel-aligned, so a gap the view shows is real.
         stack_angle_deg: A contact whose mean normal is within this angle of the
             support plane's normal is a stack (the lower object supports the upper).
         contained_fraction: A child with at least this fraction of its surface
