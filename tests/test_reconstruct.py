@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from conftest import EXAMPLE
+from scipy.spatial import cKDTree
 
 from cast_sim.reconstruct import load_inputs, reconstruct
 
@@ -40,3 +41,47 @@ def test_a_solid_thinner_than_the_smoothing_is_a_reconstruct_error() -> None:
     field[3, 3, 3] = 0.5  # one voxel exactly at the iso-level: nothing above it to mesh
     with pytest.raises(ReconstructError, match="too thin to mesh"):
         to_mesh(field, Grid(origin=np.zeros(3), voxel=0.004, shape=(6, 6, 6)))
+
+
+def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
+    """Benchmark clutter scene 1009: a box and a plate laid side by side, each completed alone,
+    filled the same unseen space (2.5 mm deep); completed again against each other, they
+    split it, and every object still covers its visible depth points."""
+    from dataclasses import replace
+
+    from benchmarks.scenes import generate_scene, write_scene
+    from cast_sim.correct.relations import penetration
+    from cast_sim.correct.sdf import object_shape
+    from cast_sim.reconstruct import ReconstructOptions
+    from cast_sim.reconstruct.shape import CompletionOptions
+
+    folder = write_scene(generate_scene(1009), tmp_path / "scene")
+    inputs = load_inputs(folder / "rgb.png", depth=folder / "depth.png", intrinsics=folder / "intrinsics.json",
+                         masks=folder / "masks.png", labels=folder / "labels.json")
+
+    def worst(scene) -> tuple[float, tuple[str, str]]:  # noqa: ANN001
+        shapes = {o.name: object_shape(o, 2000, seed=3) for o in scene.objects}
+        pairs = [(a.name, b.name) for i, a in enumerate(scene.objects) for b in scene.objects[i + 1:]]
+        depth = {p: penetration(shapes[p[0]], scene.object(p[0]).world_from_object,
+                                shapes[p[1]], scene.object(p[1]).world_from_object)[0] for p in pairs}
+        pair = max(depth, key=depth.get)
+        return depth[pair], pair
+
+    alone = reconstruct(inputs, replace(ReconstructOptions(), completion=CompletionOptions(exclusive=False)))
+    together = reconstruct(inputs)
+    before, pair = worst(alone)
+    after, _ = worst(together)
+    assert before > 0.002 and set(pair) == {"box_0", "plate_0"}
+    assert after < 0.5 * before
+    cam = together.camera
+    rows, cols = np.nonzero(np.isfinite(inputs.depth) & (inputs.depth > 0))
+    z = inputs.depth[rows, cols]
+    xyz = np.stack([(cols + 0.5 - cam.cx) / cam.fx * z, (rows + 0.5 - cam.cy) / cam.fy * z, z], axis=1)
+    world = xyz @ cam.world_from_camera[:3, :3].T + cam.world_from_camera[:3, 3]
+    ids = inputs.masks[rows, cols]
+    for o in together.objects:
+        assert o.mesh.is_watertight
+        seen = world[ids == o.mask_id]
+        on = [float((cKDTree(s.world_mesh.sample(20000, seed=0)).query(seen)[0] < 0.003).mean())
+              for s in (alone.object(o.name), o)]
+        assert on[1] >= on[0] - 0.01, (o.name, on)

@@ -27,6 +27,7 @@ from cast_sim.reconstruct.plane import (
 )
 from cast_sim.reconstruct.segment import SegmentOptions, segment_rgbd
 from cast_sim.reconstruct.shape import CompletionOptions, complete_object
+from cast_sim.reconstruct.voxels import inside
 from cast_sim.scene import Camera, Scene, SceneObject, slugify
 
 __all__ = ["Inputs", "ReconstructOptions", "load_inputs", "reconstruct"]
@@ -138,6 +139,47 @@ def _generate(generator: object, name: str, label: str, photo: np.ndarray, mask:
         "silhouette_iou": None if a.silhouette_iou is None else round(a.silhouette_iou, 4),
     }
     return gen.mesh_world, gen.method
+
+
+def _exclusive(completed: list, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,  # noqa: N803
+               world_from_camera: np.ndarray, options: CompletionOptions, say: Callable[[str], None],
+               warnings: list[str]) -> list:
+    """Complete again, against the others, each carved object whose mesh overlaps another's.
+
+    Each object is completed alone, so two can fill the same hidden space; the second
+    completion hands each contested voxel to the object whose view explains it better
+    (:func:`cast_sim.reconstruct.shape.complete_object`'s ``neighbours``).
+    """
+    carved = {c[0]: c[4] for c in completed if c[5].startswith("carve")}
+    out = []
+    for entry in completed:
+        mask_id, name, mesh = entry[0], entry[3], entry[4]
+        if mask_id not in carved:
+            out.append(entry)
+            continue
+        samples = mesh.sample(2000, seed=mask_id).astype(np.float32)
+        lo, hi = mesh.bounds
+        overlapping = {}
+        for mid, other in carved.items():
+            o_lo, o_hi = other.bounds
+            if mid == mask_id or np.any(np.maximum(lo, o_lo) > np.minimum(hi, o_hi)):
+                continue
+            if inside(other, samples).any():
+                overlapping[mid] = other
+        if not overlapping:
+            out.append(entry)
+            continue
+        say(f"completing {name} again against the objects it overlaps")
+        try:
+            comp = complete_object(mask_id, masks, depth, K, world_from_camera, options, neighbours=overlapping)
+        except ReconstructError as e:
+            msg = f"{name}: completion against its neighbours failed ({e}); kept the first one"
+            log.warning(msg)
+            warnings.append(msg)
+            out.append(entry)
+            continue
+        out.append((*entry[:4], comp.mesh_world, comp.method, comp.visible_points))
+    return out
 
 
 def reconstruct(
@@ -291,6 +333,7 @@ def reconstruct(
         say(f"loading the object generator {options.generator.name}")  # type: ignore[attr-defined]
         generator = load_generator(options.generator)  # type: ignore[arg-type]
         input_record["generator"] = {"name": options.generator.name, "objects": {}}  # type: ignore[attr-defined]
+    completed: list[tuple[int, np.ndarray, str, str, trimesh.Trimesh, str, int]] = []
     for i, ((mask_id, m), label, name) in enumerate(zip(kept, labels, names)):
         mesh_world: trimesh.Trimesh | None = None
         if generator is not None:
@@ -310,6 +353,11 @@ def reconstruct(
                 continue
             warnings.extend(f"{name}: {w}" for w in comp.warnings)
             mesh_world, method, visible_points = comp.mesh_world, comp.method, comp.visible_points
+        completed.append((mask_id, m, label, name, mesh_world, method, visible_points))
+    if options.completion.exclusive:
+        completed = _exclusive(completed, masks, depth, camera.K, world_from_camera, options.completion, say,
+                               warnings)
+    for mask_id, m, label, name, mesh_world, method, visible_points in completed:
         extent = mesh_world.extents if len(mesh_world.vertices) else np.zeros(3)
         if (not mesh_world.is_watertight or extent.min() < options.min_thickness
                 or abs(mesh_world.volume) < options.min_thickness**3):

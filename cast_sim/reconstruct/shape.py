@@ -38,6 +38,7 @@ from cast_sim.reconstruct.voxels import (
     column_field,
     column_tops,
     free_space,
+    inside,
     surface_distance,
     to_mesh,
 )
@@ -79,6 +80,11 @@ class CompletionOptions:
     max_contradiction: float = 0.04
     """A prior is rejected when more than this fraction of its raw volume is observed free space."""
 
+    exclusive: bool = True
+    """Objects whose completions overlap are completed again against each other: hidden volume
+    both filled goes to the one whose visible points are nearer (the carving under each
+    object's own visible surface is kept), so the scene does not start interpenetrating."""
+
 
 @dataclass(frozen=True)
 class Completion:
@@ -116,11 +122,14 @@ class _View:
     hidden_tops: np.ndarray  # M x 3 tops given to columns hidden under objects resting on this one
     wall: float  # estimated wall/floor thickness of cavities, metres (0 = no cavity)
     firm_empty: np.ndarray  # empty and more than one voxel from the carving (see _contradiction)
+    others: np.ndarray  # visible world points of every other object, M x 3
+    other_ids: np.ndarray  # their mask ids, M
 
 
 def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
                     world_from_camera: np.ndarray,
-                    options: CompletionOptions = CompletionOptions()) -> Completion:
+                    options: CompletionOptions = CompletionOptions(),
+                    neighbours: dict[int, trimesh.Trimesh] | None = None) -> Completion:
     """Complete one object's shape from a single RGB-D view.
 
     Args:
@@ -130,6 +139,9 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
         K: 3 x 3 camera intrinsics.
         world_from_camera: 4 x 4 OpenCV camera -> world (z up, support plane z = 0).
         options: Completion options.
+        neighbours: Other objects' completed meshes (world frame) by mask id. Hidden
+            volume this object's prior fills inside one of them goes to whichever of the
+            two has visible points nearer (see :func:`_contested`).
 
     Returns:
         The completed mesh with the chosen method and its score.
@@ -162,6 +174,8 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
         # Near-ties go to the earlier prior in options.priors (the more specific one).
         s, name, occupied = next(c for c in candidates if c[0] >= best - 0.01)
         method, score = f"carve+{name}", s
+    if neighbours:
+        occupied = occupied & ~_contested(view, occupied, neighbours)
     occupied = clean(occupied)
     if occupied.sum() < 8:
         raise ReconstructError(f"object {mask_id}: completion left fewer than 8 voxels "
@@ -228,7 +242,41 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     carve = field >= 0.5
     firm_empty = empty & ~ndimage.binary_dilation(carve, structure=np.ones((3, 3, 3), bool))
     return _View(grid=grid, points=points, seen=seen, empty=empty, field=field, carve=carve,
-                 top_z=top_z, hidden_tops=hidden_tops, wall=cavities.wall, firm_empty=firm_empty)
+                 top_z=top_z, hidden_tops=hidden_tops, wall=cavities.wall, firm_empty=firm_empty,
+                 others=others, other_ids=other_ids)
+
+
+def _contested(view: _View, occupied: np.ndarray, neighbours: dict[int, trimesh.Trimesh]) -> np.ndarray:
+    """Voxels the prior filled that a neighbour's completion holds and its view explains better.
+
+    Two objects completed one at a time can both fill the same hidden space (a box's
+    unseen back and a plate's unseen rim behind it), and the overlap comes out as an
+    interpenetration that the correction can only remove by moving both, visible
+    surfaces and all. The carving (what lies under this object's own visible tops)
+    is never given up; of the rest, a voxel inside a neighbour's mesh goes to the
+    object whose visible points are nearer.
+    """
+    from scipy.spatial import cKDTree
+
+    g = view.grid
+    candidates = occupied & ~view.carve
+    idx = np.argwhere(candidates)
+    lost = np.zeros_like(occupied)
+    if not len(idx):
+        return lost
+    centres = g.origin + (idx + 0.5) * g.voxel
+    own = cKDTree(view.points).query(centres)[0]
+    taken = np.zeros(len(idx), bool)
+    for mask_id, mesh in neighbours.items():
+        pts = view.others[view.other_ids == mask_id]
+        lo, hi = mesh.bounds
+        near = np.all((centres >= lo) & (centres <= hi), axis=1) & ~taken
+        if not len(pts) or not near.any():
+            continue
+        sel = np.flatnonzero(near)[inside(mesh, centres[near])]
+        taken[sel] = cKDTree(pts).query(centres[sel])[0] < own[sel]
+    lost[tuple(idx[taken].T)] = True
+    return lost
 
 
 def _lift(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:

@@ -206,3 +206,15 @@ def to_mesh(field: np.ndarray, grid: Grid, smooth_sigma: float = 0.5) -> trimesh
     if mesh.volume < 0:
         mesh.invert()
     return mesh
+
+
+def inside(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Which points lie inside a watertight mesh (open3d ray parity; fast for many points)."""
+    import open3d as o3d
+
+    if not len(points):
+        return np.zeros(0, bool)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                     o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    return rc.compute_occupancy(o3d.core.Tensor(np.asarray(points, np.float32))).numpy() > 0
