@@ -463,6 +463,12 @@ def optimize_poses(
             pairs = [(r.parent, r.child) for r in (*supports, *contacts) if r.parent != PLANE] + neighbours
             for n, shift in _separate(movers, pairs, relations, bodies, shapes, up, warnings).items():
                 obj_stats.setdefault(n, {})["separated_mm"] = round(shift * 1e3, 3)
+                parents = [r.parent for r in supports if r.child == n]
+                if options.snap and n in movers and parents:
+                    # Pushed sideways, it may hang over, or sink into a support or a neighbour
+                    # of another height: it comes to rest on the highest.
+                    under = parents + _sunk_into(n, pairs, bodies, shapes, up)
+                    snapped[n] = snapped.get(n, 0.0) + _snap(n, under, bodies, shapes, up, offset, None)
         for child, normal in flat.items():
             obj_stats.setdefault(child, {}).update(_stability(child, normal, supports, bodies, shapes, up, offset, options))
             if child in snapped:
@@ -730,6 +736,19 @@ def _resting_plane(child, child_pose, parent, parent_pose, normal, spacing=0.002
         return None
     n = best[0] * basis[0] + best[1] * basis[1] + best[2] * normal
     return n / np.linalg.norm(n)
+
+
+def _sunk_into(n, pairs, bodies, shapes, up) -> list[str]:  # noqa: ANN001
+    """The partners of ``n`` it interpenetrates from above (what the separation leaves to the snap)."""
+    out = []
+    for a, b in pairs:
+        if n not in (a, b):
+            continue
+        depth, direction = penetration(shapes[a], bodies[a].pose0, shapes[b], bodies[b].pose0)
+        out_of = direction if a == n else -direction  # the way n moves out
+        if depth > SEPARATION_TOL and float(out_of @ up) > np.sqrt(1.0 - 0.3**2):
+            out.append(b if a == n else a)
+    return out
 
 
 def _snap(child, parents, bodies, shapes, up, offset, warnings) -> float:  # noqa: ANN001
