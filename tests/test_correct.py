@@ -255,3 +255,20 @@ def test_support_cycle_is_an_error() -> None:
     rels = (Relation("a", "b"), Relation("b", "a", detail="lean"))
     with pytest.raises(CorrectError, match="cycle"):
         support_levels(["a", "b"], rels)
+
+
+def test_snap_comes_down_on_whatever_is_under_it_first() -> None:
+    """Snapped down onto its support, an object stops on a lower neighbour it meets on the way
+    (rgb seed 1001: a photo-only guess 3 cm high came down through a book beside its support)."""
+    from cast_sim.correct.optimize import _Body, _snap
+
+    top = obj("top", box((0.04, 0.04, 0.04)), pose((0.0, 0.0, 0.03)))
+    low = obj("low", box((0.06, 0.06, 0.01)), pose((0.04, 0.0, 0.0)))  # under half of top
+    shapes = {o.name: object_shape(o, 300) for o in (top, low)}
+    up = np.array([0.0, 0.0, 1.0])
+    for obstacles, floor in (((), 0.0), (("low",), 0.01)):
+        bodies = {o.name: _Body(shapes[o.name], o.world_from_object.copy(), o.world_from_object.copy())
+                  for o in (top, low)}
+        _snap("top", [PLANE], bodies, shapes, up, 0.0, None, list(obstacles))
+        assert bodies["top"].pose0[2, 3] == pytest.approx(floor, abs=1e-4)
+        assert np.allclose(bodies["top"].pose0[:2, 3], 0.0)

@@ -407,7 +407,7 @@ def optimize_poses(
                 obj_stats.setdefault(child, {})["aligned_deg"] = round(bodies[child].align(facet.normal, normal), 3)
             if options.snap:
                 parents = [r.parent for r in supports if r.child == child]
-                _snap(child, parents, bodies, shapes, up, offset, None)
+                _snap(child, parents, bodies, shapes, up, offset, None, _obstacles(child, parents, bodies, relations))
         with torch.no_grad():  # after the turn and snap that start each level
             contact_terms = [
                 (a, b, 0.0 if r.source != "geometry" else max(0.0, float(sdf_to(a, world(b)).min())))
@@ -453,22 +453,40 @@ def optimize_poses(
             bodies[n].pose0 = bodies[n].matrix()
             bodies[n].params = None
             bodies[n].reset()
-        snapped = {}
+        snapped: dict[str, float] = {}
+        separated: dict[str, float] = {}
         if options.snap:
             for child in movers:
                 parents = [r.parent for r in supports if r.child == child]
                 if parents:
-                    snapped[child] = _snap(child, parents, bodies, shapes, up, offset, warnings)
+                    snapped[child] = _snap(child, parents, bodies, shapes, up, offset, warnings,
+                                           _obstacles(child, parents, bodies, relations))
         if options.separate:
+            # Neighbours again, where the objects are now: one corrected far (a photo-only
+            # guess 3 cm above its support) can end up against objects it was not near.
+            neighbours = _neighbours(movers, levels, level, relations, bodies, shapes,
+                                     options.relation_options.contact_tol)
             pairs = [(r.parent, r.child) for r in (*supports, *contacts) if r.parent != PLANE] + neighbours
-            for n, shift in _separate(movers, pairs, relations, bodies, shapes, up, warnings).items():
+            # Sideways pushes and snaps along the normal, in turn: a pushed object may hang
+            # over or sink into something of another height, and a snapped one come down
+            # against a neighbour. It ends resting on the highest of what is under it.
+            for rounds in range(3):
+                shifts = _separate(movers, pairs, relations, bodies, shapes, up, warnings if rounds == 2 else None)
+                for n, shift in shifts.items():
+                    separated[n] = separated.get(n, 0.0) + shift
+                resnapped = False
+                for n in movers:
+                    parents = [r.parent for r in supports if r.child == n]
+                    sunk = _sunk_into(n, pairs, bodies, shapes, up) if parents else []
+                    if options.snap and parents and (n in shifts or sunk):
+                        shift = _snap(n, parents + sunk, bodies, shapes, up, offset, None,
+                                      _obstacles(n, parents + sunk, bodies, relations))
+                        snapped[n] = snapped.get(n, 0.0) + shift
+                        resnapped = resnapped or abs(shift) > 2e-5
+                if not resnapped:
+                    break
+            for n, shift in separated.items():
                 obj_stats.setdefault(n, {})["separated_mm"] = round(shift * 1e3, 3)
-                parents = [r.parent for r in supports if r.child == n]
-                if options.snap and n in movers and parents:
-                    # Pushed sideways, it may hang over, or sink into a support or a neighbour
-                    # of another height: it comes to rest on the highest.
-                    under = parents + _sunk_into(n, pairs, bodies, shapes, up)
-                    snapped[n] = snapped.get(n, 0.0) + _snap(n, under, bodies, shapes, up, offset, None)
         for child, normal in flat.items():
             obj_stats.setdefault(child, {}).update(_stability(child, normal, supports, bodies, shapes, up, offset, options))
             if child in snapped:
@@ -738,6 +756,12 @@ def _resting_plane(child, child_pose, parent, parent_pose, normal, spacing=0.002
     return n / np.linalg.norm(n)
 
 
+def _obstacles(child, parents, bodies, relations) -> list[str]:  # noqa: ANN001
+    """What ``child`` may come down onto besides its supports: everything not resting on it."""
+    skip = {child, *parents, *_descendants(child, relations)}
+    return [n for n in bodies if n not in skip]
+
+
 def _sunk_into(n, pairs, bodies, shapes, up) -> list[str]:  # noqa: ANN001
     """The partners of ``n`` it interpenetrates from above (what the separation leaves to the snap)."""
     out = []
@@ -751,8 +775,24 @@ def _sunk_into(n, pairs, bodies, shapes, up) -> list[str]:  # noqa: ANN001
     return out
 
 
-def _snap(child, parents, bodies, shapes, up, offset, warnings) -> float:  # noqa: ANN001
-    """Translate ``child`` along ``up`` until its nearest support just touches; the shift (m)."""
+def _drop(pts, obstacles, bodies, shapes, up) -> float:  # noqa: ANN001
+    """How far points can move down ``up`` before one meets an obstacle (inf: none below)."""
+    best = np.inf
+    for o in obstacles:
+        r, t = bodies[o].pose0[:3, :3], bodies[o].pose0[:3, 3]
+        local = (pts - t) @ r
+        # Points already in it are left out: a side overlap is the separation's, not a floor.
+        outside = local[shapes[o].sdf.query(local)[0] > 0]
+        if len(outside):
+            best = min(best, float(shapes[o].sdf.ray_distance(outside, r.T @ -up).min()))
+    return best
+
+
+def _snap(child, parents, bodies, shapes, up, offset, warnings, obstacles=()) -> float:  # noqa: ANN001
+    """Translate ``child`` along ``up`` until its nearest support just touches; the shift (m).
+
+    Coming down, it stops on any of ``obstacles`` met first (a neighbour of another height).
+    """
     total = 0.0
     for _ in range(4):
         # Edge points too: a box's edge can sink into a parent's top between its samples.
@@ -761,6 +801,8 @@ def _snap(child, parents, bodies, shapes, up, offset, warnings) -> float:  # noq
             float((pts @ up - offset).min()) if p == PLANE else float(pair_distances(shapes[p], bodies[p].pose0, pts)[0].min())
             for p in parents
         )
+        if dmin > 0 and obstacles:
+            dmin = min(dmin, _drop(pts, obstacles, bodies, shapes, up))
         if abs(dmin) < 2e-5:
             break
         bodies[child].pose0[:3, 3] -= dmin * up

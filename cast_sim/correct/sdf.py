@@ -75,6 +75,12 @@ class MeshSDF:
             allv = np.concatenate([p.vertices for p in parts])
             self._lo, self._hi = allv.min(0) - 1e-9, allv.max(0) + 1e-9
 
+    def ray_distance(self, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """How far each ray from ``origins`` along the unit ``direction`` travels to the surface (inf: never)."""
+        rays = np.concatenate([origins, np.broadcast_to(direction, origins.shape)], axis=1)
+        t = o3d.core.Tensor(rays.astype(np.float32))
+        return np.min([scene.cast_rays(t)["t_hit"].numpy() for scene in self._scenes], axis=0).astype(np.float64)
+
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances and their gradients (outward unit normals) at ``points``.
 
