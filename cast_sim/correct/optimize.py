@@ -69,6 +69,10 @@ log = logging.getLogger(__name__)
 SEPARATION_TOL = 5e-5
 """Pairs interpenetrating less than this (m) after the optimiser are left as they are."""
 
+MIN_ACROSS = 0.3
+"""A penetration whose way out has less than this component across the support normal is
+cleared by the snap (along the normal), not by a sideways push."""
+
 Progress = Callable[[float, str], None]
 """Progress callback: ``(fraction done in [0, 1], message)``."""
 
@@ -470,8 +474,9 @@ def optimize_poses(
             # Sideways pushes and snaps along the normal, in turn: a pushed object may hang
             # over or sink into something of another height, and a snapped one come down
             # against a neighbour. It ends resting on the highest of what is under it.
-            for rounds in range(3):
-                shifts = _separate(movers, pairs, relations, bodies, shapes, up, warnings if rounds == 2 else None)
+            for _ in range(3):
+                stuck: list[str] = []  # only the last pass's "could not clear" counts
+                shifts = _separate(movers, pairs, relations, bodies, shapes, up, stuck)
                 for n, shift in shifts.items():
                     separated[n] = separated.get(n, 0.0) + shift
                 resnapped = False
@@ -485,6 +490,9 @@ def optimize_poses(
                         resnapped = resnapped or abs(shift) > 2e-5
                 if not resnapped:
                     break
+            for msg in stuck:
+                log.warning(msg)
+                warnings.append(msg)
             for n, shift in separated.items():
                 obj_stats.setdefault(n, {})["separated_mm"] = round(shift * 1e3, 3)
         for child, normal in flat.items():
@@ -585,6 +593,8 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
 
     A mover of a pair moves (both half way when both are movers), and what rests on
     it moves along, so a stack stays a stack. Penetration along ``up`` is the snap's.
+    A pair it cannot clear is reported in ``warnings`` (not logged: the caller runs it
+    more than once and logs what is left).
     """
     # What moves with each mover: itself and everything resting on it.
     carried = {n: (n, *_descendants(n, relations)) for n in movers}
@@ -601,7 +611,7 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
                 continue
             across = direction - (direction @ up) * up
             reach = float(np.linalg.norm(across))
-            if reach < 0.3:
+            if reach < MIN_ACROSS:
                 continue  # mostly along the support normal: the snap's job
             if depth > worst:
                 worst, worst_pair = depth, (a, b)
@@ -619,7 +629,6 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
     if worst > 0.0 and warnings is not None:
         msg = (f"correct: {worst_pair[0]} and {worst_pair[1]} still interpenetrate by {worst * 1000:.2f} mm "
                f"after {rounds} rounds of separation (boxed in by their neighbours?)")
-        log.warning(msg)
         warnings.append(msg)
     return {n: float(np.linalg.norm(v)) for n, v in shifted.items()}
 
@@ -770,7 +779,7 @@ def _sunk_into(n, pairs, bodies, shapes, up) -> list[str]:  # noqa: ANN001
             continue
         depth, direction = penetration(shapes[a], bodies[a].pose0, shapes[b], bodies[b].pose0)
         out_of = direction if a == n else -direction  # the way n moves out
-        if depth > SEPARATION_TOL and float(out_of @ up) > np.sqrt(1.0 - 0.3**2):
+        if depth > SEPARATION_TOL and float(out_of @ up) > np.sqrt(1.0 - MIN_ACROSS**2):
             out.append(b if a == n else a)
     return out
 
