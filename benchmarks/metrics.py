@@ -195,6 +195,45 @@ def max_penetration_mujoco(model: mujoco.MjModel, data: mujoco.MjData) -> float:
     return max([0.0, *depths])
 
 
+_RAISE = 0.001  # rays start this far above each vertex, so a vertex touching its support still sees it
+
+
+def clearance_mujoco(model: mujoco.MjModel, data: mujoco.MjData, body_id: int) -> float:
+    """How far (m, >= 0) a body's colliding geometry hovers above whatever is under it.
+
+    A vertical ray goes down from every vertex of the body's colliding geoms (boxes,
+    meshes) to the first colliding geom of another body, or the floor; the least of
+    those drops is the gap; 0 when it touches or is sunk into anything (a contact).
+    Visual geoms (group 2) are neither sources nor targets.
+    """
+    mujoco.mj_forward(model, data)
+    for c in data.contact[: data.ncon]:
+        if body_id in (model.geom_bodyid[c.geom1], model.geom_bodyid[c.geom2]):
+            return 0.0  # touching or sunk into something
+    groups = np.array([1, 1, 0, 1, 1, 1], np.uint8)
+    geom_id = np.zeros(1, np.int32)
+    best = np.inf
+    for g in np.flatnonzero(model.geom_bodyid == body_id):
+        if model.geom_group[g] == 2 or not (model.geom_contype[g] or model.geom_conaffinity[g]):
+            continue
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            mid = model.geom_dataid[g]
+            local = model.mesh_vert[model.mesh_vertadr[mid]:model.mesh_vertadr[mid] + model.mesh_vertnum[mid]]
+        elif model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+            local = np.array(np.meshgrid(*[[-h, h] for h in model.geom_size[g]])).reshape(3, -1).T
+        else:
+            continue
+        world = data.geom_xpos[g] + local @ data.geom_xmat[g].reshape(3, 3).T
+        for p in world[np.argsort(world[:, 2])]:
+            d = mujoco.mj_ray(model, data, p + [0.0, 0.0, _RAISE], np.array([0.0, 0.0, -1.0]), groups, 1,
+                              body_id, geom_id)
+            if d >= 0:
+                best = min(best, max(0.0, d - _RAISE))
+            if best == 0.0:
+                return 0.0
+    return float(best)
+
+
 def settle_mujoco_file(scene_xml: str | Path, names: list[str], seconds: float) -> dict[str, Any]:
     """Load an exported MJCF, measure the t = 0 penetration, then simulate.
 
@@ -204,7 +243,9 @@ def settle_mujoco_file(scene_xml: str | Path, names: list[str], seconds: float) 
         seconds: Simulated time.
 
     Returns:
-        ``{"penetration": m, "poses": {name: (initial, final)}}``.
+        ``{"penetration": m, "clearance": {name: m}, "poses": {name: (initial, final)}}``:
+        the t = 0 penetration, each object's gap above what is under it at t = 0
+        (:func:`clearance_mujoco`), and the poses before and after.
     """
     model = mujoco.MjModel.from_xml_path(str(scene_xml))
     data = mujoco.MjData(model)
@@ -212,10 +253,12 @@ def settle_mujoco_file(scene_xml: str | Path, names: list[str], seconds: float) 
         mujoco.mj_resetDataKeyframe(model, data, 0)
     penetration = max_penetration_mujoco(model, data)
     ids = {n: model.body(n).id for n in names}
+    clearance = {n: clearance_mujoco(model, data, b) for n, b in ids.items()}
     initial = {n: _mj_pose(data, b) for n, b in ids.items()}
     for _ in range(int(round(seconds / model.opt.timestep))):
         mujoco.mj_step(model, data)
-    return {"penetration": penetration, "poses": {n: (initial[n], _mj_pose(data, b)) for n, b in ids.items()}}
+    return {"penetration": penetration, "clearance": clearance,
+            "poses": {n: (initial[n], _mj_pose(data, b)) for n, b in ids.items()}}
 
 
 def settle_pybullet_files(urdfs: dict[str, tuple[Path, np.ndarray]], seconds: float) -> dict[str, Any]:
@@ -284,6 +327,8 @@ def physics(out_dir: str | Path, options: MetricOptions = MetricOptions()) -> di
     try:
         mj = settle_mujoco_file(mjcf, names, options.settle_seconds)
         result["penetration"] = mj["penetration"]
+        result["clearance"] = mj["clearance"]
+        result["float"] = max(mj["clearance"].values(), default=0.0)
         engines["mujoco"] = mj["poses"]
     except Exception as e:  # noqa: BLE001 - a broken export is a result, not a crash
         result["mujoco_error"] = f"{type(e).__name__}: {e}"

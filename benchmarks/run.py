@@ -268,7 +268,8 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (track, method): means over the scenes that ran, and the failures.
 
     Fidelity and stability are means over scenes; ``penetration_mm`` is the largest
-    penetration at t = 0 over the scenes (``mean_penetration_mm`` its mean), ``time_s``
+    penetration at t = 0 over the scenes (``mean_penetration_mm`` its mean), ``float_mm``
+    the largest gap under an object at t = 0 (an object hovering), ``time_s``
     the median wall time of a scene and ``peak_rss_mb`` the largest peak RSS.
     """
     rows = []
@@ -282,6 +283,7 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
             engine_errors = sorted({f"{k}: {p[k]}"[:200] for p in phy for k in ("mujoco_error", "pybullet_error")
                                     if p.get(k)})
             penetration = [p.get("penetration", np.nan) * 1000 for p in phy]
+            floating = [p.get("float", np.nan) * 1000 for p in phy]
             rows.append({
                 "track": track, "method": method, "scenes": len(runs), "failed": len(runs) - len(ok),
                 "scene_chamfer_mm": _mean([f["scene_chamfer"] * 1000 for f in fid]),
@@ -291,6 +293,7 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "found": _mean([f["found"] / f["objects"] for f in fid]),
                 "penetration_mm": _max(penetration),
                 "mean_penetration_mm": _mean(penetration),
+                "float_mm": _max(floating),
                 "stable_mujoco": _mean([p.get("mujoco", {}).get("stable_fraction") for p in phy]),
                 "stable_pybullet": _mean([p.get("pybullet", {}).get("stable_fraction") for p in phy]),
                 "drift_mm": _mean([(p.get("mujoco", {}).get("mean_translation") or np.nan) * 1000 for p in phy]),
@@ -304,7 +307,8 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 COLUMNS = [("track", "track"), ("method", "method"), ("ok", "ok/scenes"), ("scene_chamfer_mm", "Chamfer mm"),
            ("scene_fscore", "F@1cm"), ("object_fscore", "obj F@1cm"), ("box_iou", "box IoU"),
-           ("found", "found"), ("penetration_mm", "max pen. t=0 mm"), ("stable_mujoco", "stable MuJoCo"),
+           ("found", "found"), ("penetration_mm", "max pen. t=0 mm"), ("float_mm", "max float t=0 mm"),
+           ("stable_mujoco", "stable MuJoCo"),
            ("stable_pybullet", "stable PyBullet"), ("drift_mm", "drift mm"), ("time_s", "median s"),
            ("peak_rss_mb", "peak RSS MB")]
 

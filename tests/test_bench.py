@@ -84,6 +84,24 @@ def _settle_box(tmp_path: Path, size: str, pos: str, euler: str) -> tuple[float,
     return (*judge(initial, final, 0.01, 5.0), out["penetration"])
 
 
+@pytest.mark.parametrize(("top_z", "gap"), [(0.105, 0.005), (0.1, 0.0), (0.098, 0.0), (0.12, 0.02)])
+def test_clearance_is_the_gap_under_an_object(top_z: float, gap: float) -> None:
+    """A box over a lower box that stands on the floor: hovering by ``gap`` (0 resting or sunk)."""
+    import mujoco
+
+    from benchmarks.metrics import clearance_mujoco
+
+    xml = f"""<mujoco><worldbody><geom type="plane" size="1 1 .1"/>
+      <body name="low"><freejoint/><geom type="box" size=".05 .05 .025" pos="0 0 .025"/>
+        <geom type="box" size=".05 .05 .025" pos="0 0 .025" group="2" contype="0" conaffinity="0"/></body>
+      <body name="top" pos="0.02 0 {top_z - 0.05}"><freejoint/><geom type="box" size=".02 .02 .02" pos="0 0 .02"/></body>
+      </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    assert clearance_mujoco(model, data, model.body("low").id) == pytest.approx(0.0, abs=1e-6)
+    assert clearance_mujoco(model, data, model.body("top").id) == pytest.approx(gap, abs=1e-5)
+
+
 def test_box_at_rest_is_stable(tmp_path: Path) -> None:
     t, r, stable, penetration = _settle_box(tmp_path, "0.05 0.05 0.05", "0 0 0.05", "0 0 0")
     assert stable
