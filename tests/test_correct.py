@@ -272,3 +272,16 @@ def test_snap_comes_down_on_whatever_is_under_it_first() -> None:
         _snap("top", [PLANE], bodies, shapes, up, 0.0, None, list(obstacles))
         assert bodies["top"].pose0[2, 3] == pytest.approx(floor, abs=1e-4)
         assert np.allclose(bodies["top"].pose0[:2, 3], 0.0)
+
+
+def test_a_box_wedged_between_two_walls_is_reported_once() -> None:
+    """Resting on a narrow base and 2 mm into two walls standing on the table either side, a
+    box cannot be pushed clear (the walls were corrected before it and stay): one warning."""
+    base = obj("base", box((0.04, 0.04, 0.02)), pose((0.0, 0.0, 0.0)))
+    mid = obj("mid", box((0.05, 0.04, 0.03)), pose((0.0, 0.0, 0.02)))
+    left = obj("left", box((0.02, 0.06, 0.1)), pose((-0.033, 0.0, 0.0)))
+    right = obj("right", box((0.02, 0.06, 0.1)), pose((0.033, 0.0, 0.0)))
+    out = correct(scene(base, mid, left, right))
+    stuck = [w for w in out.warnings if "still interpenetrate" in w]
+    assert len(stuck) == 1 and "mid" in stuck[0]
+    assert out.object("mid").world_from_object[2, 3] == pytest.approx(0.02, abs=1e-3)  # still on its base
