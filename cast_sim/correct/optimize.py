@@ -476,13 +476,13 @@ def optimize_poses(
             # against a neighbour. It ends resting on the highest of what is under it.
             for _ in range(3):
                 stuck: list[str] = []  # only the last pass's "could not clear" counts
-                shifts = _separate(movers, pairs, relations, bodies, shapes, up, stuck)
+                shifts, sunk_into = _separate(movers, pairs, relations, bodies, shapes, up, stuck)
                 for n, shift in shifts.items():
                     separated[n] = separated.get(n, 0.0) + shift
                 resnapped = False
                 for n in movers:
                     parents = [r.parent for r in supports if r.child == n]
-                    sunk = _sunk_into(n, pairs, bodies, shapes, up) if parents else []
+                    sunk = sunk_into.get(n, []) if parents else []
                     if options.snap and parents and (n in shifts or sunk):
                         shift = _snap(n, parents + sunk, bodies, shapes, up, offset, None,
                                       _obstacles(n, parents + sunk, bodies, relations))
@@ -588,20 +588,27 @@ def _descendants(name: str, relations: tuple[Relation, ...]) -> list[str]:
     return out
 
 
-def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: int = 10) -> dict[str, float]:  # noqa: ANN001
-    """Push apart, across ``up``, the pairs still interpenetrating; the shift per object (m).
+def _separate(movers, pairs, relations, bodies, shapes, up, warnings,  # noqa: ANN001
+              rounds: int = 10) -> tuple[dict[str, float], dict[str, list[str]]]:
+    """Push apart, across ``up``, the pairs still interpenetrating.
 
     A mover of a pair moves (both half way when both are movers), and what rests on
-    it moves along, so a stack stays a stack. Penetration along ``up`` is the snap's.
-    A pair it cannot clear is reported in ``warnings`` (not logged: the caller runs it
-    more than once and logs what is left).
+    it moves along, so a stack stays a stack. Penetration along ``up`` is the snap's:
+    those pairs are returned for it. A pair it cannot clear is reported in ``warnings``
+    (not logged: the caller runs it more than once and logs what is left).
+
+    Returns:
+        ``(shifts, sunk)``: the shift per object (m), and per object what it is sunk
+        into from above (as the last round found it).
     """
     # What moves with each mover: itself and everything resting on it.
     carried = {n: (n, *_descendants(n, relations)) for n in movers}
     shifted: dict[str, np.ndarray] = {}
+    sunk: dict[str, list[str]] = {}
     worst, worst_pair = 0.0, ("", "")
     for _ in range(rounds):
         worst = 0.0
+        sunk = {}
         for a, b in pairs:
             moving = [n for n in (a, b) if n in movers]
             if not moving:
@@ -611,8 +618,10 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
                 continue
             across = direction - (direction @ up) * up
             reach = float(np.linalg.norm(across))
-            if reach < MIN_ACROSS:
-                continue  # mostly along the support normal: the snap's job
+            if reach < MIN_ACROSS:  # mostly along the support normal: the snap's job
+                above, below = (a, b) if direction @ up > 0 else (b, a)  # direction: the way a moves out
+                sunk.setdefault(above, []).append(below)
+                continue
             if depth > worst:
                 worst, worst_pair = depth, (a, b)
             # Moving across by depth / reach clears a penetration of that depth along the normal.
@@ -630,7 +639,7 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings, rounds: in
         msg = (f"correct: {worst_pair[0]} and {worst_pair[1]} still interpenetrate by {worst * 1000:.2f} mm "
                f"after {rounds} rounds of separation (boxed in by their neighbours?)")
         warnings.append(msg)
-    return {n: float(np.linalg.norm(v)) for n, v in shifted.items()}
+    return {n: float(np.linalg.norm(v)) for n, v in shifted.items()}, sunk
 
 
 def _plane_basis(normal: np.ndarray) -> np.ndarray:
@@ -769,19 +778,6 @@ def _obstacles(child, parents, bodies, relations) -> list[str]:  # noqa: ANN001
     """What ``child`` may come down onto besides its supports: everything not resting on it."""
     skip = {child, *parents, *_descendants(child, relations)}
     return [n for n in bodies if n not in skip]
-
-
-def _sunk_into(n, pairs, bodies, shapes, up) -> list[str]:  # noqa: ANN001
-    """The partners of ``n`` it interpenetrates from above (what the separation leaves to the snap)."""
-    out = []
-    for a, b in pairs:
-        if n not in (a, b):
-            continue
-        depth, direction = penetration(shapes[a], bodies[a].pose0, shapes[b], bodies[b].pose0)
-        out_of = direction if a == n else -direction  # the way n moves out
-        if depth > SEPARATION_TOL and float(out_of @ up) > np.sqrt(1.0 - MIN_ACROSS**2):
-            out.append(b if a == n else a)
-    return out
 
 
 def _drop(pts, obstacles, bodies, shapes, up) -> float:  # noqa: ANN001
