@@ -63,6 +63,15 @@ class SceneOptions:
     touch_probability: float = 0.5
     """Chance that each placement unit after the first is put against one already placed
     (``touch_gap`` apart, as clutter on a real table touches) instead of ``clearance`` from all."""
+    contained_probability: float = 0.2
+    """Chance that a unit drawn as a stack is instead an object inside a container (fruit in a
+    bowl). Drawn from a stream of its own, so scenes without one are as they were."""
+    lean_probability: float = 0.3
+    """Chance that a unit drawn as a stack is instead an object leaning on another (a book
+    against a box), from the same separate stream."""
+    lean_deg: tuple[float, float] = (22.0, 38.0)
+    """Range of a leaning object's tilt from upright, degrees (raised where its own base
+    would hold it upright: its centre of mass must lie beyond the edge it pivots on)."""
     touch_gap: tuple[float, float] = (0.0005, 0.002)
     """Range of the horizontal gap between the footprints of touching units, metres (settling
     closes or keeps it; placing them overlapping would make MuJoCo throw them apart)."""
@@ -159,7 +168,14 @@ class GTScene:
 class _Placed:
     shape: shapes.Shape
     world_from_object: np.ndarray
-    parent: int | None  # index of the supporting object in a stack
+    parent: int | None  # index of the object holding it (a stack, a container, what it leans on)
+    detail: str = "stack"  # how the parent holds it: "stack", "contained" or "lean"
+
+
+@dataclass(frozen=True)
+class _Unit:
+    shapes: tuple[shapes.Shape, ...]  # bottom first
+    detail: str = "stack"  # how the bottom holds the second shape (unused for a single)
 
 
 def _yaw(theta: float, xyz: tuple[float, float, float]) -> np.ndarray:
@@ -205,33 +221,76 @@ def _against(rng: np.random.Generator, unit: list[_Placed], anchor: Polygon, oth
     return shift
 
 
-def _unit_members(rng: np.random.Generator, unit: list[shapes.Shape], first: int) -> list[_Placed]:
+def _unit_members(rng: np.random.Generator, unit: _Unit, first: int, opts: SceneOptions) -> list[_Placed]:
     """A unit laid out around the origin: its bottom at a random yaw, a top offset on it.
 
     ``first`` is the index the bottom will have in the scene (the top's parent).
     """
-    members = [_Placed(unit[0], _yaw(rng.uniform(0, 2 * np.pi), (0.0, 0.0, 0.002)), None)]
-    if len(unit) == 2:
-        bottom, top = unit
-        slack = max(0.0, bottom.support_radius - top.footprint_radius) * 0.5
-        off = rng.uniform(-slack, slack, 2) if slack > 0 else np.zeros(2)
-        z = 0.002 + float(bottom.support_height) + 0.003
-        members.append(_Placed(top, _yaw(rng.uniform(0, 2 * np.pi), (off[0], off[1], z)), first))
+    yaw = rng.uniform(0, 2 * np.pi)
+    members = [_Placed(unit.shapes[0], _yaw(yaw, (0.0, 0.0, 0.002)), None)]
+    if len(unit.shapes) == 1:
+        return members
+    bottom, top = unit.shapes
+    if unit.detail == "lean":
+        members.append(_Placed(top, _yaw(yaw, (0.0, 0.0, 0.0)) @ _leaning(rng, bottom, top, opts), first, "lean"))
+        return members
+    slack = max(0.0, bottom.support_radius - top.footprint_radius) * 0.5
+    off = rng.uniform(-slack, slack, 2) if slack > 0 else np.zeros(2)
+    z = 0.002 + float(bottom.support_height) + 0.003
+    members.append(_Placed(top, _yaw(rng.uniform(0, 2 * np.pi), (off[0], off[1], z)), first, unit.detail))
     return members
 
 
-def _layout(rng: np.random.Generator, opts: SceneOptions) -> tuple[list[_Placed], list[tuple[int, int]]]:
+def _leaning(rng: np.random.Generator, wall: shapes.Shape, leaner: shapes.Shape, opts: SceneOptions) -> np.ndarray:
+    """Pose (in the wall's frame) of a flat object stood on a long edge, leaning on the wall's +x face.
+
+    The leaner's object frame is a lying box (x length, y width, z thickness); standing, its
+    length runs along the face, its width rises tilted toward the wall and its thickness faces
+    away. It pivots on its bottom edge nearest the wall, so it leans only if its centre of mass
+    lies beyond that edge: tan(tilt) > thickness / width.
+    """
+    v = np.concatenate([p.vertices for p in leaner.pieces])
+    width, thick = float(np.ptp(v[:, 1])), float(np.ptp(v[:, 2]))
+    half_x = float(np.concatenate([p.vertices for p in wall.pieces])[:, 0].max())
+    least = np.degrees(np.arctan2(thick, width)) + 8.0
+    tilt = np.radians(rng.uniform(max(opts.lean_deg[0], least), max(opts.lean_deg[1], least + 6.0)))
+    c, s = np.cos(tilt), np.sin(tilt)
+    m = np.eye(4)
+    m[:3, :3] = np.column_stack([[0.0, 1.0, 0.0], [-s, 0.0, c], [c, 0.0, s]])  # object x, y, z in the wall frame
+    world = v @ m[:3, :3].T
+    # Its inner face meets the wall's face, or the wall's top edge when it stands taller.
+    reach = s * min(width, float(wall.height) / c)
+    m[:3, 3] = [half_x + 0.0015 + reach - world[:, 0].min() - s * width, 0.0, 0.002 - world[:, 2].min()]
+    return m
+
+
+def _layout(rng: np.random.Generator, kinds: np.random.Generator,
+            opts: SceneOptions) -> tuple[list[_Placed], list[tuple[int, int]]]:
     """Objects placed without overlap, a few millimetres above their support.
+
+    ``kinds`` draws only whether a stack becomes a container or a lean, so that scenes
+    with neither are the same as before those were added.
 
     Returns:
         The placed objects and the (earlier, later) indices of bottom objects put against
         each other.
     """
     target = int(rng.integers(opts.min_objects, opts.max_objects + 1))
-    units: list[list[shapes.Shape]] = []
+    units: list[_Unit] = []
     count = 0
     while count < target:
         if target - count >= 2 and rng.random() < opts.stack_probability:
+            u = kinds.random()
+            if u < opts.contained_probability:
+                container, content = shapes.CONTAINED[sorted(shapes.CONTAINED)[0]]
+                units.append(_Unit((shapes.SINGLES[container](rng), content(rng)), "contained"))
+                count += 2
+                continue
+            if u < opts.contained_probability + opts.lean_probability:
+                wall, leaner = shapes.LEANS[sorted(shapes.LEANS)[0]]
+                units.append(_Unit((wall(rng), shapes.SINGLES[leaner](rng)), "lean"))
+                count += 2
+                continue
             bottom_name, top_name = shapes.STACKS[rng.choice(sorted(shapes.STACKS))]
             bottom = shapes.SINGLES[bottom_name](rng)
             if top_name == "box":
@@ -240,10 +299,10 @@ def _layout(rng: np.random.Generator, opts: SceneOptions) -> tuple[list[_Placed]
                 top = shapes.SINGLES[top_name](rng)
             if top.footprint_radius > bottom.support_radius * 1.2:
                 continue
-            units.append([bottom, top])
+            units.append(_Unit((bottom, top)))
             count += 2
         else:
-            units.append([shapes.SINGLES[rng.choice(sorted(shapes.SINGLES))](rng)])
+            units.append(_Unit((shapes.SINGLES[rng.choice(sorted(shapes.SINGLES))](rng),)))
             count += 1
     placed: list[_Placed] = []
     touching: list[tuple[int, int]] = []
@@ -251,11 +310,13 @@ def _layout(rng: np.random.Generator, opts: SceneOptions) -> tuple[list[_Placed]
     outlines: list[tuple[int, Polygon]] = []  # (index of the unit's bottom in placed, outline)
     half = 0.10 + 0.035 * count
     for unit in units:
-        radius = max(s.footprint_radius for s in unit)
+        radius = max(s.footprint_radius for s in unit.shapes)
+        if unit.detail == "lean":  # the leaner stands beside its wall, not on its axis
+            radius = unit.shapes[0].footprint_radius + max(float(np.ptp(p.vertices[:, 1])) for p in unit.shapes[1].pieces)
         members: list[_Placed] | None = None
         xy = None
         if outlines and opts.touch_probability > 0 and rng.random() < opts.touch_probability:
-            members = _unit_members(rng, unit, len(placed))
+            members = _unit_members(rng, unit, len(placed), opts)
             for _ in range(20):
                 k = int(rng.integers(len(outlines)))
                 shift = _against(rng, members, outlines[k][1], [o for j, (_, o) in enumerate(outlines) if j != k], opts)
@@ -272,12 +333,12 @@ def _layout(rng: np.random.Generator, opts: SceneOptions) -> tuple[list[_Placed]
                 half *= 1.15
                 continue
             if members is None:
-                members = _unit_members(rng, unit, len(placed))
+                members = _unit_members(rng, unit, len(placed), opts)
         centres.append((xy, radius))
         for m in members:
             pose = m.world_from_object.copy()
             pose[:2, 3] += xy
-            placed.append(_Placed(m.shape, pose, m.parent))
+            placed.append(_Placed(m.shape, pose, m.parent, m.detail))
         outlines.append((len(placed) - len(members), unary_union(
             [_footprint(p.shape, p.world_from_object) for p in placed[-len(members):]]).convex_hull))
     return placed, touching
@@ -371,6 +432,13 @@ def _build_spec(placed: list[_Placed], rgba: list[tuple[float, ...]], densities:
             body.add_geom(name=f"obj{i}_g{k}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"obj{i}_p{k}",
                           rgba=list(rgba[i]), density=densities[i], friction=[0.8, 0.005, 0.0001])
     return spec
+
+
+def _still_leaning(placed: _Placed, world_from_object: np.ndarray, opts: SceneOptions) -> bool:
+    """A leaner that settled still leaning (not fallen flat, not stood upright on its edge)."""
+    tilt = np.degrees(np.arccos(np.clip(world_from_object[2, 1], -1.0, 1.0)))  # its width axis from vertical
+    least = float(np.degrees(np.arccos(np.clip(placed.world_from_object[2, 1], -1.0, 1.0))))
+    return least - 10.0 <= tilt <= max(opts.lean_deg[1], least) + 10.0
 
 
 def _body_pose(data: mujoco.MjData, body_id: int) -> np.ndarray:
@@ -490,10 +558,11 @@ def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
 
     opts = options or SceneOptions()
     rng = np.random.default_rng(seed)
+    kinds = np.random.default_rng([seed, 1])
     timings = {"build": 0.0, "settle": 0.0, "render": 0.0}
     for attempt in range(1, opts.max_attempts + 1):
         t0 = time.perf_counter()
-        placed, touching = _layout(rng, opts)
+        placed, touching = _layout(rng, kinds, opts)
         rgba = [_random_rgba(rng) for _ in placed]
         densities = [float(rng.uniform(400, 900)) for _ in placed]
         spec = _build_spec(placed, rgba, densities, rng, opts)
@@ -512,7 +581,8 @@ def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
             log.info("seed %d attempt %d: still moving after %.1f s", seed, attempt, opts.settle_max_s)
             continue
         fell = [i for i, m in enumerate(poses) if m[2, 3] < -0.01 or np.abs(m[:2, 3]).max() > opts.table_half_size]
-        lost = [i for i, p in enumerate(placed) if p.parent is not None and poses[i][2, 3] < 0.004]
+        lost = [i for i, p in enumerate(placed) if p.parent is not None and (
+            poses[i][2, 3] < 0.004 if p.detail != "lean" else not _still_leaning(p, poses[i], opts))]
         if fell or lost:
             log.info("seed %d attempt %d: objects fell (%s) or slid off their stack (%s)", seed, attempt, fell, lost)
             continue
@@ -547,7 +617,7 @@ def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
                 density=densities[i], visible_pixels=int(counts[i]),
             ))
         relations = tuple({"parent": objects[p.parent].name, "child": objects[i].name, "kind": "support",
-                           "detail": "stack"} for i, p in enumerate(placed) if p.parent is not None) + tuple(
+                           "detail": p.detail} for i, p in enumerate(placed) if p.parent is not None) + tuple(
             {"parent": objects[a].name, "child": objects[b].name, "kind": "contact", "detail": "touching"}
             for a, b in touching)
         return GTScene(seed=seed, rgb=rgb, depth=depth, masks=masks, intrinsics=intr,

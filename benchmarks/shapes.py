@@ -135,7 +135,7 @@ def bowl(rng: np.random.Generator) -> Shape:
     wall, base = 0.006, 0.008
     pieces = [_cylinder(r_foot + 0.002, 0.0, base)]
     pieces += _ring(r_foot - wall, r_foot, r_top - wall, r_top, 0.0, h, segments=20)
-    return Shape("bowl", tuple(pieces))
+    return Shape("bowl", tuple(pieces), support_height=base, support_radius=r_foot - wall)
 
 
 def plate(rng: np.random.Generator) -> Shape:
@@ -162,6 +162,21 @@ def bracket(rng: np.random.Generator) -> Shape:
     return Shape("bracket", pieces)
 
 
+def fruit(rng: np.random.Generator) -> Shape:
+    """A round fruit (an orange, an apple): a slightly squashed ellipsoid."""
+    r = rng.uniform(0.022, 0.032)
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v = sphere.vertices * np.array([r, r * rng.uniform(0.92, 1.0), r * rng.uniform(0.85, 1.0)])
+    v[:, 2] -= v[:, 2].min()
+    return Shape("fruit", (_hull(v),))
+
+
+def block(rng: np.random.Generator) -> Shape:
+    """A box tall enough for a book to lean on."""
+    e = (rng.uniform(0.06, 0.10), rng.uniform(0.08, 0.14), rng.uniform(0.09, 0.14))
+    return Shape("box", (_box(e, (0, 0, e[2] / 2)),), support_height=e[2], support_radius=min(e[:2]) / 2)
+
+
 SINGLES: dict[str, Callable[[np.random.Generator], Shape]] = {
     "box": box, "book": book, "can": can, "bottle": bottle, "mug": mug,
     "bowl": bowl, "plate": plate, "cone": cone, "bracket": bracket,
@@ -174,6 +189,16 @@ STACKS: dict[str, tuple[str, str]] = {
     "box_on_box": ("box", "box"),
 }
 """Stacks: (bottom, top) builder names."""
+
+CONTAINED: dict[str, tuple[str, Callable[[np.random.Generator], Shape]]] = {
+    "fruit_in_bowl": ("bowl", fruit),
+}
+"""Objects inside another, resting on its inner floor: (container builder name, content builder)."""
+
+LEANS: dict[str, tuple[Callable[[np.random.Generator], Shape], str]] = {
+    "book_against_box": (block, "book"),
+}
+"""Objects leaning against another: (what it leans on, builder name of what leans)."""
 
 
 def small_box(rng: np.random.Generator, max_half: float) -> Shape:

@@ -163,3 +163,30 @@ def test_clutter_units_are_put_against_each_other() -> None:
     apart = generate_scene(5, SceneOptions(width=160, height=120, min_objects=4, max_objects=4,
                                            stack_probability=0.0, touch_probability=0.0, min_visible_pixels=20))
     assert not [r for r in apart.relations if r["kind"] == "contact"]
+
+
+def test_leaning_and_contained_units_settle_as_built() -> None:
+    """A book stood against a box keeps leaning on it, on the table, and a fruit dropped in a bowl
+    comes to rest on its inner floor: both touch what holds them and do not interpenetrate it."""
+    opts = SceneOptions(width=160, height=120, min_objects=4, max_objects=4, stack_probability=1.0,
+                        contained_probability=0.5, lean_probability=0.5, min_visible_pixels=20)
+    scene = generate_scene(5, opts)
+    by_name = {o.name: o for o in scene.objects}
+    held = {r["detail"]: r for r in scene.relations if r["kind"] == "support"}
+    assert set(held) == {"lean", "contained"}
+    for r in held.values():
+        holder, held_obj = by_name[r["parent"]], by_name[r["child"]]
+        a = holder.mesh.copy().apply_transform(holder.world_from_object)
+        b = held_obj.mesh.copy().apply_transform(held_obj.world_from_object)
+        pts = np.concatenate([b.sample(4000, seed=1), b.vertices])
+        d = trimesh.proximity.signed_distance(a, pts)  # positive inside the holder
+        assert -d.max() < 0.003 and d.max() < 1e-3, (r, d.max())
+    book = by_name[held["lean"]["child"]]
+    tilt = np.degrees(np.arccos(book.world_from_object[2, 1]))  # its width axis from upright
+    assert opts.lean_deg[0] - 10.0 < tilt < opts.lean_deg[1] + 10.0
+    assert book.mesh.copy().apply_transform(book.world_from_object).vertices[:, 2].min() < 1e-3
+    bowl, fruit = by_name[held["contained"]["parent"]], by_name[held["contained"]["child"]]
+    bowl_w = bowl.mesh.copy().apply_transform(bowl.world_from_object)
+    fruit_w = fruit.mesh.copy().apply_transform(fruit.world_from_object)
+    assert np.all(fruit_w.bounds[0, :2] > bowl_w.bounds[0, :2]) and np.all(fruit_w.bounds[1, :2] < bowl_w.bounds[1, :2])
+    assert 0.004 < fruit_w.vertices[:, 2].min() < bowl_w.vertices[:, 2].max()

@@ -26,7 +26,7 @@ def test_benchmark_scene_objects_are_each_one_segment(seed: int, name: str, leas
     """Seed 1005's L-bracket once came out as an upright arm standing on a flat one; seed
     1008's mug stands on a rimmed plate, and its inner floor, level with the rim, once went
     to the plate. (Both as laid out before touching clutter was added to the generator.)"""
-    scene = generate_scene(seed, SceneOptions(touch_probability=0.0))
+    scene = generate_scene(seed, SceneOptions(touch_probability=0.0, contained_probability=0.0, lean_probability=0.0))
     masks = segment_rgbd(_world_points(scene), scene.rgb).masks
     assert masks.max() == len(scene.objects)
     for o in scene.objects:
