@@ -285,3 +285,37 @@ def test_a_box_wedged_between_two_walls_is_reported_once() -> None:
     stuck = [w for w in out.warnings if "still interpenetrate" in w]
     assert len(stuck) == 1 and "mid" in stuck[0]
     assert out.object("mid").world_from_object[2, 3] == pytest.approx(0.02, abs=1e-3)  # still on its base
+
+
+def _leaning_book(tilt_deg: float, into_wall: float) -> tuple[SceneObject, SceneObject]:
+    """A 100 mm box and a book leaning on its +x face at ``tilt_deg`` from upright, its inner face
+    ``into_wall`` metres into the box (negative: a gap). The book stands on its long edge."""
+    wall = obj("wall", box((0.06, 0.1, 0.1)), pose((0.0, 0.0, 0.0)))
+    length, width, thick = 0.15, 0.13, 0.03
+    t = np.radians(tilt_deg)
+    c, s = np.cos(t), np.sin(t)
+    m = np.eye(4)
+    m[:3, :3] = np.column_stack([[0.0, 1.0, 0.0], [-s, 0.0, c], [c, 0.0, s]])  # length along y, width tilted up
+    v = box((length, width, thick)).vertices @ m[:3, :3].T
+    # Its inner face meets the wall's top edge (it stands taller than the box).
+    m[:3, 3] = [0.03 - into_wall + 0.1 * s / c - v[:, 0].min() - s * width, 0.0, -v[:, 2].min()]
+    assert width * c > 0.1
+    return wall, obj("book", box((length, width, thick)), m)
+
+
+def test_book_leaning_on_a_box_is_pushed_out_and_keeps_leaning() -> None:
+    """A leaning book is held by the floor and the box together: the stand-alone stability
+    terms (resting facet flush, centre of mass over the floor contact) would stand it up on
+    its edge, and left it 0.9 mm into the box and 0.5 mm above the table. 6 mm into the box,
+    it is pushed out of it, still leaning and on the table."""
+    wall, book = _leaning_book(32.0, 0.006)
+    out = correct(scene(wall, book))
+    rel = {(r.parent, r.child): r.detail for r in out.relations}
+    assert rel[("wall", "book")] == "lean" and (PLANE, "book") in rel
+    moved = out.object("book")
+    assert abs(np.degrees(np.arccos(moved.world_from_object[2, 1])) - 32.0) < 1.0  # width axis from upright
+    assert np.linalg.norm(moved.world_from_object[:3, 3] - book.world_from_object[:3, 3]) < 0.008
+    pen, gap = pair_gap(out.object("wall"), moved)
+    assert pen < 3e-4 and gap < 1e-3
+    assert abs(lowest(moved)) < 2e-4
+    assert mujoco_penetration(out.object("wall"), moved) < 1e-3

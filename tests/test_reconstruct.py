@@ -49,13 +49,15 @@ def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
     split it, and every object still covers its visible depth points."""
     from dataclasses import replace
 
-    from benchmarks.scenes import generate_scene, write_scene
+    from benchmarks.scenes import SceneOptions, generate_scene, write_scene
     from cast_sim.correct.relations import penetration
     from cast_sim.correct.sdf import object_shape
     from cast_sim.reconstruct import ReconstructOptions
     from cast_sim.reconstruct.shape import CompletionOptions
 
-    folder = write_scene(generate_scene(1009), tmp_path / "scene")
+    # As laid out before containers and leaning books were added to the generator.
+    folder = write_scene(generate_scene(1009, SceneOptions(contained_probability=0.0, lean_probability=0.0)),
+                         tmp_path / "scene")
     inputs = load_inputs(folder / "rgb.png", depth=folder / "depth.png", intrinsics=folder / "intrinsics.json",
                          masks=folder / "masks.png", labels=folder / "labels.json")
 
@@ -85,3 +87,29 @@ def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
         on = [float((cKDTree(s.world_mesh.sample(20000, seed=0)).query(seen)[0] < 0.003).mean())
               for s in (alone.object(o.name), o)]
         assert on[1] >= on[0] - 0.01, (o.name, on)
+
+
+def _surface_chamfer(a, b, n: int = 8000) -> float:  # noqa: ANN001 - trimesh meshes
+    from scipy.spatial import cKDTree
+
+    pa, pb = a.sample(n, seed=0), b.sample(n, seed=1)
+    return 0.5 * (cKDTree(pb).query(pa)[0].mean() + cKDTree(pa).query(pb)[0].mean())
+
+
+def test_leaning_books_are_completed_as_tilted_boxes() -> None:
+    """Benchmark scene 1001: two books lean on boxes, one showing its cover and top edge, the
+    other only its top edge and one end above the box it leans on. Filled down from what
+    shows, they were wedges (Chamfer 9.3 and 17.6 mm); they are boxes along their faces."""
+    from benchmarks.scenes import generate_scene
+    from cast_sim.reconstruct.shape import complete_object
+
+    scene = generate_scene(1001)
+    books = [o for o in scene.objects if o.label == "book"]
+    assert len(books) == 2
+    for o in books:
+        c = complete_object(o.mask_id, scene.masks, scene.depth, scene.K, scene.world_from_camera)
+        truth = o.mesh.copy().apply_transform(o.world_from_object)
+        assert c.method == "carve+tilted", o.name
+        assert _surface_chamfer(c.mesh_world, truth) < 0.004, o.name
+
+

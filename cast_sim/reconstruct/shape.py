@@ -11,7 +11,9 @@ The method is space carving on a world-frame voxel grid, completed by shape prio
    down to a floor as thick as the wall around them.
 3. Priors fill what the view could not see (behind occluders, behind the object):
    rotational symmetry about a vertical axis, mirror symmetry about a vertical
-   plane, a box, or a vertical extrusion. Each candidate is scored by how well it
+   plane, a box, or a vertical extrusion; and, for a flat object leaning on another
+   (a book against a box), a box tilted to its visible faces instead of a wedge filled
+   down from them to the table. Each candidate is scored by how well it
    explains the observations and the best acceptable one is kept; otherwise the
    plain carving is used. No candidate may fill observed free space.
 4. Cleanup (largest component, interior voids filled), marching cubes, Taubin
@@ -45,7 +47,7 @@ from cast_sim.reconstruct.voxels import (
 
 log = logging.getLogger(__name__)
 
-PRIORS = ("rotational", "mirror", "box", "extrude")
+PRIORS = ("tilted", "rotational", "mirror", "box", "extrude")
 """Every shape prior :func:`complete_object` knows."""
 
 MAX_VOXELS = 8_000_000
@@ -567,6 +569,78 @@ def _prior_box(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     return raw, raw & ~view.empty
 
 
+MIN_TILT_DEG = 8.0
+"""A box is a tilted box's only when none of its axes is within this of the vertical; an
+upright box is the other priors' to complete."""
+
+
+def _dominant_plane(points: np.ndarray, tol: float, rng: np.random.Generator,
+                    trials: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC plane: (its unit normal, the inlier mask), refitted to every inlier."""
+    best = np.zeros(len(points), bool)
+    best_n = np.array([0.0, 0.0, 1.0])
+    if len(points) < 3:
+        return best_n, best
+    for _ in range(trials):
+        a, b, c = points[rng.choice(len(points), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        inl = np.abs((points - a) @ n) < tol
+        if inl.sum() > best.sum():
+            best, best_n = inl, n
+    if best.sum() >= 3:
+        q = points[best]
+        best_n = np.linalg.svd(q - q.mean(0), full_matrices=False)[2][2]
+    return best_n, best
+
+
+def _prior_tilted(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
+    """A box with no axis upright: a book or a board leaning on something.
+
+    Two visible faces at right angles give the box's axes (a leaning book shows its
+    cover, or only its top edge above what it leans on, and one more face); the visible
+    points give its extents along each, which includes the thickness the second face
+    shows; it then reaches down, along its steepest axis, to the support. With one face
+    in view there is no thickness to read, and the prior does not apply.
+    """
+    g = view.grid
+    pts = view.points
+    if len(pts) < 50:
+        return None, view.carve
+    rng = np.random.default_rng(len(pts))
+    sample = pts[rng.choice(len(pts), min(len(pts), 3000), replace=False)]
+    tol = 0.75 * g.voxel
+    n1, in1 = _dominant_plane(sample, tol, rng)
+    rest = sample[~in1]
+    n2, in2 = _dominant_plane(rest, tol, rng)
+    if in1.mean() < 0.3 or in2.sum() < max(30, 0.05 * len(sample)) or abs(n1 @ n2) > np.cos(np.radians(75.0)):
+        return None, view.carve
+    n2 = n2 - (n2 @ n1) * n1
+    n2 /= np.linalg.norm(n2)
+    axes = np.stack([n1, n2, np.cross(n1, n2)])
+    axes *= np.where(axes[:, 2] < 0, -1.0, 1.0)[:, None]  # each axis pointing up (or level)
+    if np.degrees(np.arccos(np.clip(axes[:, 2].max(), -1.0, 1.0))) < MIN_TILT_DEG:
+        return None, view.carve
+    # Points in both planes (edges) and all the others: the box spans everything seen.
+    proj = sample @ axes.T
+    lo, hi = np.percentile(proj, 0.5, axis=0), np.percentile(proj, 99.5, axis=0)
+    if (hi - lo)[:2].min() < 1.5 * g.voxel:
+        return None, view.carve
+    # Down the steepest axis until the lowest corner meets the support (the part below
+    # is hidden: behind what it leans on, or under the top edge).
+    k = int(np.argmax(axes[:, 2]))
+    others = [j for j in range(3) if j != k]
+    rest_z = sum(min(lo[j] * axes[j, 2], hi[j] * axes[j, 2]) for j in others)
+    lo[k] = min(lo[k], (g.origin[2] - rest_z) / axes[k, 2])
+    c = g.centers() @ axes.T
+    half = 0.5 * g.voxel
+    raw = np.all((c >= lo - half) & (c <= hi + half), axis=-1)
+    return raw, raw & ~view.empty
+
+
 def _prior_extrude(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     g = view.grid
     foot = _footprint(view)
@@ -577,6 +651,7 @@ def _prior_extrude(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
 
 
 _PRIOR_BUILDERS: dict[str, Callable[[_View], tuple[np.ndarray | None, np.ndarray]]] = {
+    "tilted": _prior_tilted,
     "rotational": _prior_rotational,
     "mirror": _prior_mirror,
     "box": _prior_box,
