@@ -254,3 +254,19 @@ def test_on_wait_is_called_only_when_coacd_runs(tmp_path: Path) -> None:
     assert calls == [1]
     decompose_meshes([_l_shape()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
     assert calls == [1]  # a cache hit waits for nothing either
+
+
+def test_cap_parts_merges_the_shallowest_bridge_first() -> None:
+    """Two long slabs 0.5 mm apart and two 1 cm cubes 1 cm apart: joining the slabs adds twice
+    the volume, but joining the cubes puts a surface 5 mm off the object (as merging by volume
+    put bumps on a bowl's floor); the slabs are joined and the cubes stay apart."""
+    slabs = [trimesh.creation.box((0.2, 0.02, 0.02)) for _ in range(2)]
+    slabs[1].apply_translation((0.0, 0.0205, 0.0))
+    cubes = [trimesh.creation.box((0.01, 0.01, 0.01)) for _ in range(2)]
+    for c, x in zip(cubes, (0.0, 0.02), strict=True):
+        c.apply_translation((x, 0.1, 0.0))
+    parts = cap_parts([*slabs, *cubes], CoacdOptions(max_hulls=3))
+    assert len(parts) == 3
+    volumes = sorted(p.volume for p in parts)
+    assert np.allclose(volumes[:2], cubes[0].volume)
+    assert np.isclose(volumes[2], 0.2 * 0.0405 * 0.02)

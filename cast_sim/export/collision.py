@@ -34,7 +34,7 @@ from cast_sim.scene import Scene
 
 log = logging.getLogger(__name__)
 
-_CACHE_VERSION = "coacd-v3"
+_CACHE_VERSION = "coacd-v4"
 _MIN_PART_VOLUME = 1e-10  # m^3: slivers below this are dropped (MuJoCo rejects them)
 
 Progress = Callable[[str], None]
@@ -277,25 +277,61 @@ def _hull_volume(points: np.ndarray) -> float:
         return 0.0
 
 
+def _bulge(a: np.ndarray, b: np.ndarray, a_planes: np.ndarray, b_planes: np.ndarray) -> tuple[float, float]:
+    """How far the joint hull of two parts reaches outside both: (deepest, added volume).
+
+    The depth is measured at the joint hull's face centroids and edge midpoints (where the
+    faces bridging the two parts lie), as the distance outside the nearer part's facet planes.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    pts = np.vstack([a, b])
+    try:
+        hull = ConvexHull(pts)
+    except (QhullError, ValueError):
+        return 0.0, 0.0
+    tri = pts[hull.simplices]
+    samples = np.concatenate([tri.mean(1), (tri + np.roll(tri, 1, axis=1)).reshape(-1, 3) / 2])
+    out_a = np.max(samples @ a_planes[:, :3].T + a_planes[:, 3], axis=1)
+    out_b = np.max(samples @ b_planes[:, :3].T + b_planes[:, 3], axis=1)
+    depth = float(np.clip(np.minimum(out_a, out_b), 0.0, None).max())
+    return depth, float(hull.volume)
+
+
+def _planes(points: np.ndarray) -> np.ndarray:
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return ConvexHull(points).equations  # outward unit normals n and offsets c: n . x + c <= 0 inside
+    except (QhullError, ValueError):
+        return np.zeros((0, 4))
+
+
 def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions) -> list[trimesh.Trimesh]:
     """Apply both caps: re-hull each part to the vertex cap, then merge down to ``max_hulls``.
 
-    Merging is greedy over all pairs: each step joins the two parts whose joint hull adds the
-    least volume to theirs (the volume the collision shape gains where the object has none),
-    so slivers and neighbours along a flat side go first and the cuts across a concavity
-    (a mug's opening, a bowl's hollow) are kept longest.
+    Merging is greedy over all pairs: each step joins the two parts whose joint hull reaches
+    least far outside them (to 0.1 mm; then the least added volume), so neighbours along a
+    flat side go first and the cuts across a concavity (a mug's opening, a bowl's hollow) are
+    kept longest. Depth first, because that is how far the collision surface stands off the
+    object: merging by added volume alone put 3-5 mm bumps on a bowl's floor (thin but wide
+    parts cost more volume than a short, deep bridge), and a fruit in it rocked.
     """
     capped = [h for p in parts if (h := capped_hull(p.vertices, coacd.max_hull_vertices)) is not None]
     if len(capped) <= coacd.max_hulls:
         return capped
     hulls = list(capped)
     points = [np.asarray(h.vertices, float) for h in capped]
+    planes = [_planes(p) for p in points]
     volumes = [float(h.volume) for h in capped]
     alive = list(range(len(points)))
-    cost: dict[tuple[int, int], float] = {}
+    cost: dict[tuple[int, int], tuple[float, float]] = {}
 
-    def pair_cost(i: int, j: int) -> float:
-        return _hull_volume(np.vstack([points[i], points[j]])) - volumes[i] - volumes[j]
+    def pair_cost(i: int, j: int) -> tuple[float, float]:
+        if not len(planes[i]) or not len(planes[j]):
+            return 0.0, 0.0  # a flat sliver: merging it costs nothing
+        depth, volume = _bulge(points[i], points[j], planes[i], planes[j])
+        return round(depth, 4), volume - volumes[i] - volumes[j]
 
     for a in range(len(alive)):
         for b in range(a + 1, len(alive)):
@@ -309,6 +345,7 @@ def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions) -> list[tri
             continue
         hulls.append(merged)
         points.append(np.asarray(merged.vertices, float))
+        planes.append(_planes(points[-1]))
         volumes.append(float(merged.volume))
         new = len(points) - 1
         for k in alive:
