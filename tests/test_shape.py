@@ -256,3 +256,24 @@ def test_object_resting_on_a_plate_is_not_its_support() -> None:
           f"lowest seen {lowest_seen * 1000:.1f} mm")
     assert m.bounds[0, 2] < 0.002
     assert m.contains([[0.0, 0.08, 0.004], [0.03, 0.0, 0.004]]).any()
+
+
+def _bowl(r_foot: float = 0.03, r_top: float = 0.075, h: float = 0.055, floor: float = 0.008,
+          wall: float = 0.006) -> trimesh.Trimesh:
+    """A solid bowl: a flat inner floor ``floor`` high, walls flaring from ``r_foot`` to ``r_top``."""
+    inner_foot = r_foot - wall + (r_top - r_foot) * floor / h
+    profile = np.array([[0.0, 0.0], [r_foot, 0.0], [r_top, h], [r_top - wall, h], [inner_foot, floor], [0.0, floor]])
+    return trimesh.creation.revolve(profile, sections=64)
+
+
+@pytest.mark.parametrize("offset", [0.008, 0.015])
+def test_bowl_floor_hidden_under_a_fruit_stays_flat(offset: float) -> None:
+    """A fruit off the centre of a narrow bowl: close around it the bowl's floor gives way to
+    its wall, and filling the hidden floor to the median height around the fruit raised it
+    4 and 10 mm (a bump the fruit rocked on in simulation)."""
+    bowl = _bowl()
+    fruit = trimesh.creation.icosphere(subdivisions=3, radius=0.03)
+    fruit.apply_translation((offset, 0.0, 0.038))
+    c, _ = _complete(_view([bowl, fruit], azimuth=30.0, elevation=45.0), mask_id=1)
+    hits, _, _ = c.mesh_world.ray.intersects_location(np.array([[offset, 0.0, 0.3]]), np.array([[0.0, 0.0, -1.0]]))
+    assert len(hits) and hits[:, 2].max() < 0.008 + 0.0015

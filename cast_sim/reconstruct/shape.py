@@ -384,7 +384,10 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
         hidden = occ & ~foot
         if around.sum() < 4 or not hidden.any():
             continue
-        height = min(float(np.median(sub_tops[around])), bottom)
+        # The low end of what shows around it: a plate's floor is flat around its mug, but a
+        # bowl's floor gives way to its wall close around a fruit, and the median raised the
+        # floor hidden under the fruit into a bump (4-10 mm) it rocked on.
+        height = min(float(np.percentile(sub_tops[around], 10)), bottom)
         sub_tops[hidden] = height
         filled |= hidden
         log.debug("filled %d sub-columns under object %d to z = %.1f mm (its bottom %.1f mm)",
