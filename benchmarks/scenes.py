@@ -1,7 +1,8 @@
 """Procedural tabletop scenes with exact ground truth, settled and rendered in MuJoCo.
 
 A scene is 3 to 7 household objects (:mod:`benchmarks.shapes`, each a set of convex
-pieces) placed without overlap on a textured table, some stacked and some pushed
+pieces) placed without overlap on a textured table, some stacked, some inside another
+(fruit in a bowl), some leaning on another (a book against a box) and some pushed
 against each other as clutter is, settled in MuJoCo until at rest (that resting state
 is the ground truth), then rendered from a random camera with MuJoCo's offscreen
 renderer: RGB, metric depth, instance masks. Everything is deterministic from the seed.

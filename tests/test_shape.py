@@ -277,3 +277,17 @@ def test_bowl_floor_hidden_under_a_fruit_stays_flat(offset: float) -> None:
     c, _ = _complete(_view([bowl, fruit], azimuth=30.0, elevation=45.0), mask_id=1)
     hits, _, _ = c.mesh_world.ray.intersects_location(np.array([[offset, 0.0, 0.3]]), np.array([[0.0, 0.0, -1.0]]))
     assert len(hits) and hits[:, 2].max() < 0.008 + 0.0015
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_noisy_box_top_under_a_box_stays_below_it(seed: int) -> None:
+    """With 3 mm depth noise a box's top height (a high percentile of its points) comes out
+    about 5 mm high, and the box prior filled the hidden top under the box standing on it up
+    to there, 5 mm into it. It stops at the upper box's bottom."""
+    lower = _box((0.12, 0.1, 0.05))
+    upper = _box((0.06, 0.05, 0.04), at=(0.01, 0.0), z0=0.05)
+    r = _view([lower, upper], azimuth=30.0 + 40.0 * seed, elevation=45.0)
+    depth = r.depth + np.random.default_rng(seed).normal(0.0, 0.003, r.depth.shape).astype(np.float32)
+    c = complete_object(1, r.masks, depth, r.K, r.world_from_camera)
+    hits, _, _ = c.mesh_world.ray.intersects_location(np.array([[0.01, 0.0, 0.3]]), np.array([[0.0, 0.0, -1.0]]))
+    assert len(hits) and abs(hits[:, 2].max() - 0.05) < 0.0015

@@ -176,6 +176,7 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
         # Near-ties go to the earlier prior in options.priors (the more specific one).
         s, name, occupied = next(c for c in candidates if c[0] >= best - 0.01)
         method, score = f"carve+{name}", s
+    occupied = occupied & ~(_above_hidden_tops(view) & ~view.carve)
     if neighbours:
         occupied = occupied & ~_contested(view, occupied, neighbours)
     occupied = clean(occupied)
@@ -279,6 +280,27 @@ def _contested(view: _View, occupied: np.ndarray, neighbours: dict[int, trimesh.
         taken[sel] = cKDTree(pts).query(centres[sel])[0] < own[sel]
     lost[tuple(idx[taken].T)] = True
     return lost
+
+
+def _above_hidden_tops(view: _View) -> np.ndarray:
+    """Voxels above the filled top of the columns hidden under an object resting on this one.
+
+    The priors fill up to the object's top height, but an object resting on it has its
+    bottom there: a noisy box's top height (the 99.5th percentile of its points) came out
+    5 mm above the true top, and the box prior raised the hidden top under the box standing
+    on it by as much, into it.
+    """
+    g = view.grid
+    above = np.zeros(g.shape, bool)
+    if not len(view.hidden_tops):
+        return above
+    idx = np.floor((view.hidden_tops[:, :2] - g.origin[:2]) / g.voxel).astype(np.int64)
+    ok = np.all((idx >= 0) & (idx < np.array(g.shape[:2])), axis=1)
+    cap = np.full(g.shape[:2], -np.inf)
+    np.maximum.at(cap, (idx[ok, 0], idx[ok, 1]), view.hidden_tops[ok, 2])
+    hidden = np.isfinite(cap)
+    above[hidden] = g.axis(2)[None, :] > cap[hidden][:, None]
+    return above
 
 
 def _lift(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
