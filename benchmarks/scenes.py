@@ -283,12 +283,12 @@ def _layout(rng: np.random.Generator, kinds: np.random.Generator,
         if target - count >= 2 and rng.random() < opts.stack_probability:
             u = kinds.random()
             if u < opts.contained_probability:
-                container, content = shapes.CONTAINED[sorted(shapes.CONTAINED)[0]]
+                container, content = shapes.CONTAINED[min(shapes.CONTAINED)]  # one kind of each so far
                 units.append(_Unit((shapes.SINGLES[container](rng), content(rng)), "contained"))
                 count += 2
                 continue
             if u < opts.contained_probability + opts.lean_probability:
-                wall, leaner = shapes.LEANS[sorted(shapes.LEANS)[0]]
+                wall, leaner = shapes.LEANS[min(shapes.LEANS)]
                 units.append(_Unit((wall(rng), shapes.SINGLES[leaner](rng)), "lean"))
                 count += 2
                 continue
@@ -313,7 +313,8 @@ def _layout(rng: np.random.Generator, kinds: np.random.Generator,
     for unit in units:
         radius = max(s.footprint_radius for s in unit.shapes)
         if unit.detail == "lean":  # the leaner stands beside its wall, not on its axis
-            radius = unit.shapes[0].footprint_radius + max(float(np.ptp(p.vertices[:, 1])) for p in unit.shapes[1].pieces)
+            width = max(float(np.ptp(p.vertices[:, 1])) for p in unit.shapes[1].pieces)
+            radius = unit.shapes[0].footprint_radius + width
         members: list[_Placed] | None = None
         xy = None
         if outlines and opts.touch_probability > 0 and rng.random() < opts.touch_probability:

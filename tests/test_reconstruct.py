@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import trimesh
 from conftest import EXAMPLE
 from scipy.spatial import cKDTree
 
@@ -89,9 +90,7 @@ def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
         assert on[1] >= on[0] - 0.01, (o.name, on)
 
 
-def _surface_chamfer(a, b, n: int = 8000) -> float:  # noqa: ANN001 - trimesh meshes
-    from scipy.spatial import cKDTree
-
+def _surface_chamfer(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 8000) -> float:
     pa, pb = a.sample(n, seed=0), b.sample(n, seed=1)
     return 0.5 * (cKDTree(pb).query(pa)[0].mean() + cKDTree(pa).query(pb)[0].mean())
 
