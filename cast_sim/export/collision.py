@@ -268,15 +268,6 @@ def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None
     return _hull(_farthest_points(vertices, max_vertices) if keep is None else vertices[keep])
 
 
-def _hull_volume(points: np.ndarray) -> float:
-    from scipy.spatial import ConvexHull, QhullError
-
-    try:
-        return float(ConvexHull(points).volume)
-    except (QhullError, ValueError):
-        return 0.0
-
-
 def _bulge(a: np.ndarray, b: np.ndarray, a_planes: np.ndarray, b_planes: np.ndarray) -> tuple[float, float]:
     """How far the joint hull of two parts reaches outside both: (deepest, added volume).
 

@@ -294,10 +294,7 @@ def _above_hidden_tops(view: _View) -> np.ndarray:
     above = np.zeros(g.shape, bool)
     if not len(view.hidden_tops):
         return above
-    idx = np.floor((view.hidden_tops[:, :2] - g.origin[:2]) / g.voxel).astype(np.int64)
-    ok = np.all((idx >= 0) & (idx < np.array(g.shape[:2])), axis=1)
-    cap = np.full(g.shape[:2], -np.inf)
-    np.maximum.at(cap, (idx[ok, 0], idx[ok, 1]), view.hidden_tops[ok, 2])
+    cap = column_tops(g, view.hidden_tops, closing=0, sub=1)
     hidden = np.isfinite(cap)
     above[hidden] = g.axis(2)[None, :] > cap[hidden][:, None]
     return above
