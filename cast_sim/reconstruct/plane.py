@@ -159,7 +159,7 @@ def fit_support_plane(
     if len(object_pts) > 20000:
         object_pts = object_pts[rng.choice(len(object_pts), 20000, replace=False)]
 
-    candidates = sequential_planes(sample_pts, options)
+    candidates = _candidates(sample_pts, options)
     need = options.min_inlier_fraction * len(sample_pts)
     big = [c for c in candidates if c[2] >= need]
     if not big:
@@ -212,16 +212,8 @@ def fit_support_plane(
     )
 
 
-def sequential_planes(points: np.ndarray, options: PlaneOptions) -> list[tuple[np.ndarray, float, int]]:
-    """Sequential RANSAC: each plane fitted to the points the earlier ones left.
-
-    Uses ``distance_threshold``, ``ransac_n``, ``iterations``, ``seed``, ``max_planes`` and
-    ``min_inlier_fraction`` (of all the points) of ``options``.
-
-    Returns:
-        ``(unit normal, offset, inlier count)`` per plane, ``n . x = offset``, the origin
-        (the camera, for camera-frame points) on the normal's side.
-    """
+def _candidates(points: np.ndarray, options: PlaneOptions) -> list[tuple[np.ndarray, float, int]]:
+    """Sequential RANSAC: (unit normal towards the camera, offset, inlier count) per plane."""
     o3d.utility.random.seed(int(options.seed))
     remaining = points
     out: list[tuple[np.ndarray, float, int]] = []

@@ -33,7 +33,6 @@ from skimage.morphology import convex_hull_image
 
 from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import InputError, ReconstructError
-from cast_sim.reconstruct.plane import PlaneOptions, sequential_planes
 from cast_sim.reconstruct.voxels import (
     PIXEL_CENTER,
     Grid,
@@ -597,6 +596,29 @@ MIN_TILT_DEG = 8.0
 upright box is the other priors' to complete."""
 
 
+def _dominant_plane(points: np.ndarray, tol: float, rng: np.random.Generator,
+                    trials: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC plane: (its unit normal, the inlier mask), refitted to every inlier."""
+    best = np.zeros(len(points), bool)
+    best_n = np.array([0.0, 0.0, 1.0])
+    if len(points) < 3:
+        return best_n, best
+    for _ in range(trials):
+        a, b, c = points[rng.choice(len(points), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        inl = np.abs((points - a) @ n) < tol
+        if inl.sum() > best.sum():
+            best, best_n = inl, n
+    if best.sum() >= 3:
+        q = points[best]
+        best_n = np.linalg.svd(q - q.mean(0), full_matrices=False)[2][2]
+    return best_n, best
+
+
 def _prior_tilted(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     """A box with no axis upright: a book or a board leaning on something.
 
@@ -612,13 +634,11 @@ def _prior_tilted(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
         return None, view.carve
     rng = np.random.default_rng(len(pts))
     sample = pts[rng.choice(len(pts), min(len(pts), 3000), replace=False)]
-    planes = sequential_planes(sample, PlaneOptions(distance_threshold=0.75 * g.voxel, iterations=200,
-                                                    min_inlier_fraction=0.0, max_planes=2))
-    if len(planes) < 2:
-        return None, view.carve
-    (n1, _, count1), (n2, _, count2) = planes
-    square = abs(n1 @ n2) <= np.cos(np.radians(75.0))
-    if count1 < 0.3 * len(sample) or count2 < max(30, 0.05 * len(sample)) or not square:
+    tol = 0.75 * g.voxel
+    n1, in1 = _dominant_plane(sample, tol, rng)
+    rest = sample[~in1]
+    n2, in2 = _dominant_plane(rest, tol, rng)
+    if in1.mean() < 0.3 or in2.sum() < max(30, 0.05 * len(sample)) or abs(n1 @ n2) > np.cos(np.radians(75.0)):
         return None, view.carve
     n2 = n2 - (n2 @ n1) * n1
     n2 /= np.linalg.norm(n2)
