@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from synth import Rendered, mug, orbit_camera, render
 
 from cast_sim.errors import InputError, ReconstructError
-from cast_sim.reconstruct.shape import Completion, CompletionOptions, complete_object
+from cast_sim.reconstruct.shape import Completion, CompletionOptions, _fit_ellipsoid, complete_object
 from cast_sim.reconstruct.voxels import project
 
 TARGET = np.array([0.0, 0.0, 0.04])
@@ -291,3 +291,89 @@ def test_noisy_box_top_under_a_box_stays_below_it(seed: int) -> None:
     c = complete_object(1, r.masks, depth, r.K, r.world_from_camera)
     hits, _, _ = c.mesh_world.ray.intersects_location(np.array([[0.01, 0.0, 0.3]]), np.array([[0.0, 0.0, -1.0]]))
     assert len(hits) and abs(hits[:, 2].max() - 0.05) < 0.0015
+
+
+def _fruit(radii: tuple[float, float, float], at: tuple[float, float, float]) -> trimesh.Trimesh:
+    """An ellipsoid (a fruit) with its lowest point at ``at``."""
+    m = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    m.apply_scale(radii)
+    m.apply_translation((at[0], at[1], at[2] + radii[2]))
+    return m
+
+
+def test_fit_ellipsoid_recovers_one_from_its_upper_half_and_rejects_a_box() -> None:
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(3000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 2] > -0.2]  # what a camera above sees: the upper half and a little below
+    yaw = np.radians(25.0)
+    r = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    centre = np.array([0.1, -0.05, 0.03])
+    points = (d * (0.03, 0.026, 0.025)) @ r.T + centre
+    fit = _fit_ellipsoid(points, 0.002)
+    assert fit is not None
+    c, m = fit
+    np.testing.assert_allclose(c, centre, atol=2e-4)
+    np.testing.assert_allclose(np.sort(1.0 / np.sqrt(np.linalg.eigvalsh(m))), [0.025, 0.026, 0.03], atol=2e-4)
+    box = trimesh.creation.box((0.06, 0.05, 0.04)).sample(3000)
+    assert _fit_ellipsoid(box[box[:, 2] > -0.01], 0.002) is None
+
+
+@pytest.mark.parametrize("on", ["table", "bowl", "narrow bowl"])
+def test_fruit_is_completed_round_underneath(on: str) -> None:
+    """A fruit's hidden lower half is round, not a column filled down to the support: in a
+    bowl that column's rim sank into the bowl's wall, and the correction lifted the fruit
+    3-5 mm out of it. In a bowl whose floor the fruit covers, what shows around it is the
+    wall (read as a support 15-18 mm up); the fruit still reaches down to the floor."""
+    floor = 0.0 if on == "table" else 0.008
+    fruit = _fruit((0.028, 0.026, 0.024) if on != "narrow bowl" else (0.0295, 0.0285, 0.028), (0.0, 0.0, floor))
+    bowl = {"table": None, "bowl": _bowl(r_foot=0.04, r_top=0.08), "narrow bowl": _bowl(r_foot=0.03, r_top=0.072, h=0.057)}[on]
+    scene = [fruit] if bowl is None else [bowl, fruit]
+    r = _view(scene, azimuth=30.0, elevation=45.0)
+    c, _ = _complete(r, mask_id=len(scene))
+    m = c.mesh_world
+    print(f"\nfruit on a {on}: {c.method}, chamfer {_chamfer(m, fruit) * 1000:.2f} mm, bottom {m.bounds[0, 2] * 1000:.1f} mm")
+    assert c.method == "carve+ellipsoid"
+    assert _chamfer(m, fruit) < 0.0012
+    assert abs(m.bounds[0, 2] - floor) < 0.001
+    # 4 mm above the support and 24 mm out the fruit's surface is 17 mm from its axis.
+    ring = [[0.022 * np.cos(a), 0.022 * np.sin(a), floor + 0.004] for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)]
+    assert not m.contains(ring).any()
+
+
+@pytest.mark.parametrize("make", ["box", "cylinder", "mug"])
+def test_objects_that_are_not_round_are_not_ellipsoids(make: str) -> None:
+    mesh = {"box": lambda: _box((0.08, 0.06, 0.05)), "cylinder": _cylinder, "mug": mug}[make]()
+    c, _ = _complete(_view([mesh]))
+    assert c.method != "carve+ellipsoid"
+
+
+@pytest.mark.parametrize("elevation", [25.0, 35.0])
+def test_carving_fills_the_shadow_of_a_ball_resting_near_a_plates_rim(elevation: float) -> None:
+    """The ball hides the plate's floor behind it as well as under it; near the rim that
+    hidden floor opens onto the outside of the footprint (a notch no cavity rule closes),
+    and the plate was left with no floor there, under half the ball."""
+    plate = _rimmed_plate()
+    away = -np.array([np.cos(np.radians(30.0)), np.sin(np.radians(30.0))])
+    ball = _fruit((0.025, 0.025, 0.025), (0.045 * away[0], 0.045 * away[1], 0.01))
+    c, _ = _complete(_view([plate, ball], azimuth=30.0, elevation=elevation), mask_id=1, priors=())
+    assert c.method == "carve"
+    for t in np.linspace(0.0, 0.08, 17):
+        hits, _, _ = c.mesh_world.ray.intersects_location(np.array([[*(t * away), 0.3]]), np.array([[0.0, 0.0, -1.0]]))
+        assert len(hits) and abs(hits[:, 2].max() - 0.01) < 0.0015, t
+
+
+@pytest.mark.parametrize("azimuth", [30.0, 120.0])
+def test_bowl_floor_seen_past_its_near_rim_stays_flat(azimuth: float) -> None:
+    """Seen low, a bowl's near rim hides the near part of its floor. That hidden part ran on
+    at a wall's thickness above the support (11 mm for an 8 mm floor), and the carved voxels
+    the rotational prior left out, kept just under the iso-level, pulled the surface up to
+    them; a fruit resting there was lifted 3 mm."""
+    c, _ = _complete(_view([_bowl(r_foot=0.04, r_top=0.08)], azimuth=azimuth, elevation=30.0), mask_id=1)
+    xy = [(x, y) for x in np.linspace(-0.03, 0.03, 7) for y in np.linspace(-0.03, 0.03, 7) if np.hypot(x, y) <= 0.03]
+    tops = []
+    for x, y in xy:
+        hits, _, _ = c.mesh_world.ray.intersects_location(np.array([[x, y, 0.3]]), np.array([[0.0, 0.0, -1.0]]))
+        tops.append(hits[:, 2].max() if len(hits) else np.nan)
+    print(f"\nbowl floor seen from azimuth {azimuth}: {c.method}, {np.nanmin(tops) * 1000:.1f}-{np.nanmax(tops) * 1000:.1f} mm")
+    assert np.all(np.abs(np.array(tops) - 0.008) < 0.002)

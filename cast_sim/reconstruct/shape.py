@@ -10,8 +10,9 @@ The method is space carving on a world-frame voxel grid, completed by shape prio
    Cavities (holes in the top view through which free space was seen) stay open
    down to a floor as thick as the wall around them.
 3. Priors fill what the view could not see (behind occluders, behind the object):
-   rotational symmetry about a vertical axis, mirror symmetry about a vertical
-   plane, a box, or a vertical extrusion; and, for a flat object leaning on another
+   an ellipsoid (a fruit: the one prior rounded underneath), rotational symmetry
+   about a vertical axis, a box, mirror symmetry about a vertical plane, or a vertical
+   extrusion; and, for a flat object leaning on another
    (a book against a box), a box tilted to its visible faces instead of a wedge filled
    down from them to the table. Each candidate is scored by how well it
    explains the observations and the best acceptable one is kept; otherwise the
@@ -41,14 +42,18 @@ from cast_sim.reconstruct.voxels import (
     column_tops,
     free_space,
     inside,
+    project,
     surface_distance,
     to_mesh,
 )
 
 log = logging.getLogger(__name__)
 
-PRIORS = ("tilted", "rotational", "mirror", "box", "extrude")
-"""Every shape prior :func:`complete_object` knows."""
+PRIORS = ("tilted", "ellipsoid", "rotational", "box", "mirror", "extrude")
+"""Every shape prior :func:`complete_object` knows, the more specific first: near-ties in score
+go to the earlier one. A box is mirror-symmetric twice over, so it comes before the mirror: a
+box seen with its top partly hidden under another scored 0.994 as a mirror image of its
+visible part, which left out a corner (Chamfer 4.5 mm), and 1.0 as a box (2.2 mm)."""
 
 MAX_VOXELS = 8_000_000
 """Largest voxel grid one object may use (memory and time stay bounded)."""
@@ -159,6 +164,14 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
         raise InputError(None, f"masks {masks.shape} and depth {depth.shape} must have the same size")
     rng = np.random.default_rng(options.seed)
     view = _carve(mask_id, masks, depth, K, world_from_camera, options)
+    if "ellipsoid" in options.priors and (fit := _fit_ellipsoid(view.points, view.grid.voxel)) is not None:
+        # A round object touches its support at its lowest point, which the fit gives; the
+        # support read from around it is no floor there: around a fruit in a bowl it is the
+        # bowl's wall, 8 mm above the floor the fruit rests on, and the grid (which starts at
+        # the support) cut the fruit's underside off flat that high.
+        bottom = float(fit[0][2] - 1.0 / np.sqrt(fit[1][2, 2]))
+        if bottom < view.grid.origin[2] - view.grid.voxel:
+            view = _carve(mask_id, masks, depth, K, world_from_camera, options, support=max(bottom, 0.0))
 
     candidates: list[tuple[float, str, np.ndarray]] = []
     carve_score = _score(view, view.carve, None, rng)
@@ -187,10 +200,13 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
     # centres where the view put it; prior-filled ones are solid unless partly seen through,
     # and ramp down through the top layer so the surface lands at the seen top height, not
     # up to half a voxel above it: a 4 mm voxel raised a book's hidden top under the can
-    # standing on it by 2 mm, and the can was lifted onto that.
+    # standing on it by 2 mm, and the can was lifted onto that. Carved voxels the chosen
+    # shape leaves out are empty: kept just under the iso-level, they pulled the surface
+    # most of a voxel out to their centres (a bowl's floor 3 mm up where its prior had it
+    # flat, under a fruit that was then lifted onto it).
     ramp = np.clip(0.5 + (view.top_z - view.grid.axis(2)) / view.grid.voxel, 0.0, 1.0)[None, None, :]
     field = np.where(occupied, np.where(view.carve, view.field, np.minimum(1.0 - view.seen, ramp)),
-                     np.minimum(view.field, 0.49))
+                     np.where(view.carve, 0.0, view.field))
     field[~ndimage.binary_dilation(occupied)] = 0.0
     warnings: list[str] = []
     mesh = _finish(to_mesh(field, view.grid), view.grid.origin[2], view.grid.voxel, options.max_faces, warnings)
@@ -204,7 +220,7 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
 
 
 def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
-           world_from_camera: np.ndarray, options: CompletionOptions) -> _View:
+           world_from_camera: np.ndarray, options: CompletionOptions, support: float | None = None) -> _View:
     valid = np.isfinite(depth) & (depth > 0)
     own = (masks == mask_id) & valid
     n = int(own.sum())
@@ -220,7 +236,8 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     extent_xy = float(max(hi[0] - lo[0], hi[1] - lo[1]))
     z_min_own = float(lo[2])
     voxel = options.voxel_size or max(0.002, max(extent_xy, hi[2]) / 48.0)
-    support = _support_height(points, others, z_min_own, voxel)
+    if support is None:
+        support = _support_height(points, others, z_min_own, voxel)
     points = points[points[:, 2] >= support - voxel]
     top_z = float(np.percentile(points[:, 2], 99.5))
 
@@ -239,7 +256,15 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     pixel = float(np.median(depth[own])) / float(K[0, 0])
     closing = int(np.ceil(1.5 * pixel / (voxel / 2)))
     sub_tops = column_tops(grid, points, closing, sub=2)
-    sub_tops, hidden_tops = _fill_under_occluders(grid, sub_tops, others, other_ids, closing, support, top_z)
+    height_px, width_px = depth.shape
+
+    def behind(oid: int, pts: np.ndarray) -> np.ndarray:
+        rows, cols, z, ok = project(pts, K, world_from_camera, width_px, height_px)
+        d = depth[rows, cols]
+        return ok & (masks[rows, cols] == oid) & np.isfinite(d) & (d < z - 0.5 * voxel)
+
+    sub_tops, hidden_tops = _fill_under_occluders(grid, sub_tops, others, other_ids, closing, support, top_z,
+                                                  behind)
     cavities = _open_cavities(grid, sub_tops, empty)
     field = column_field(grid, cavities.sub_tops) * (1.0 - seen)
     carve = field >= 0.5
@@ -356,8 +381,9 @@ def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, vo
 
 
 def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, other_ids: np.ndarray,
-                          closing: int, support: float,
-                          top_z: float) -> tuple[np.ndarray, np.ndarray]:
+                          closing: int, support: float, top_z: float,
+                          behind: Callable[[int, np.ndarray], np.ndarray] | None = None,
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """Extend the object under the objects resting on it (a mug on a plate), up to their bottom.
 
     The view cannot see the part of this object under an object standing on it, so
@@ -365,7 +391,12 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
     occluder's shadow reaches the object's edge, a notch no prior closes) and the
     object on top rests on the hole's rim. They are filled to the object's own top
     around the occluder, but never above the occluder's lowest visible point: the
-    occluder's bottom is there, so this object cannot reach higher.
+    occluder's bottom is there, so this object cannot reach higher. With ``behind``
+    (which of some world points the view has behind a given object), the occluder's
+    shadow gets that floor too: the columns inside this object's visible outline whose
+    top, at that height, the occluder hides. Under a fruit in a bowl whose near side a box
+    hides, the bowl's floor was missing on the fruit's far side, and the fruit rolled
+    into the gap.
 
     Returns:
         The sub-column tops with those columns filled, and the filled tops as
@@ -389,6 +420,11 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
     sub_tops = sub_tops.copy()
     filled = np.zeros_like(foot)
     ring = max(2 * sub, 2)
+    cell = grid.voxel / sub
+    outline = np.zeros_like(foot)
+    if behind is not None:
+        every = np.argwhere(~foot)
+        outline[tuple(every[points_in_poly(every, hull)].T)] = True
     for oid in np.unique(other_ids):
         pts = others[other_ids == oid]
         bottom = float(np.percentile(pts[:, 2], 1.0))
@@ -400,19 +436,27 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
         if len(cells) < 4 or np.mean(points_in_poly(cells, hull)) < 0.5:
             continue  # mostly beside this object, not on it
         around = ndimage.binary_dilation(occ, iterations=ring) & ~occ & foot
-        hidden = occ & ~foot
-        if around.sum() < 4 or not hidden.any():
+        if around.sum() < 4:
             continue
         # The low end of what shows around it: a plate's floor is flat around its mug, but a
         # bowl's floor gives way to its wall close around a fruit, and the median raised the
         # floor hidden under the fruit into a bump (4-10 mm) it rocked on.
         height = min(float(np.percentile(sub_tops[around], 10)), bottom)
-        sub_tops[hidden] = height
+        hidden = occ & ~foot
+        # The shadow gets a floor only: what stands higher there (a bowl's far wall behind
+        # the fruit) is the priors' to fill, so it is no hidden top capping them.
+        shadow = np.zeros_like(foot)
+        cand = np.argwhere(outline & ~occ & ~filled & ~np.isfinite(sub_tops))
+        if len(cand):
+            xyz = np.column_stack([grid.origin[:2] + (cand + 0.5) * cell, np.full(len(cand), height)])
+            shadow[tuple(cand[behind(int(oid), xyz)].T)] = True
+        if not (hidden | shadow).any():
+            continue
+        sub_tops[hidden | shadow] = height
         filled |= hidden
-        log.debug("filled %d sub-columns under object %d to z = %.1f mm (its bottom %.1f mm)",
-                  int(hidden.sum()), int(oid), height * 1e3, bottom * 1e3)
+        log.debug("filled %d sub-columns under object %d and %d in its shadow to z = %.1f mm (its bottom %.1f mm)",
+                  int(hidden.sum()), int(oid), int(shadow.sum()), height * 1e3, bottom * 1e3)
     cx, cy = np.nonzero(filled)
-    cell = grid.voxel / sub
     tops = np.stack([grid.origin[0] + (cx + 0.5) * cell, grid.origin[1] + (cy + 0.5) * cell, sub_tops[cx, cy]], 1)
     return sub_tops, tops
 
@@ -459,7 +503,9 @@ def _open_cavities(grid: Grid, sub_tops: np.ndarray, empty: np.ndarray) -> _Cavi
             edge = hole & ~ndimage.binary_erosion(hole)
             wall = float(max(np.median(inward[edge]) - 0.5 * cell, cell))
             walls.append(wall)
-            sub_tops[hole] = grid.origin[2] + wall
+            # Where the floor shows beside the hidden part (a bowl seen from the side, its near
+            # rim hiding the near part of its floor) it runs on under it at the height it shows.
+            sub_tops[hole] = min(grid.origin[2] + wall, float(np.percentile(sub_tops[ring], 10)))
         else:
             sub_tops[hole] = rim
     return _Cavities(sub_tops, float(np.median(walls)) if walls else 0.0)
@@ -663,6 +709,64 @@ def _prior_tilted(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     return raw, raw & ~view.empty
 
 
+def _fit_ellipsoid(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Trimmed algebraic fit of an ellipsoid with a vertical axis; None when the points are not one.
+
+    The quadric ``a x^2 + 2b xy + c y^2 + d z^2 + e x + f y + g z = 1`` (points centred
+    first, so the constant is far from zero) is linear in its seven coefficients. A vertical
+    axis keeps the fit well posed from the upper half alone, which is all a camera above a
+    resting object sees.
+
+    Returns:
+        ``(centre, M)``: the solid is ``(p - centre)^T M (p - centre) <= 1``.
+    """
+    mean = points.mean(0)
+    q = points - mean
+    keep = np.ones(len(q), bool)
+    for _ in range(4):
+        x, y, z = q[keep].T
+        a = np.column_stack([x * x, 2 * x * y, y * y, z * z, x, y, z])
+        coef, *_ = np.linalg.lstsq(a, np.ones(len(x)), rcond=None)
+        m = np.array([[coef[0], coef[1], 0.0], [coef[1], coef[2], 0.0], [0.0, 0.0, coef[3]]])
+        if np.any(np.linalg.eigvalsh(m) <= 0):
+            return None
+        centre = -0.5 * np.linalg.solve(m, coef[4:])
+        k = 1.0 + centre @ m @ centre
+        if k <= 0:
+            return None
+        m = m / k
+        semi = 1.0 / np.sqrt(np.linalg.eigvalsh(m))
+        # Radial distance to the surface, to first order: (|u|_M - 1) times the radius along u.
+        u = q - centre
+        r_m = np.sqrt(np.einsum("ni,ij,nj->n", u, m, u))
+        res = np.abs(1.0 - 1.0 / np.maximum(r_m, 1e-12)) * np.linalg.norm(u, axis=1)
+        keep = res < max(1.5 * voxel, 2.5 * float(np.median(res[keep])))
+    if semi.min() < 2 * voxel or keep.mean() < 0.9:
+        return None
+    if np.sqrt(np.mean(res[keep] ** 2)) > 0.5 * voxel:
+        return None
+    return centre + mean, m
+
+
+def _prior_ellipsoid(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
+    """A round object (a fruit, a ball): an ellipsoid through the visible points.
+
+    The only prior with an underside: the carving fills every column down to the
+    support, and a fruit in a bowl then came out as a dome on a flat-bottomed column
+    whose rim sank into the bowl's wall. Below the support the solid is cut off (the grid
+    starts there), so a dome resting on the table completes as a dome.
+    """
+    if len(view.points) < 50 or len(view.hidden_tops):
+        return None, view.carve
+    fit = _fit_ellipsoid(view.points, view.grid.voxel)
+    if fit is None:
+        return None, view.carve
+    centre, m = fit
+    u = view.grid.centers() - centre
+    raw = np.einsum("...i,ij,...j->...", u, m, u) <= 1.0
+    return raw, raw & ~view.empty
+
+
 def _prior_extrude(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     g = view.grid
     foot = _footprint(view)
@@ -674,6 +778,7 @@ def _prior_extrude(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
 
 _PRIOR_BUILDERS: dict[str, Callable[[_View], tuple[np.ndarray | None, np.ndarray]]] = {
     "tilted": _prior_tilted,
+    "ellipsoid": _prior_ellipsoid,
     "rotational": _prior_rotational,
     "mirror": _prior_mirror,
     "box": _prior_box,
