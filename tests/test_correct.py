@@ -319,3 +319,27 @@ def test_book_leaning_on_a_box_is_pushed_out_and_keeps_leaning() -> None:
     assert pen < 3e-4 and gap < 1e-3
     assert abs(lowest(moved)) < 2e-4
     assert mujoco_penetration(out.object("wall"), moved) < 1e-3
+
+
+def _bowl() -> trimesh.Trimesh:
+    """A bowl with a flat inner floor 8 mm up, 30 mm across, walls flaring out to 75 mm."""
+    profile = np.array([[0.0, 0.0], [0.04, 0.0], [0.075, 0.05], [0.069, 0.05], [0.034, 0.008], [0.0, 0.008]])
+    return trimesh.creation.revolve(profile, sections=48)
+
+
+def test_fruit_in_a_bowl_comes_to_rest_on_a_facet() -> None:
+    """Contained on a flat floor counts as a flat support: a round (faceted) fruit observed
+    balancing on a vertex is turned onto a facet with its centre of mass over it."""
+    fruit = trimesh.creation.icosphere(subdivisions=1, radius=0.025)
+    fruit.apply_translation(-fruit.vertices.min(0) * (0, 0, 1))
+    fruit_pose = pose((0.004, -0.003, 0.0085), (7.0, 4.0, 0.0))
+    out = correct(scene(obj("bowl", _bowl(), pose((0, 0, 0))), obj("fruit", fruit, fruit_pose)))
+    rels = {(r.parent, r.child): r.detail for r in out.relations}
+    assert rels[("bowl", "fruit")] == "contained"
+    stats = out.correction["objects"]["fruit"]
+    assert stats["com_inside_support"] is True and stats["facet_tilt_deg"] < 0.5
+    f = out.object("fruit")
+    com = np.append(fruit.center_mass, 1.0)
+    assert np.allclose((f.world_from_object @ com)[:2], (fruit_pose @ com)[:2], atol=2e-3)
+    pen, gap = pair_gap(out.object("bowl"), f)
+    assert pen < 1e-3 and gap < 1e-3

@@ -689,7 +689,9 @@ def _support_polygon(child, normal, supports, bodies, shapes, up, offset, option
 def _flat_supports(supports, bodies, shapes, up, offset, options) -> dict[str, np.ndarray]:  # noqa: ANN001
     """Children resting on flat supports (stacks), with the support's world normal.
 
-    A child that also leans on something is left out: it is held by the two together, so
+    Something contained counts when what it rests on is flat under it (a fruit on a
+    bowl's floor): a round object is what rocks and rolls most when it does not rest on
+    a patch. A child that also leans on something is left out: it is held by the two together, so
     neither its resting facet flush nor its centre of mass over the contact on the floor
     alone is what keeps it up (a book leaning at 35 degrees was turned and lifted 5 cm
     towards standing upright on its edge).
@@ -698,7 +700,7 @@ def _flat_supports(supports, bodies, shapes, up, offset, options) -> dict[str, n
     cos_stack = np.cos(np.radians(options.relation_options.stack_angle_deg))
     leaning = {r.child for r in supports if r.detail == "lean"}
     for r in supports:
-        if r.detail != "stack" or r.child in leaning:
+        if r.detail not in ("stack", "contained") or r.child in leaning:
             continue
         if r.parent == PLANE:
             out[r.child] = up
