@@ -170,3 +170,17 @@ def test_building_options_imports_no_torch():
                        check=False)
     assert p.returncode == 0, p.stderr
     assert p.stdout.strip() == "[]", p.stdout
+
+
+def test_cli_coacd_defaults_are_the_options_defaults() -> None:
+    """The CLI spells its defaults out (importing the export options would load trimesh and
+    CoACD's neighbours at start-up), so they are checked against CoacdOptions here."""
+    import inspect
+
+    from cast_sim import cli
+    from cast_sim.export import CoacdOptions
+
+    for fn in (cli.export, cli.decompose, cli.batch_cmd):
+        params = inspect.signature(inspect.unwrap(fn)).parameters
+        assert params["max_hulls"].default == CoacdOptions().max_hulls, fn.__name__
+        assert params["coacd_threshold"].default == CoacdOptions().threshold, fn.__name__

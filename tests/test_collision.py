@@ -270,3 +270,24 @@ def test_cap_parts_merges_the_shallowest_bridge_first() -> None:
     volumes = sorted(p.volume for p in parts)
     assert np.allclose(volumes[:2], cubes[0].volume)
     assert np.isclose(volumes[2], 0.2 * 0.0405 * 0.02)
+
+
+def test_merging_a_bowls_parts_keeps_its_floor_low() -> None:
+    """CoACD's 45 parts of a completed bowl (committed: tests/data/bowl_coacd_parts.npz), merged
+    to 32. Measured against the parts alone, wall segments of its foot were joined into a ring
+    whose hull was a disc 5.4 mm over the floor (median over the floor's middle); measured
+    against the bowl's surface, the floor stays within CoACD's own 1.6 mm, plus under 1 mm."""
+    data = np.load(Path(__file__).parent / "data" / "bowl_coacd_parts.npz")
+    surface = trimesh.Trimesh(data["surface_vertices"].astype(float), data["surface_faces"])
+    chunks = np.split(data["part_vertices"].astype(float), np.cumsum(data["part_sizes"])[:-1])
+    parts = cap_parts([trimesh.convex.convex_hull(v) for v in chunks], CoacdOptions(max_hulls=32), surface)
+    assert len(parts) == 32
+    centre = surface.bounds.mean(0)
+    down = np.array([[0.0, 0.0, -1.0]])
+    excess = []
+    for r in np.linspace(0.0, 0.025, 4):
+        for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
+            origin = np.array([[centre[0] + r * np.cos(a), centre[1] + r * np.sin(a), 0.5]])
+            top = max(h[:, 2].max() for p in parts if len(h := p.ray.intersects_location(origin, down)[0]))
+            excess.append(top - surface.ray.intersects_location(origin, down)[0][:, 2].max())
+    assert np.median(excess) < 0.0026

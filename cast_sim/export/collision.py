@@ -34,7 +34,7 @@ from cast_sim.scene import Scene
 
 log = logging.getLogger(__name__)
 
-_CACHE_VERSION = "coacd-v4"
+_CACHE_VERSION = "coacd-v5"
 _MIN_PART_VOLUME = 1e-10  # m^3: slivers below this are dropped (MuJoCo rejects them)
 
 Progress = Callable[[str], None]
@@ -268,11 +268,36 @@ def capped_hull(points: np.ndarray, max_vertices: int) -> trimesh.Trimesh | None
     return _hull(_farthest_points(vertices, max_vertices) if keep is None else vertices[keep])
 
 
-def _bulge(a: np.ndarray, b: np.ndarray, a_planes: np.ndarray, b_planes: np.ndarray) -> tuple[float, float]:
+SurfaceDistance = Callable[[np.ndarray], np.ndarray]
+"""Signed distance (m, positive outside) of points to the mesh being decomposed."""
+
+
+def surface_distance(mesh: trimesh.Trimesh) -> SurfaceDistance | None:
+    """Signed distance to ``mesh`` (open3d BVH), or None when it is not closed (no inside)."""
+    if not is_closed(mesh):
+        return None
+    import open3d as o3d  # this process never imports coacd (it runs in _coacd_worker.py)
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+
+    def distance(points: np.ndarray) -> np.ndarray:
+        return scene.compute_signed_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
+
+    return distance
+
+
+def _bulge(a: np.ndarray, b: np.ndarray, a_planes: np.ndarray, b_planes: np.ndarray,
+           outside: SurfaceDistance | None = None) -> tuple[float, float]:
     """How far the joint hull of two parts reaches outside both: (deepest, added volume).
 
-    The depth is measured at the joint hull's face centroids and edge midpoints (where the
-    faces bridging the two parts lie), as the distance outside the nearer part's facet planes.
+    The depth is measured at the joint hull's face centroids and edge midpoints that lie
+    outside both parts (the faces bridging them): with ``outside``, as their distance outside
+    the object's own surface; else as the distance outside the nearer part's facet planes.
+    Against the parts alone the error compounds: the wall segments of a bowl's foot joined
+    two at a time, each join bulging little beyond the last, into a ring whose hull was a
+    disc 6 mm above the bowl's floor.
     """
     from scipy.spatial import ConvexHull, QhullError
 
@@ -285,7 +310,12 @@ def _bulge(a: np.ndarray, b: np.ndarray, a_planes: np.ndarray, b_planes: np.ndar
     samples = np.concatenate([tri.mean(1), (tri + np.roll(tri, 1, axis=1)).reshape(-1, 3) / 2])
     out_a = np.max(samples @ a_planes[:, :3].T + a_planes[:, 3], axis=1)
     out_b = np.max(samples @ b_planes[:, :3].T + b_planes[:, 3], axis=1)
-    depth = float(np.clip(np.minimum(out_a, out_b), 0.0, None).max())
+    beyond = np.clip(np.minimum(out_a, out_b), 0.0, None)
+    if outside is not None:
+        bridge = samples[beyond > 1e-4]
+        depth = float(np.clip(outside(bridge), 0.0, None).max()) if len(bridge) else 0.0
+    else:
+        depth = float(beyond.max())
     return depth, float(hull.volume)
 
 
@@ -298,7 +328,8 @@ def _planes(points: np.ndarray) -> np.ndarray:
         return np.zeros((0, 4))
 
 
-def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions) -> list[trimesh.Trimesh]:
+def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions,
+              surface: trimesh.Trimesh | None = None) -> list[trimesh.Trimesh]:
     """Apply both caps: re-hull each part to the vertex cap, then merge down to ``max_hulls``.
 
     Merging is greedy over all pairs: each step joins the two parts whose joint hull reaches
@@ -306,11 +337,13 @@ def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions) -> list[tri
     flat side go first and the cuts across a concavity (a mug's opening, a bowl's hollow) are
     kept longest. Depth first, because that is how far the collision surface stands off the
     object: merging by added volume alone put 3-5 mm bumps on a bowl's floor (thin but wide
-    parts cost more volume than a short, deep bridge), and a fruit in it rocked.
+    parts cost more volume than a short, deep bridge), and a fruit in it rocked. Given the
+    object's closed ``surface``, the depth is measured against it (see :func:`_bulge`).
     """
     capped = [h for p in parts if (h := capped_hull(p.vertices, coacd.max_hull_vertices)) is not None]
     if len(capped) <= coacd.max_hulls:
         return capped
+    outside = surface_distance(surface) if surface is not None else None
     hulls = list(capped)
     points = [np.asarray(h.vertices, float) for h in capped]
     planes = [_planes(p) for p in points]
@@ -321,7 +354,7 @@ def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions) -> list[tri
     def pair_cost(i: int, j: int) -> tuple[float, float]:
         if not len(planes[i]) or not len(planes[j]):
             return 0.0, 0.0  # a flat sliver: merging it costs nothing
-        depth, volume = _bulge(points[i], points[j], planes[i], planes[j])
+        depth, volume = _bulge(points[i], points[j], planes[i], planes[j], outside)
         return round(depth, 4), volume - volumes[i] - volumes[j]
 
     for a in range(len(alive)):
@@ -509,7 +542,7 @@ def decompose_meshes(
     def on_done(idx: int, status: str, payload: Any, seconds: float) -> None:
         parts: list[trimesh.Trimesh] = []
         if status == "ok":
-            parts = cap_parts([trimesh.Trimesh(v, f, process=True) for v, f in payload], coacd)
+            parts = cap_parts([trimesh.Trimesh(v, f, process=True) for v, f in payload], coacd, geoms[idx])
             if not parts:
                 status, payload = "error", "CoACD returned no part with volume"
         if status == "ok":

@@ -18,10 +18,13 @@ class CoacdOptions:
 
     threshold: float = 0.05
     """CoACD concavity threshold (smaller = tighter hulls, more parts, slower)."""
-    max_hulls: int = 24
-    """At most this many convex parts per object; extra parts are merged greedily by least
-    added hull volume. 16 left 2-7 % of a bowl's hull surface more than 3 mm outside it,
-    24 leaves under 1.4 %."""
+    max_hulls: int = 48
+    """At most this many convex parts per object; extra parts are merged greedily (see
+    :func:`cast_sim.export.collision.cap_parts`). CoACD cuts a completed bowl into 29-45
+    parts. Merged down to 24 they left under 1.4 % of its hull surface more than 3 mm outside
+    it, but its floor parts stood 2-6 mm above its floor, and the correction lifted the fruit
+    lying in the bowl onto them; merged to 32, 2.3 mm (median over the floor); unmerged,
+    1.7 mm, which is CoACD's own fit at its threshold."""
     max_hull_vertices: int = 64
     """At most this many vertices per convex part (PhysX refuses hulls above 64 vertices)."""
     preprocess_mode: str = "auto"
