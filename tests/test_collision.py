@@ -272,16 +272,16 @@ def test_cap_parts_merges_the_shallowest_bridge_first() -> None:
     assert np.isclose(volumes[2], 0.2 * 0.0405 * 0.02)
 
 
-def test_merging_a_bowls_parts_keeps_its_floor_low() -> None:
-    """CoACD's 45 parts of a completed bowl (committed: tests/data/bowl_coacd_parts.npz), merged
-    to 32. Measured against the parts alone, wall segments of its foot were joined into a ring
-    whose hull was a disc 5.4 mm over the floor (median over the floor's middle); measured
-    against the bowl's surface, the floor stays within CoACD's own 1.6 mm, plus under 1 mm."""
+def _bowl_parts() -> tuple[trimesh.Trimesh, list[trimesh.Trimesh]]:
+    """A completed bowl and CoACD's 45 parts of it (committed: tests/data/bowl_coacd_parts.npz)."""
     data = np.load(Path(__file__).parent / "data" / "bowl_coacd_parts.npz")
     surface = trimesh.Trimesh(data["surface_vertices"].astype(float), data["surface_faces"])
     chunks = np.split(data["part_vertices"].astype(float), np.cumsum(data["part_sizes"])[:-1])
-    parts = cap_parts([trimesh.convex.convex_hull(v) for v in chunks], CoacdOptions(max_hulls=32), surface)
-    assert len(parts) == 32
+    return surface, [trimesh.convex.convex_hull(v) for v in chunks]
+
+
+def _floor_excess(surface: trimesh.Trimesh, parts: list[trimesh.Trimesh]) -> float:
+    """Median height (m) of the parts' top over the bowl's floor, within 25 mm of its middle."""
     centre = surface.bounds.mean(0)
     down = np.array([[0.0, 0.0, -1.0]])
     excess = []
@@ -290,4 +290,56 @@ def test_merging_a_bowls_parts_keeps_its_floor_low() -> None:
             origin = np.array([[centre[0] + r * np.cos(a), centre[1] + r * np.sin(a), 0.5]])
             top = max(h[:, 2].max() for p in parts if len(h := p.ray.intersects_location(origin, down)[0]))
             excess.append(top - surface.ray.intersects_location(origin, down)[0][:, 2].max())
-    assert np.median(excess) < 0.0026
+    return float(np.median(excess))
+
+
+def _covered(surface: trimesh.Trimesh, parts: list[trimesh.Trimesh], n: int = 60_000) -> float:
+    """Fraction of points drawn inside the solid that some part contains."""
+    points = np.random.default_rng(0).uniform(*surface.bounds, (n, 3))
+    points = points[surface.contains(points)]
+    covered = np.zeros(len(points), bool)
+    for p in parts:
+        offsets = np.einsum("ij,ij->i", p.face_normals, p.triangles[:, 0])
+        covered |= np.all(points @ p.face_normals.T - offsets <= 1e-7, axis=1)
+    return float(covered.mean())
+
+
+def test_merging_a_bowls_parts_keeps_its_floor_low() -> None:
+    """CoACD's 45 parts of a completed bowl, merged to 32. Measured against the parts alone,
+    wall segments of its foot were joined into a ring whose hull was a disc 5.4 mm over the
+    floor (median over the floor's middle); measured against the bowl's surface, the floor
+    stays within CoACD's own 1.6-1.8 mm, plus under 1 mm."""
+    surface, raw = _bowl_parts()
+    parts = cap_parts(raw, CoacdOptions(max_hulls=32), surface)
+    assert len(parts) == 32
+    assert _floor_excess(surface, parts) < 0.0026
+
+
+def test_refining_a_bowls_parts_brings_its_floor_down() -> None:
+    """Below the part cap, the parts standing off the surface are split: the floor of CoACD's
+    45 parts stands 1.6-1.8 mm over the bowl's in the middle; refined to 56 parts, under
+    0.6 mm, while the parts still fill the bowl's solid and keep the vertex cap."""
+    surface, raw = _bowl_parts()
+    assert _floor_excess(surface, raw) > 0.0015
+    options = CoacdOptions(max_hulls=56)
+    parts = cap_parts(raw, options, surface)
+    assert len(parts) == 56
+    assert _floor_excess(surface, parts) < 0.0006
+    assert max(len(p.vertices) for p in parts) <= options.max_hull_vertices
+    assert all(p.is_volume for p in parts)
+    assert _covered(surface, parts) > 0.998 * _covered(surface, raw)
+    again = cap_parts(raw, options, surface)
+    assert all(np.array_equal(a.vertices, b.vertices) for a, b in zip(parts, again, strict=True))
+    off = cap_parts(raw, CoacdOptions(max_hulls=56, refine_tolerance=0.0), surface)
+    assert len(off) == 45
+
+
+def test_refining_leaves_parts_that_follow_the_surface() -> None:
+    """An L of two boxes cut into its two boxes: nothing stands off, nothing is split."""
+    shape = _l_shape()
+    a = trimesh.creation.box((0.10, 0.03, 0.03))
+    a.apply_translation((0.05, 0.0, 0.015))
+    b = trimesh.creation.box((0.03, 0.03, 0.05))
+    b.apply_translation((0.015, 0.0, 0.055))
+    parts = cap_parts([a, b], CoacdOptions(max_hulls=8), shape)
+    assert len(parts) == 2

@@ -5,7 +5,8 @@ script that imports only numpy and coacd, see ``_coacd_worker.py``): CoACD has
 known crashes in long loops, and a worker that crashes or exceeds the timeout is
 killed without taking the others down. Results are cached on disk keyed by the mesh geometry and the parameters.
 Nearly convex meshes skip CoACD. Every part is capped to ``max_hull_vertices``
-vertices (PhysX's limit is 64) and each object to ``max_hulls`` parts.
+vertices (PhysX's limit is 64) and each object to ``max_hulls`` parts; below that cap, the
+parts that stand off the object's surface are split (``refine.py``).
 """
 
 from __future__ import annotations
@@ -30,11 +31,12 @@ import trimesh
 from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import ExportError
 from cast_sim.export.options import CoacdOptions, ExportOptions
+from cast_sim.export.refine import SurfaceQuery, refine_parts
 from cast_sim.scene import Scene
 
 log = logging.getLogger(__name__)
 
-_CACHE_VERSION = "coacd-v5"
+_CACHE_VERSION = "coacd-v6"
 _MIN_PART_VOLUME = 1e-10  # m^3: slivers below this are dropped (MuJoCo rejects them)
 
 Progress = Callable[[str], None]
@@ -276,16 +278,7 @@ def surface_distance(mesh: trimesh.Trimesh) -> SurfaceDistance | None:
     """Signed distance to ``mesh`` (open3d BVH), or None when it is not closed (no inside)."""
     if not is_closed(mesh):
         return None
-    import open3d as o3d  # this process never imports coacd (it runs in _coacd_worker.py)
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-
-    def distance(points: np.ndarray) -> np.ndarray:
-        return scene.compute_signed_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
-
-    return distance
+    return SurfaceQuery(mesh).distance
 
 
 def _bulge(a: np.ndarray, b: np.ndarray, a_planes: np.ndarray, b_planes: np.ndarray,
@@ -330,7 +323,9 @@ def _planes(points: np.ndarray) -> np.ndarray:
 
 def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions,
               surface: trimesh.Trimesh | None = None) -> list[trimesh.Trimesh]:
-    """Apply both caps: re-hull each part to the vertex cap, then merge down to ``max_hulls``.
+    """Apply both caps: re-hull each part to the vertex cap, then merge down to ``max_hulls``
+    or, below it and given the object's closed ``surface``, refine the parts that stand off
+    the surface (:func:`cast_sim.export.refine.refine_parts`) up to ``max_hulls``.
 
     Merging is greedy over all pairs: each step joins the two parts whose joint hull reaches
     least far outside them (to 0.1 mm; then the least added volume), so neighbours along a
@@ -342,7 +337,10 @@ def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions,
     """
     capped = [h for p in parts if (h := capped_hull(p.vertices, coacd.max_hull_vertices)) is not None]
     if len(capped) <= coacd.max_hulls:
-        return capped
+        if surface is None or coacd.refine_tolerance <= 0.0 or not is_closed(surface):
+            return capped
+        refined = refine_parts(capped, surface, coacd.refine_tolerance, coacd.max_hulls, coacd.seed)
+        return [h for p in refined if (h := capped_hull(p.vertices, coacd.max_hull_vertices)) is not None]
     outside = surface_distance(surface) if surface is not None else None
     hulls = list(capped)
     points = [np.asarray(h.vertices, float) for h in capped]

@@ -18,13 +18,17 @@ class CoacdOptions:
 
     threshold: float = 0.05
     """CoACD concavity threshold (smaller = tighter hulls, more parts, slower)."""
-    max_hulls: int = 48
-    """At most this many convex parts per object; extra parts are merged greedily (see
-    :func:`cast_sim.export.collision.cap_parts`). CoACD cuts a completed bowl into 29-45
-    parts. Merged down to 24 they left under 1.4 % of its hull surface more than 3 mm outside
-    it, but its floor parts stood 2-6 mm above its floor, and the correction lifted the fruit
-    lying in the bowl onto them; merged to 32, 2.3 mm (median over the floor); unmerged,
-    1.7 mm, which is CoACD's own fit at its threshold."""
+    max_hulls: int = 64
+    """At most this many convex parts per object. Extra parts from CoACD are merged greedily
+    (see :func:`cast_sim.export.collision.cap_parts`); below the cap, the parts that stand off
+    the surface are split until they are within ``refine_tolerance`` of it or the cap is
+    reached (see :func:`cast_sim.export.refine.refine_parts`). CoACD cuts a completed bowl
+    into 29-45 parts, whose floor stood 1.8 mm above the bowl's (CoACD's own fit at its
+    threshold); merged down to 24 parts, 2-6 mm, and the correction lifted the fruit lying
+    in the bowl onto them. Refined to 56 parts, 0.4-0.6 mm."""
+    refine_tolerance: float = 5e-4
+    """Parts standing off the object's surface by more than this (m) are split while the part
+    cap allows (0 = keep CoACD's parts as they are)."""
     max_hull_vertices: int = 64
     """At most this many vertices per convex part (PhysX refuses hulls above 64 vertices)."""
     preprocess_mode: str = "auto"
@@ -70,6 +74,8 @@ class CoacdOptions:
             raise InputError(None, f"coacd threshold must be in (0, 1], got {self.threshold}")
         if self.max_hulls < 1:
             raise InputError(None, f"max_hulls must be at least 1, got {self.max_hulls}")
+        if self.refine_tolerance < 0:
+            raise InputError(None, f"coacd refine_tolerance must be 0 (off) or positive, got {self.refine_tolerance}")
         if self.max_hull_vertices < 4:
             # MuJoCo 4.0.1 crashes on maxhullvert=3 and a 3-D hull needs 4 points anyway.
             raise InputError(
