@@ -340,7 +340,7 @@ def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions,
         if surface is None or coacd.refine_tolerance <= 0.0 or not is_closed(surface):
             return capped
         refined = refine_parts(capped, surface, coacd.refine_tolerance, coacd.max_hulls, coacd.seed)
-        return [h for p in refined if (h := capped_hull(p.vertices, coacd.max_hull_vertices)) is not None]
+        return [h for v in refined if (h := capped_hull(v, coacd.max_hull_vertices)) is not None]
     outside = surface_distance(surface) if surface is not None else None
     hulls = list(capped)
     points = [np.asarray(h.vertices, float) for h in capped]

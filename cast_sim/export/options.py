@@ -75,7 +75,9 @@ class CoacdOptions:
         if self.max_hulls < 1:
             raise InputError(None, f"max_hulls must be at least 1, got {self.max_hulls}")
         if self.refine_tolerance < 0:
-            raise InputError(None, f"coacd refine_tolerance must be 0 (off) or positive, got {self.refine_tolerance}")
+            raise InputError(
+                None, f"coacd refine_tolerance must be 0 (off) or positive, got {self.refine_tolerance}"
+            )
         if self.max_hull_vertices < 4:
             # MuJoCo 4.0.1 crashes on maxhullvert=3 and a 3-D hull needs 4 points anyway.
             raise InputError(

@@ -47,14 +47,14 @@ costs most, and the others rarely win."""
 
 @dataclass
 class _Part:
+    """A convex part being refined: its hull and how far it stands off the surface."""
+
     vertices: np.ndarray
-    triangles: np.ndarray
-    """(n, 3, 3) hull facets."""
+    """(n, 3) hull vertices."""
     planes: np.ndarray
     """(m, 4) facet planes, n . x + c <= 0 inside."""
     edges: np.ndarray
     """(k, 2) vertex index pairs of the hull's edges."""
-    area: float
     inside: np.ndarray
     """The object's surface samples inside the hull."""
     score: float
@@ -140,10 +140,9 @@ def _make(points: np.ndarray, surface: SurfaceQuery, rng: np.random.Generator,
     index[keep] = np.arange(len(keep))
     simplices = index[hull.simplices]
     vertices = np.asarray(points, float)[keep]
-    triangles = vertices[simplices]
     edges = np.unique(np.sort(np.concatenate([simplices[:, [0, 1]], simplices[:, [1, 2]],
                                               simplices[:, [2, 0]]]), axis=1), axis=0)
-    samples, up = _hull_samples(triangles, hull.equations[:, :3], rng)
+    samples, up = _hull_samples(vertices[simplices], hull.equations[:, :3], rng)
     standoff = np.clip(surface.distance(samples), 0.0, None) * up
     k = int(np.argmax(standoff))
     if candidates is None:
@@ -151,8 +150,8 @@ def _make(points: np.ndarray, surface: SurfaceQuery, rng: np.random.Generator,
         candidates = surface.samples[np.all((surface.samples >= lo) & (surface.samples <= hi), axis=1)]
     planes = hull.equations
     inside = candidates[np.all(candidates @ planes[:, :3].T + planes[:, 3] <= 1e-6, axis=1)]
-    return _Part(vertices=vertices, triangles=triangles, planes=planes, edges=edges,
-                 area=float(hull.area), inside=inside, score=float(standoff.mean() * hull.area),
+    return _Part(vertices=vertices, planes=planes, edges=edges, inside=inside,
+                 score=float(standoff.mean() * hull.area),
                  worst=float(standoff[k]), worst_point=samples[k])
 
 
@@ -230,7 +229,7 @@ def _best_split(part: _Part, surface: SurfaceQuery, rng: np.random.Generator) ->
 
 
 def refine_parts(parts: list[trimesh.Trimesh], mesh: trimesh.Trimesh, tolerance: float,
-                 max_parts: int, seed: int = 0) -> list[trimesh.Trimesh]:
+                 max_parts: int, seed: int = 0) -> list[np.ndarray]:
     """Split the parts standing off ``mesh``'s surface by more than ``tolerance`` (m).
 
     Worst first (integrated stand-off), while there are fewer than ``max_parts`` parts.
@@ -243,21 +242,20 @@ def refine_parts(parts: list[trimesh.Trimesh], mesh: trimesh.Trimesh, tolerance:
         seed: Seed of the surface samples (the result is deterministic for a seed).
 
     Returns:
-        The refined parts (the input order, each split part replaced by its pieces at the end).
+        The vertices of each refined part (convex hulls to be taken): the parts left whole
+        first, in their order, then the pieces of those that were split.
     """
     if tolerance <= 0.0 or len(parts) >= max_parts:
-        return list(parts)
-    from cast_sim.export.collision import _hull
-
+        return [np.asarray(p.vertices, float) for p in parts]
     rng = np.random.default_rng(seed)
     surface = SurfaceQuery(mesh, seed)
-    kept: list[trimesh.Trimesh] = []
+    kept: list[np.ndarray] = []
     pieces: list[_Part] = []
     queue: list[tuple[float, int, _Part]] = []
     for p in parts:
         made = _make(np.asarray(p.vertices, float), surface, rng)
         if made is None or made.worst <= tolerance or made.score < MIN_SCORE:
-            kept.append(p)
+            kept.append(np.asarray(p.vertices, float))
         else:
             heapq.heappush(queue, (-made.score, len(queue), made))
     counter = len(queue)
@@ -274,4 +272,4 @@ def refine_parts(parts: list[trimesh.Trimesh], mesh: trimesh.Trimesh, tolerance:
                 counter += 1
                 heapq.heappush(queue, (-half.score, counter, half))
     pieces += [part for _, _, part in sorted(queue, key=lambda item: item[1])]
-    return kept + [h for part in pieces if (h := _hull(part.vertices)) is not None]
+    return kept + [part.vertices for part in pieces]
