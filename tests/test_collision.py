@@ -343,3 +343,16 @@ def test_refining_leaves_parts_that_follow_the_surface() -> None:
     b.apply_translation((0.015, 0.0, 0.055))
     parts = cap_parts([a, b], CoacdOptions(max_hulls=8), shape)
     assert len(parts) == 2
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("threshold", 0.0, "threshold must be in"),
+    ("max_hulls", 0, "max_hulls must be at least 1"),
+    ("refine_tolerance", -1e-3, "refine_tolerance must be 0"),
+    ("max_hull_vertices", 3, "max_hull_vertices must be at least 4"),
+])
+def test_bad_coacd_options_say_what_is_expected(field: str, value: float, message: str) -> None:
+    from cast_sim.errors import InputError
+
+    with pytest.raises(InputError, match=message):
+        CoacdOptions(**{field: value})
