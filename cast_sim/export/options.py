@@ -25,7 +25,7 @@ class CoacdOptions:
     reached (see :func:`cast_sim.export.refine.refine_parts`). CoACD cuts a completed bowl
     into 29-45 parts, whose floor stood 1.8 mm above the bowl's (CoACD's own fit at its
     threshold); merged down to 24 parts, 2-6 mm, and the correction lifted the fruit lying
-    in the bowl onto them. Refined to 56 parts, 0.4-0.6 mm."""
+    in the bowl onto them. Refined to 56-64 parts, 0.3-0.5 mm (median over the floor)."""
     refine_tolerance: float = 5e-4
     """Parts standing off the object's surface by more than this (m) are split while the part
     cap allows (0 = keep CoACD's parts as they are)."""
