@@ -63,3 +63,31 @@ def test_surface_points_use_face_normal() -> None:
     sdf = MeshSDF([_box()])
     d, g = sdf.query(np.array([[0.0, 0.0, 0.03]]))
     assert abs(d[0]) < 1e-6 and np.allclose(g[0], (0, 0, 1))
+
+
+def test_inside_many_convex_parts_is_the_deepest_parts_face(rng: np.random.Generator) -> None:
+    """Inside a union of many convex parts (CoACD's 45 of a bowl) the distance is the largest
+    face-plane value of the part the point is deepest in, and the gradient that face's normal:
+    checked against every face of every part."""
+    from pathlib import Path
+
+    data = np.load(Path(__file__).parent / "data" / "bowl_coacd_parts.npz")
+    chunks = np.split(data["part_vertices"].astype(float), np.cumsum(data["part_sizes"])[:-1])
+    parts = [trimesh.convex.convex_hull(v) for v in chunks]
+    sdf = MeshSDF(parts, convex=True)
+    lo, hi = np.min([p.bounds[0] for p in parts], axis=0), np.max([p.bounds[1] for p in parts], axis=0)
+    pts = rng.uniform(lo, hi, (3000, 3))
+    d, g = sdf.query(pts)
+    deepest = np.full(len(pts), np.inf)
+    normal = np.zeros((len(pts), 3))
+    for p in parts:
+        values = pts @ p.face_normals.T - np.einsum("ij,ij->i", p.face_normals, p.triangles[:, 0])
+        m = values.max(axis=1)
+        better = m < deepest
+        deepest[better] = m[better]
+        normal[better] = p.face_normals[np.argmax(values[better], axis=1)]
+    inside = deepest < 0
+    assert inside.sum() > 100
+    assert np.allclose(d[inside], deepest[inside], atol=1e-9)
+    assert np.allclose(g[inside], normal[inside], atol=1e-9)
+    assert np.all(d[~inside] >= -1e-9)

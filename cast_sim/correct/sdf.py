@@ -70,10 +70,12 @@ class MeshSDF:
                 [np.einsum("ij,ij->i", p.face_normals, p.triangles[:, 0]) for p in parts]
             )
             counts = np.array([len(p.faces) for p in parts])
-            self._part_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            self._face_part = np.repeat(np.arange(len(parts)), counts)
-            allv = np.concatenate([p.vertices for p in parts])
-            self._lo, self._hi = allv.min(0) - 1e-9, allv.max(0) + 1e-9
+            self._part_faces = list(zip(np.concatenate([[0], np.cumsum(counts)[:-1]]), np.cumsum(counts)))
+            # Outside a part's bounding box a point is outside the part: only the parts
+            # whose box holds it are tested (a bowl has 64 parts of up to 124 faces).
+            self._part_lo = np.array([p.vertices.min(0) for p in parts]) - 1e-9
+            self._part_hi = np.array([p.vertices.max(0) for p in parts]) + 1e-9
+            self._lo, self._hi = self._part_lo.min(0), self._part_hi.max(0)
 
     def ray_distance(self, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """How far each ray from ``origins`` along the unit ``direction`` travels to the surface (inf: never)."""
@@ -120,19 +122,25 @@ class MeshSDF:
             # Only points inside the parts' bounding box can be inside a part.
             cand = np.nonzero(np.all((p >= self._lo) & (p <= self._hi), axis=1))[0]
             if len(cand):
-                values = p[cand] @ self._plane_n.T - self._plane_d  # face-plane distances
-                part_max = np.maximum.reduceat(values, self._part_start, axis=1)
-                part = np.argmin(part_max, axis=1)
-                inner = part_max[np.arange(len(cand)), part]
-                inside = inner < 0.0
+                q = p[cand]
+                inner = np.zeros(len(cand))  # the deepest part's largest face-plane value
+                face = np.full(len(cand), -1)
+                for (start, end), lo, hi in zip(self._part_faces, self._part_lo, self._part_hi):
+                    sel = np.nonzero(np.all((q >= lo) & (q <= hi), axis=1))[0]
+                    if not len(sel):
+                        continue
+                    values = q[sel] @ self._plane_n[start:end].T - self._plane_d[start:end]
+                    deepest = values.max(axis=1)
+                    better = deepest < inner[sel]
+                    rows = sel[better]
+                    inner[rows] = deepest[better]
+                    # The gradient is the nearest face of the part the point is deepest in.
+                    face[rows] = start + np.argmax(values[better], axis=1)
+                inside = face >= 0
                 if inside.any():
-                    sub = values[inside]
-                    # The deepest point's gradient is its nearest face of the part it is in.
-                    sub[self._face_part[None, :] != part[inside][:, None]] = -np.inf
-                    face = np.argmax(sub, axis=1)
                     rows = cand[inside]
                     best_d[rows] = inner[inside]
-                    best_g[rows] = self._plane_n[face]
+                    best_g[rows] = self._plane_n[face[inside]]
         return best_d, best_g
 
     def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
