@@ -46,8 +46,9 @@ def test_a_solid_thinner_than_the_smoothing_is_a_reconstruct_error() -> None:
 
 def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
     """Benchmark clutter scene 1009: a box and a plate laid side by side, each completed alone,
-    filled the same unseen space (2.5 mm deep); completed again against each other, they
-    split it, and every object still covers its visible depth points."""
+    fill the same unseen space (1.4 mm deep; 2.5 mm while box sides were half a voxel too far
+    out); completed again against each other, they split it, and every object still covers its
+    visible depth points."""
     from dataclasses import replace
 
     from benchmarks.scenes import SceneOptions, generate_scene, write_scene
@@ -74,8 +75,8 @@ def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
     together = reconstruct(inputs)
     before, pair = worst(alone)
     after, _ = worst(together)
-    assert before > 0.002 and set(pair) == {"box_0", "plate_0"}
-    assert after < 0.5 * before
+    assert before > 0.001 and set(pair) == {"box_0", "plate_0"}, (before, pair)
+    assert after < 0.5 * before, (after, before)
     cam = together.camera
     rows, cols = np.nonzero(np.isfinite(inputs.depth) & (inputs.depth > 0))
     z = inputs.depth[rows, cols]
@@ -98,7 +99,10 @@ def _surface_chamfer(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 8000) -> f
 def test_leaning_books_are_completed_as_tilted_boxes() -> None:
     """Benchmark scene 1001: two books lean on boxes, one showing its cover and top edge, the
     other only its top edge and one end above the box it leans on. Filled down from what
-    shows, they were wedges (Chamfer 9.3 and 17.6 mm); they are boxes along their faces."""
+    shows, they were wedges (Chamfer 9.3 and 17.6 mm); they are boxes along their faces. The
+    box spans the visible points' extents and half a pixel's footprint more: widened by half a
+    voxel instead, the second came out 9 % too large and sank 1.3 mm into the box it leans on;
+    not widened, the first came out 6 % too small."""
     from benchmarks.scenes import generate_scene
     from cast_sim.reconstruct.shape import complete_object
 
@@ -110,5 +114,6 @@ def test_leaning_books_are_completed_as_tilted_boxes() -> None:
         truth = o.mesh.copy().apply_transform(o.world_from_object)
         assert c.method == "carve+tilted", o.name
         assert _surface_chamfer(c.mesh_world, truth) < 0.004, o.name
+        assert abs(c.mesh_world.volume / truth.volume - 1.0) < 0.05, o.name
 
 

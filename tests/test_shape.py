@@ -145,6 +145,22 @@ def test_low_object_in_front_is_not_a_support() -> None:
     assert c.mesh_world.bounds[0, 2] == pytest.approx(0.0, abs=1e-5)
 
 
+@pytest.mark.parametrize("yaw_deg", [25.0, 40.0])
+def test_a_yawed_box_is_not_completed_too_large(yaw_deg: float) -> None:
+    """The box prior's rectangle spans the footprint's voxel centres and the iso-surface puts
+    its faces on the voxel faces; it used to be widened by half a voxel as well, which on a
+    box turned across the grid put the hidden sides 0.3-0.4 mm too far out on average (and
+    benchmark boxes 0.5-1.4 mm, sinking into their neighbours)."""
+    box = _box((0.1, 0.04, 0.12))
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(yaw_deg), (0, 0, 1)))
+    c, _ = _complete(_view([box]))
+    assert c.method == "carve+box"
+    points, _ = trimesh.sample.sample_surface(c.mesh_world, 20000, seed=0)
+    outside = -trimesh.proximity.signed_distance(box, points)  # trimesh: positive inside
+    assert abs(outside.mean()) < 3e-4, outside.mean()
+    assert _chamfer(c.mesh_world, box) < 0.0009
+
+
 def test_box_prior_fills_occluded_part() -> None:
     """Half of a box hidden behind a wall: the box prior completes what carving cannot."""
     box = _box((0.08, 0.06, 0.05))

@@ -131,6 +131,7 @@ class _View:
     firm_empty: np.ndarray  # empty and more than one voxel from the carving (see _contradiction)
     others: np.ndarray  # visible world points of every other object, M x 3
     other_ids: np.ndarray  # their mask ids, M
+    pixel: float  # one pixel's footprint at the object's median range, metres
 
 
 def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
@@ -271,7 +272,7 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     firm_empty = empty & ~ndimage.binary_dilation(carve, structure=np.ones((3, 3, 3), bool))
     return _View(grid=grid, points=points, seen=seen, empty=empty, field=field, carve=carve,
                  top_z=top_z, hidden_tops=hidden_tops, wall=cavities.wall, firm_empty=firm_empty,
-                 others=others, other_ids=other_ids)
+                 others=others, other_ids=other_ids, pixel=pixel)
 
 
 def _contested(view: _View, occupied: np.ndarray, neighbours: dict[int, trimesh.Trimesh]) -> np.ndarray:
@@ -630,9 +631,11 @@ def _prior_box(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     axes = np.array([[np.cos(theta), np.sin(theta)], [-np.sin(theta), np.cos(theta)]])
     c = g.centers()
     rel = np.stack([c[..., 0] - cx, c[..., 1] - cy], axis=-1)
-    # The rectangle spans voxel centres: widen it by one voxel so its faces sit on voxel faces.
-    half = np.array([w, h]) / 2 + 0.5 * g.voxel
-    inside = (np.abs(rel @ axes[0]) <= half[0] + 1e-9) & (np.abs(rel @ axes[1]) <= half[1] + 1e-9)
+    # The rectangle spans the footprint's voxel centres; the iso-surface puts the faces half a
+    # voxel out, on the voxel faces. Widening it as well inflated each tilted side by up to
+    # half a voxel (boxes came out 0.3-1.4 mm too large on average, and sank into neighbours).
+    half = np.array([w, h]) / 2 + 0.01 * g.voxel  # the corners' own centres, against rounding
+    inside = (np.abs(rel @ axes[0]) <= half[0]) & (np.abs(rel @ axes[1]) <= half[1])
     raw = inside & (c[..., 2] <= view.top_z)
     return raw, raw & ~view.empty
 
@@ -703,8 +706,13 @@ def _prior_tilted(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     others = [j for j in range(3) if j != k]
     rest_z = sum(min(lo[j] * axes[j, 2], hi[j] * axes[j, 2]) for j in others)
     lo[k] = min(lo[k], (g.origin[2] - rest_z) / axes[k, 2])
+    # The extents are of depth samples, at pixel centres: the outermost lie half a pixel's
+    # footprint inside the faces, on average. (Widened by half a voxel instead, a leaning
+    # book came out 1.3 mm too thick and sank into what it leans on; not widened, another
+    # came out 0.6 mm too thin and stood off it.) The iso-surface of the voxels whose centres
+    # lie within the extents falls about on them.
     c = g.centers() @ axes.T
-    half = 0.5 * g.voxel
+    half = 0.5 * view.pixel
     raw = np.all((c >= lo - half) & (c <= hi + half), axis=-1)
     return raw, raw & ~view.empty
 
