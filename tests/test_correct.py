@@ -343,3 +343,19 @@ def test_fruit_in_a_bowl_comes_to_rest_on_a_facet() -> None:
     assert np.allclose((f.world_from_object @ com)[:2], (fruit_pose @ com)[:2], atol=2e-3)
     pen, gap = pair_gap(out.object("bowl"), f)
     assert pen < 1e-3 and gap < 1e-3
+
+
+def test_what_is_left_of_a_lean_is_pushed_out_not_lifted() -> None:
+    """Benchmark scene 1001: the optimiser left a leaning book 0.4 mm into a box it leans on, and
+    the snap along the normal, measuring that contact too, lifted the book 1.6 mm off the table.
+    What a book leans on holds it from the side. With the optimiser stopped after one step,
+    the book 2 mm into the box is pushed out sideways and stays on the table (it was lifted
+    1.5 mm)."""
+    wall, book = _leaning_book(32.0, 0.002)
+    out = correct(scene(wall, book), CorrectOptions(iterations=1))
+    assert {(r.parent, r.child): r.detail for r in out.relations}[("wall", "book")] == "lean"
+    moved = out.object("book")
+    assert abs(lowest(moved)) < 2e-4
+    pen, _ = pair_gap(out.object("wall"), moved)
+    assert pen < 3e-4
+    assert out.correction["objects"]["book"]["separated_mm"] > 1.5

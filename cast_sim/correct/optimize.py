@@ -410,7 +410,7 @@ def optimize_poses(
                 # Start from the nearest stable rest: facet flush, touching the support.
                 obj_stats.setdefault(child, {})["aligned_deg"] = round(bodies[child].align(facet.normal, normal), 3)
             if options.snap:
-                parents = [r.parent for r in supports if r.child == child]
+                parents = _beneath(child, supports)
                 _snap(child, parents, bodies, shapes, up, offset, None, _obstacles(child, parents, bodies, relations))
         with torch.no_grad():  # after the turn and snap that start each level
             contact_terms = [
@@ -461,7 +461,7 @@ def optimize_poses(
         separated: dict[str, float] = {}
         if options.snap:
             for child in movers:
-                parents = [r.parent for r in supports if r.child == child]
+                parents = _beneath(child, supports)
                 if parents:
                     snapped[child] = _snap(child, parents, bodies, shapes, up, offset, warnings,
                                            _obstacles(child, parents, bodies, relations))
@@ -481,7 +481,7 @@ def optimize_poses(
                     separated[n] = separated.get(n, 0.0) + shift
                 resnapped = False
                 for n in movers:
-                    parents = [r.parent for r in supports if r.child == n]
+                    parents = _beneath(n, supports)
                     sunk = sunk_into.get(n, []) if parents else []
                     if options.snap and parents and (n in shifts or sunk):
                         shift = _snap(n, parents + sunk, bodies, shapes, up, offset, None,
@@ -781,6 +781,19 @@ def _resting_plane(child, child_pose, parent, parent_pose, normal, spacing=0.002
         return None
     n = best[0] * basis[0] + best[1] * basis[1] + best[2] * normal
     return n / np.linalg.norm(n)
+
+
+def _beneath(child: str, supports: list[Relation]) -> list[str]:
+    """The supports ``child`` rests on from below: the ones a snap along the normal brings it onto.
+
+    What it leans on holds it from the side: measured along the normal, a lean contact a
+    fraction of a millimetre deep lifted a leaning book 1.6 mm off the table. Such
+    parents stay obstacles of the snap (it stops on their top if it comes down onto it).
+    A child held by leans alone keeps them.
+    """
+    mine = [r for r in supports if r.child == child]
+    below = [r.parent for r in mine if r.detail != "lean"]
+    return below or [r.parent for r in mine]
 
 
 def _obstacles(child, parents, bodies, relations) -> list[str]:  # noqa: ANN001
