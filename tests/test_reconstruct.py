@@ -117,3 +117,20 @@ def test_leaning_books_are_completed_as_tilted_boxes() -> None:
         assert abs(c.mesh_world.volume / truth.volume - 1.0) < 0.05, o.name
 
 
+
+
+def test_a_bowl_seen_under_its_near_wall_is_still_rotational() -> None:
+    """Benchmark scene 1001: the camera looks under the bowl's flaring near wall and sees the
+    table there. The rotational prior filled every ring below the profile down to the table,
+    5 % of it lay in that seen free space, and the prior was rejected: the carving left the
+    bowl's hidden half out (Chamfer 12.6 mm) and the fruit in it rolled off in simulation.
+    Free space seen at some angles of a ring is free all round, so those rings stay open."""
+    from benchmarks.scenes import generate_scene
+    from cast_sim.reconstruct.shape import complete_object
+
+    scene = generate_scene(1001)
+    bowl = next(o for o in scene.objects if o.label == "bowl")
+    c = complete_object(bowl.mask_id, scene.masks, scene.depth, scene.K, scene.world_from_camera)
+    truth = bowl.mesh.copy().apply_transform(bowl.world_from_object)
+    assert c.method == "carve+rotational"
+    assert _surface_chamfer(c.mesh_world, truth) < 0.004

@@ -521,6 +521,10 @@ def _footprint(view: _View) -> np.ndarray:
     return view.carve.any(axis=2)
 
 
+FIRM_RING = 0.03
+"""A ring of the rotational prior is empty when more than this share of it is firmly seen empty."""
+
+
 def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     g = view.grid
     foot = ndimage.binary_fill_holes(_footprint(view))
@@ -543,6 +547,8 @@ def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     ring_count = np.bincount(flat, minlength=nr * nz).reshape(nr, nz)
     ring_empty = np.bincount(flat, weights=view.empty.ravel(), minlength=nr * nz).reshape(nr, nz)
     empty_frac = ring_empty / np.maximum(ring_count, 1)
+    ring_firm = np.bincount(flat, weights=view.firm_empty.ravel(), minlength=nr * nz).reshape(nr, nz)
+    firm_frac = ring_firm / np.maximum(ring_count, 1)
     # Visible radial profile: the highest visible point in each radial bin (from all angles),
     # with the tops of columns hidden under objects resting on this one.
     tops = np.concatenate([view.points, view.hidden_tops])
@@ -560,7 +566,11 @@ def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     cavity = inside & ~np.isfinite(prof_top) & seen_any
     if view.wall > 0:
         solid[cavity] = (z <= g.origin[2] + view.wall)[None, :]
-    solid &= empty_frac < 0.2
+    # Symmetry: free space seen at some angles of a ring is free all round. What the view
+    # cannot see (the far side, behind or under the object) is open to the profile; under a
+    # flaring bowl's near wall the camera sees the table, and filling the profile down to it
+    # contradicted that (a bowl came out 13 mm too wide underneath, another was rejected).
+    solid &= (empty_frac < 0.2) & (firm_frac < FIRM_RING)
     raw = solid[np.minimum(rb, nr - 1), zi]
     # Parts off the body (a handle) come from the carving, unchanged.
     appendage = view.carve & (r > radius + 1.5 * g.voxel)
