@@ -359,3 +359,60 @@ def test_what_is_left_of_a_lean_is_pushed_out_not_lifted() -> None:
     pen, _ = pair_gap(out.object("wall"), moved)
     assert pen < 3e-4
     assert out.correction["objects"]["book"]["separated_mm"] > 1.5
+
+
+def _stacked(dz: float, **kw: object) -> Scene:
+    """A 60 x 60 x 40 mm box on a 100 x 100 x 50 mm one, ``dz`` above its top (< 0: into it);
+    collision parts as export makes them (each box is its own hull)."""
+    lower, upper = box((0.1, 0.1, 0.05)), box((0.06, 0.06, 0.04))
+    return scene(obj("lower", lower, pose((0, 0, 0)), collision=(lower.copy(),)),
+                 obj("upper", upper, pose((0.01, 0.0, 0.05 + dz), (0, 0, 20)), collision=(upper.copy(),)))
+
+
+@pytest.mark.parametrize("dz", [-0.0004, 0.0006])
+def test_a_stacked_box_keeps_its_pose_and_its_hidden_base_meets_the_top(dz: float) -> None:
+    """Sunk 0.4 mm into the box under it, or 0.6 mm above it: what the photo shows of the upper
+    box (its top and sides) stays where it was; its underside, which no view from above sees,
+    is cut or extended to rest on the lower box's top, in its visual mesh and collision part."""
+    before = _stacked(dz)
+    out = correct(before)
+    upper, seen = out.object("upper"), before.object("upper")
+    assert np.allclose(upper.world_from_object, seen.world_from_object, atol=2e-5)
+    stats = out.correction["objects"]["upper"]
+    assert stats["conformed_mm"] == pytest.approx(-dz * 1e3, abs=0.02)
+    for mesh in (upper.mesh, upper.collision[0]):
+        z = mesh.copy().apply_transform(upper.world_from_object).vertices[:, 2]
+        assert z.min() == pytest.approx(0.05, abs=3e-5)
+        assert z.max() == pytest.approx(0.09 + dz, abs=1e-9)  # the top is untouched
+    assert upper.mesh.is_watertight and upper.mesh.is_volume
+    assert mujoco_penetration(out.object("lower"), upper) < 5e-5
+    rel = next(r for r in out.correction["relations"] if r["child"] == "upper")
+    assert max(rel["penetration_mm_before"], rel["gap_mm_before"]) == pytest.approx(abs(dz) * 1e3, abs=0.05)
+    assert rel["penetration_mm_after"] < 0.03 and rel["gap_mm_after"] < 0.03
+
+
+def test_without_conforming_the_stacked_box_is_moved() -> None:
+    out = correct(_stacked(-0.0004), CorrectOptions(conform_max=0.0))
+    upper = out.object("upper")
+    assert "conformed_mm" not in out.correction["objects"]["upper"]
+    assert upper.world_from_object[2, 3] == pytest.approx(0.05, abs=3e-5)
+    assert np.allclose(upper.mesh.vertices, box((0.06, 0.06, 0.04)).vertices)
+
+
+def test_a_rounded_underside_standing_off_is_moved_down_not_given_a_foot() -> None:
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.03)
+    ball.apply_translation((0, 0, 0.03))
+    out = correct(scene(obj("fruit", ball, pose((0, 0, 0.0006)))))
+    fruit = out.object("fruit")
+    assert "conformed_mm" not in out.correction["objects"]["fruit"]
+    assert np.allclose(fruit.mesh.vertices, ball.vertices)
+    assert abs(lowest(fruit)) < 5e-5
+
+
+def test_a_move_beyond_conform_max_is_a_move() -> None:
+    """3 mm is no disagreement of hidden surfaces: the box is lifted, its shape kept."""
+    before = _stacked(-0.003)
+    out = correct(before)
+    upper = out.object("upper")
+    assert "conformed_mm" not in out.correction["objects"]["upper"]
+    assert upper.world_from_object[2, 3] == pytest.approx(0.05, abs=3e-5)

@@ -32,6 +32,12 @@ of a millimetre; the snap makes the contact exact, up to the sampling), and a
 separation pushes apart, across the support normal, every pair still
 interpenetrating, measured on edge points too (what sampled surface points miss
 when two boxes cross corner through side).
+
+Last, where the correction moved a supported object along the support normal by no
+more than ``conform_max`` (a fraction of a millimetre: where its hidden underside and the
+hidden top under it disagree), the object goes back to its observed height and its
+underside is reshaped to rest on the support instead (:mod:`cast_sim.correct.conform`),
+so that what the photo shows of it stays where the photo has it.
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ import numpy as np
 import torch
 from scipy.spatial import ConvexHull, QhullError
 
+from cast_sim.correct.conform import conform_underside
 from cast_sim.correct.options import CorrectOptions
 from cast_sim.correct.relations import (
     infer_relations_from_shapes,
@@ -132,12 +139,14 @@ def _correct(scene: Scene, options: CorrectOptions, progress: Progress | None, t
         log.info("correct: %s", m)
 
     poses0 = {o.name: o.initial_world_from_object.copy() for o in scene.objects}
+    shapes_observed = dict(shapes)  # optimize_poses swaps in the shapes it conforms
     poses, stats = optimize_poses(observed, shapes, relations, options, progress)
     warnings += stats.pop("warnings")
+    conformed = stats.pop("conformed")
 
     rel_report = []
     for r in relations:
-        pen0, gap0 = relation_distances(r, shapes, poses0, scene)
+        pen0, gap0 = relation_distances(r, shapes_observed, poses0, scene)
         pen1, gap1 = relation_distances(r, shapes, poses, scene)
         rel_report.append(
             {
@@ -171,7 +180,7 @@ def _correct(scene: Scene, options: CorrectOptions, progress: Progress | None, t
         },
     }
     objects = [
-        replace(o, world_from_object=poses[o.name], initial_world_from_object=poses0[o.name])
+        replace(conformed.get(o.name, o), world_from_object=poses[o.name], initial_world_from_object=poses0[o.name])
         for o in scene.objects
     ]
     out = replace(scene, objects=tuple(objects), relations=relations, correction=report)
@@ -364,6 +373,7 @@ def optimize_poses(
         o.name: _Body(shapes[o.name], o.world_from_object.copy(), o.world_from_object.copy())
         for o in scene.objects
     }
+    objects = {o.name: o for o in scene.objects}
     levels = support_levels(names, relations)
     related = {n for r in relations for n in (r.parent, r.child)} - {PLANE}
     n_levels = 1 + max((levels[n] for n in related), default=-1)
@@ -495,6 +505,13 @@ def optimize_poses(
                 warnings.append(msg)
             for n, shift in separated.items():
                 obj_stats.setdefault(n, {})["separated_mm"] = round(shift * 1e3, 3)
+        if options.conform_max > 0:
+            for child in movers:
+                parents = _beneath(child, supports)
+                done = _conform(child, parents, objects, bodies, shapes, up, offset, relations, options)
+                if done is not None:
+                    objects[child], shift = done
+                    obj_stats.setdefault(child, {})["conformed_mm"] = round(shift * 1e3, 3)
         for child, normal in flat.items():
             obj_stats.setdefault(child, {}).update(_stability(child, normal, supports, bodies, shapes, up, offset, options))
             if child in snapped:
@@ -505,7 +522,9 @@ def optimize_poses(
             progress((level + 1) / n_levels, f"corrected level {level} ({', '.join(movers)})")
 
     poses = {n: b.pose0 for n, b in bodies.items()}
-    return poses, {"levels": level_stats, "iterations": total_iters, "objects": obj_stats, "warnings": warnings}
+    conformed = {n: objects[n] for n in obj_stats if "conformed_mm" in obj_stats[n]}
+    return poses, {"levels": level_stats, "iterations": total_iters, "objects": obj_stats, "warnings": warnings,
+                   "conformed": conformed}
 
 
 def _level_loss(movers, supports, contacts, neighbours, flat, facets, polygons, bodies, shapes, world, sdf_to,  # noqa: ANN001
@@ -840,6 +859,59 @@ def _snap(child, parents, bodies, shapes, up, offset, warnings, obstacles=()) ->
         log.warning(msg)
         warnings.append(msg)
     return total
+
+
+def _conform(child, parents, objects, bodies, shapes, up, offset, relations, options):  # noqa: ANN001, ANN202
+    """Take the correction's move along the support normal back and reshape the underside instead.
+
+    Returns ``(reshaped object, shift)`` and updates ``bodies`` and ``shapes``, or None (the
+    object keeps its corrected pose and shape): no support beneath it, a move larger than
+    ``options.conform_max``, or a reshaped object that would sink into a neighbour.
+    """
+    if not parents:
+        return None
+    body = bodies[child]
+    com = body.shape.com
+    rise = float((body.pose0[:3, :3] @ com + body.pose0[:3, 3] - body.observed[:3, :3] @ com - body.observed[:3, 3]) @ up)
+    if abs(rise) > options.conform_max:
+        return None
+    pose = body.pose0.copy()
+    pose[:3, 3] -= rise * up
+
+    def distance(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        best_d, best_g = np.full(len(pts), np.inf), np.tile(up, (len(pts), 1))
+        for p in parents:
+            if p == PLANE:
+                d, g = pts @ up - offset, np.tile(up, (len(pts), 1))
+            else:
+                d, g = pair_distances(shapes[p], bodies[p].pose0, pts)
+            closer = d < best_d
+            best_d[closer], best_g[closer] = d[closer], g[closer]
+        return best_d, best_g
+
+    # A rounded underside standing off its support is moved down to it, not given a foot.
+    flat_base = resting_facet(body.shape, pose, up).tip_deg >= options.flush_min_tip_deg
+    done = conform_underside(objects[child], pose, distance, up, options.conform_max + 2 * options.contact_band,
+                             extend=flat_base)
+    if done is None:
+        return None
+    obj, shift = done
+    shape = object_shape(obj, options.samples_per_object, options.seed + list(bodies).index(child))
+    old_pts, old_pose = world_points_all(shapes[child], body.pose0), body.pose0
+    shapes[child] = shape
+    bodies[child] = _Body(shape, body.observed, pose)
+    obstacles = _obstacles(child, parents, bodies, relations)
+    # The new faces span the support between vertices laid on it (across a ridge of its top):
+    # the snap, measuring edge points too, lifts the object off that hundredth of a millimetre.
+    _snap(child, parents, bodies, shapes, up, offset, None, obstacles)
+    new_pts = world_points_all(shape, bodies[child].pose0)
+    for other in obstacles:
+        before = float(pair_distances(shapes[other], bodies[other].pose0, old_pts)[0].min())
+        after = float(pair_distances(shapes[other], bodies[other].pose0, new_pts)[0].min())
+        if after < min(before, 0.0) - 1e-4:
+            shapes[child], bodies[child] = body.shape, _Body(body.shape, body.observed, old_pose)
+            return None
+    return obj, shift
 
 
 def _stability(child, normal, supports, bodies, shapes, up, offset, options) -> dict[str, Any]:  # noqa: ANN001

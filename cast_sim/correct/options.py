@@ -70,8 +70,17 @@ class CorrectOptions:
             it would cost fidelity (the whole object turns about its centre of mass) for a
             rock that a simulator settles within a fraction of a millimetre: a capped
             convex hull's base is level only to a few tenths of a degree.
+        flush_min_tip_deg: A resting facet the object would tip off within this angle is a
+            facet of a rounded body's hull (a fruit's tip at 7-8 deg, a box's at 25 deg or
+            more): such an underside standing off its support is moved down to it, never
+            extended (see ``conform_max``).
         contact_band: Child points closer than this (m) to a flat support form its
             contact polygon.
+        conform_max: A supported object moved along the support normal by at most this
+            (m) is put back at its observed height and its underside reshaped to rest on
+            the support instead (:mod:`cast_sim.correct.conform`): the underside and the
+            top it rests on are hidden and inferred, what the photo shows of the object is
+            not, and moving it moved that. 0 turns it off.
         samples_per_object: Surface points sampled per object (plus its hull vertices).
         tol: Early stop when the loss improved by less than this (m) over ``patience`` steps.
         patience: Steps over which the improvement is measured for early stopping.
@@ -99,7 +108,9 @@ class CorrectOptions:
     flat_sigma: float = 0.005
     flush_max_tilt_deg: float = 15.0
     flush_min_tilt_deg: float = 0.5
+    flush_min_tip_deg: float = 10.0
     contact_band: float = 0.002
+    conform_max: float = 0.0015
     samples_per_object: int = 300
     tol: float = 2e-6
     patience: int = 8

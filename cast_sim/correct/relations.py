@@ -98,11 +98,14 @@ class RestingFacet:
         normal: Outward facet normal in the object frame.
         tilt_deg: Angle between the facet's outward normal and the downward support normal.
         stable: The centre of mass projects inside the facet.
+        tip_deg: How far the object, standing on the facet, can be tilted before its centre
+            of mass passes the facet's nearest edge (negative when it is outside already).
     """
 
     normal: np.ndarray
     tilt_deg: float
     stable: bool
+    tip_deg: float = 0.0
 
 
 def resting_facet(shape: ObjectShape, world_from_object: np.ndarray, up: np.ndarray) -> RestingFacet:
@@ -130,13 +133,27 @@ def resting_facet(shape: ObjectShape, world_from_object: np.ndarray, up: np.ndar
         # Project the COM onto the facet plane along its normal, test each triangle.
         foot = shape.com - ((shape.com - tris[0, 0]) @ normal) * normal
         stable = bool(_inside_any_triangle(foot, tris, normal))
-        cand = RestingFacet(normal=normal, tilt_deg=tilt, stable=stable)
+        margin = _edge_distance(foot, hull.vertices, hull.faces[faces])
+        height = float(np.linalg.norm(shape.com - foot))
+        tip = float(np.degrees(np.arctan2(margin, height)))
+        cand = RestingFacet(normal=normal, tilt_deg=tilt, stable=stable, tip_deg=tip if stable else -tip)
         if fallback is None:
             fallback = cand
         if stable:
             best = cand
             break
     return best or fallback  # type: ignore[return-value]
+
+
+def _edge_distance(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Distance from ``p`` (in the facet's plane) to the facet's boundary: the edges of its
+    triangles that no other of its triangles shares."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    a, b = vertices[unique[count == 1, 0]], vertices[unique[count == 1, 1]]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0.0, 1.0)
+    return float(np.linalg.norm(a + t[:, None] * ab - p, axis=1).min())
 
 
 def _inside_any_triangle(p: np.ndarray, tris: np.ndarray, normal: np.ndarray) -> bool:

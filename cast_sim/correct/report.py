@@ -58,9 +58,12 @@ def format_table(correction: dict[str, Any]) -> str:
             f"{r['penetration_mm_before']:>5.1f} -> {r['penetration_mm_after']:<5.1f} "
             f"{r['gap_mm_before']:>5.1f} -> {r['gap_mm_after']:<5.1f}"
         )
-    lines.append(f"{'object':<36} {'moved mm':>9} {'rotated deg':>12}")
+    lines.append(f"{'object':<36} {'moved mm':>9} {'rotated deg':>12} {'underside mm':>13}")
     for name, o in correction.get("objects", {}).items():
-        lines.append(f"{name:<36} {o['moved_mm']:>9.2f} {o['rotated_deg']:>12.2f}")
+        # How far the underside was reshaped along the normal (conform.py): + raised (cut
+        # off), - lowered (extended); blank when the object was not reshaped.
+        under = f"{o['conformed_mm']:>+13.2f}" if "conformed_mm" in o else ""
+        lines.append(f"{name:<36} {o['moved_mm']:>9.2f} {o['rotated_deg']:>12.2f} {under}".rstrip())
     lines.append(
         f"iterations {correction.get('iterations', 0)}, {correction.get('seconds', 0.0):.2f} s"
     )

@@ -1,0 +1,144 @@
+"""Conform an object's hidden underside to what it rests on, instead of moving the object.
+
+The reconstruction is pixel-aligned where the camera saw the object; its underside
+(facing the support, never in view from above the table) is inferred, and so is the top
+of what it rests on where the object hides it. When the two disagree by a fraction of a
+millimetre (a can's base 0.2 mm into the book under it, a box 0.5 mm above the box
+below), moving the object to make them touch moves its visible surface, which was
+right, by that much. Reshaping the underside to lie on the support leaves the object
+where the photo shows it and makes the contact exact, on the collision parts the
+simulators use as well as on the visual mesh.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull, QhullError
+
+from cast_sim.scene import SceneObject
+
+Distance = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""World points (N x 3) -> (signed distance to the supports, negative inside; unit gradient)."""
+
+TOUCH = 2e-5
+"""Distance (m) within which a vertex counts as on the support."""
+
+
+def _onto(world: np.ndarray, distance: Distance, up: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """Move the ``moving`` vertices along ``up`` onto the supports' surface (a few Newton steps).
+
+    A step divides the signed distance by the gradient's component along ``up``, floored so
+    that a steep face of the support (a bowl's wall) cannot send a vertex far.
+    """
+    out = world.copy()
+    idx = np.flatnonzero(moving)
+    for _ in range(3):
+        if not len(idx):
+            break
+        d, g = distance(out[idx])
+        step = -d / np.maximum(g @ up, 0.3)
+        out[idx] += step[:, None] * up
+        idx = idx[np.abs(d) > TOUCH]
+    return out
+
+
+def conform_underside(obj: SceneObject, world_from_object: np.ndarray, distance: Distance, up: np.ndarray,
+                      max_shift: float, extend: bool = True) -> tuple[SceneObject, float] | None:
+    """Reshape ``obj``'s underside so that, at ``world_from_object``, it just rests on its supports.
+
+    The visual mesh and the convex parts (taken together) are reshaped each on its own. Where
+    one is inside the supports, every vertex of it inside rises along ``up`` onto their
+    surface: the hidden volume the reconstruction put there is cut off. Where one stands off
+    them, the vertices of its base (the lowest, within half the gap) come down onto them.
+
+    Args:
+        obj: The object (mesh and collision parts in its frame).
+        world_from_object: The pose at which it must rest.
+        distance: Signed distance (and gradient) of world points to the supports.
+        up: The support normal.
+        max_shift: Largest move of a vertex (m); more than that is no disagreement of
+            hidden surfaces, and the object is left for the pose optimiser to move.
+        extend: Whether a base standing off the supports may be extended down to them.
+            Only a flat base should: extended, a rounded underside gets a foot.
+
+    Returns:
+        The reshaped object and the signed shift (m; positive: cut off, negative: extended),
+        or None when it does not apply: nothing to do, a vertex would move more than
+        ``max_shift``, the centre of mass would not stand over the new contact, or a
+        face of the mesh would turn over.
+    """
+    r, t = world_from_object[:3, :3], world_from_object[:3, 3]
+    geoms = [obj.mesh, *obj.collision]
+    worlds = [np.asarray(g.vertices) @ r.T + t for g in geoms]
+    dists = [distance(w)[0] for w in worlds]
+    moving = []
+    # The visual mesh and the convex parts (together) each on their own: a bowl's parts may
+    # stand off the table where its visual mesh rests on it.
+    for group in ([0], list(range(1, len(geoms)))):
+        if not group:
+            continue
+        lowest = min(float(dists[i].min()) for i in group)
+        for i in group:
+            if lowest < -TOUCH:
+                moving.append(dists[i] < 0)
+            elif lowest > TOUCH and extend:
+                moving.append(dists[i] < 1.5 * lowest)
+            else:
+                moving.append(np.zeros(len(worlds[i]), bool))
+    if not any(m.any() for m in moving):
+        return None
+    moved = [_onto(w, distance, up, m) if m.any() else w for w, m in zip(worlds, moving)]
+    rises = [float(((a - b) @ up)[m].max(initial=0.0)) - float(((b - a) @ up)[m].max(initial=0.0))
+             for a, b, m in zip(moved, worlds, moving)]
+    signed = max(rises, key=abs)
+    shift = abs(signed)
+    if shift > max_shift:
+        return None
+
+    # What it rests on: the vertices brought onto the supports, and those already within the
+    # shift of them (off them by less, it could rock by no more than that).
+    contact = np.concatenate([w[m | (d < shift + TOUCH)] for w, m, d in zip(moved, moving, dists)])
+    com = obj.mesh.center_mass @ r.T + t
+    if not _over(com, contact, up):
+        return None
+    local = [(w - t) @ r for w in moved]
+    mesh = obj.mesh.copy()
+    mesh.vertices = local[0]
+    # Only vertices move, so the mesh stays closed; no face may turn over.
+    flipped = np.einsum("ij,ij->i", mesh.face_normals, obj.mesh.face_normals) < 0.0
+    if flipped.any() or (obj.mesh.is_volume and not mesh.is_volume):
+        return None
+    parts = []
+    for part, verts, m in zip(obj.collision, local[1:], moving[1:]):
+        if not m.any():
+            parts.append(part)
+            continue
+        try:
+            p = trimesh.convex.convex_hull(verts)
+        except QhullError:
+            continue  # flattened onto the support entirely: nothing of it is left above
+        if p.is_volume and p.volume > 1e-12:
+            parts.append(p)
+    if obj.collision and not parts:
+        return None
+    return replace(obj, mesh=mesh, collision=tuple(parts)), signed
+
+
+def _over(com: np.ndarray, contact: np.ndarray, up: np.ndarray) -> bool:
+    """Whether ``com`` projects along ``up`` inside the convex hull of the ``contact`` points."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(up, a)
+    e1 /= np.linalg.norm(e1)
+    basis = np.stack([e1, np.cross(up, e1)])
+    flat = contact @ basis.T
+    if len(flat) < 3:
+        return False
+    try:
+        hull = ConvexHull(flat)
+    except QhullError:
+        return False
+    return bool(np.all(hull.equations[:, :2] @ (basis @ com) + hull.equations[:, 2] <= 0.0))
