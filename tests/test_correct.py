@@ -416,3 +416,27 @@ def test_a_move_beyond_conform_max_is_a_move() -> None:
     upper = out.object("upper")
     assert "conformed_mm" not in out.correction["objects"]["upper"]
     assert upper.world_from_object[2, 3] == pytest.approx(0.05, abs=3e-5)
+
+
+def test_a_post_under_a_flaring_rim_is_pushed_out_sideways() -> None:
+    """rgb 1004: an object stood 9.5 mm into the flaring wall above it. The way out is mostly
+    along the normal, but only its points were inside the other object, none of the other's in
+    it, so the snap (which lifts the upper one by its own points inside the lower one) saw
+    nothing to do, and the pair stayed that deep. Such a pair is pushed apart across instead."""
+    profile = np.array([[0.0, 0.0], [0.02, 0.0], [0.02, 0.03], [0.06, 0.04], [0.06, 0.05], [0.0, 0.05]])
+    flared = trimesh.creation.revolve(profile, sections=12)  # its samples miss the post's tip
+    post = box((0.008, 0.008, 0.038))
+    at = 0.047 * np.array([np.cos(np.radians(15.0)), np.sin(np.radians(15.0)), 0.0])
+    # As in that scene both stand on the table and touch at an edge (stated: from the geometry
+    # alone the flare would rather rest on the post).
+    stated = (Relation(PLANE, "flared", "support", "stack", source="user"),
+              Relation(PLANE, "post", "support", "stack", source="user"),
+              Relation("flared", "post", "contact", "edge", source="user"))
+    before = scene(obj("flared", flared, pose((0, 0, 0))), obj("post", post, pose(tuple(at))), relations=stated)
+    pen, _ = pair_gap(*before.objects)
+    assert pen > 0.0015
+    out = correct(before)
+    pen, _ = pair_gap(*out.objects)
+    assert pen < 2e-4
+    for o in out.objects:
+        assert abs(lowest(o)) < 1e-4  # both still on the table

@@ -357,14 +357,16 @@ def optimize_poses(
 
     Args:
         scene: The scene at its observed poses (``world_from_object``).
-        shapes: The objects' shapes.
+        shapes: The objects' shapes. The shape of an object whose underside is reshaped
+            (``options.conform_max``) is replaced in this dict.
         relations: The relation graph to satisfy.
         options: Optimiser options.
         progress: Optional callback ``(fraction, message)``.
 
     Returns:
         ``(poses, stats)``: corrected world_from_object per object, and per-level
-        iterations, per-object stability facts and warnings.
+        iterations, per-object stability facts, warnings and (``conformed``) the objects
+        whose underside was reshaped, by name.
     """
     up = plane_normal(scene)
     offset = float(scene.support_plane.offset)
@@ -639,8 +641,19 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings,  # noqa: A
             reach = float(np.linalg.norm(across))
             if reach < MIN_ACROSS:  # mostly along the support normal: the snap's job
                 above, below = (a, b) if direction @ up > 0 else (b, a)  # direction: the way a moves out
-                sunk.setdefault(above, []).append(below)
-                continue
+                lifted = world_points_all(shapes[above], bodies[above].pose0)
+                if float(pair_distances(shapes[below], bodies[below].pose0, lifted)[0].min()) < -SEPARATION_TOL:
+                    sunk.setdefault(above, []).append(below)
+                    continue
+                # Only the lower one's points are in the upper one (a box under a bowl's flaring
+                # wall): the snap, measuring the upper one's points, sees nothing to lift it off,
+                # and the pair stayed 9.5 mm deep. Apart across, from centre to centre.
+                ca = bodies[a].pose0[:3, :3] @ shapes[a].com + bodies[a].pose0[:3, 3]
+                cb = bodies[b].pose0[:3, :3] @ shapes[b].com + bodies[b].pose0[:3, 3]
+                across = (ca - cb) - ((ca - cb) @ up) * up
+                if float(np.linalg.norm(across)) < 1e-9:
+                    continue
+                across, reach = across / np.linalg.norm(across), 1.0
             if depth > worst:
                 worst, worst_pair = depth, (a, b)
             # Moving across by depth / reach clears a penetration of that depth along the normal.
@@ -901,9 +914,10 @@ def _conform(child, parents, objects, bodies, shapes, up, offset, relations, opt
     shapes[child] = shape
     bodies[child] = _Body(shape, body.observed, pose)
     obstacles = _obstacles(child, parents, bodies, relations)
-    # The new faces span the support between vertices laid on it (across a ridge of its top):
-    # the snap, measuring edge points too, lifts the object off that hundredth of a millimetre.
-    _snap(child, parents, bodies, shapes, up, offset, None, obstacles)
+    if options.snap:
+        # The new faces span the support between vertices laid on it (across a ridge of its
+        # top): the snap, measuring edge points too, lifts the object off that last bit.
+        _snap(child, parents, bodies, shapes, up, offset, None, obstacles)
     new_pts = world_points_all(shape, bodies[child].pose0)
     for other in obstacles:
         before = float(pair_distances(shapes[other], bodies[other].pose0, old_pts)[0].min())
