@@ -27,6 +27,10 @@ Distance = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 TOUCH = 2e-5
 """Distance (m) within which a vertex counts as on the support."""
 
+BAND = 0.005
+"""Height (m, plus four times the largest shift) above an object's lowest point within which
+its vertices may be reshaped."""
+
 
 def _onto(world: np.ndarray, distance: Distance, up: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """Move the ``moving`` vertices along ``up`` onto the supports' surface (a few Newton steps).
@@ -74,7 +78,17 @@ def conform_underside(obj: SceneObject, world_from_object: np.ndarray, distance:
     r, t = world_from_object[:3, :3], world_from_object[:3, 3]
     geoms = [obj.mesh, *obj.collision]
     worlds = [np.asarray(g.vertices) @ r.T + t for g in geoms]
-    dists = [distance(w)[0] for w in worlds]
+    # Only what is near the bottom can rest on the supports: the distance of the rest (most of
+    # a visual mesh's vertices) is not computed. A side sunk into a support higher up is not
+    # the underside's; the pose's snap clears it.
+    bottom = min(float((w @ up).min()) for w in worlds)
+    dists = []
+    for w in worlds:
+        d = np.full(len(w), np.inf)
+        low = w @ up < bottom + BAND + 4.0 * max_shift
+        if low.any():
+            d[low] = distance(w[low])[0]
+        dists.append(d)
     moving = []
     # The visual mesh and the convex parts (together) each on their own: a bowl's parts may
     # stand off the table where its visual mesh rests on it.

@@ -56,6 +56,7 @@ from scipy.spatial import ConvexHull, QhullError
 from cast_sim.correct.conform import conform_underside
 from cast_sim.correct.options import CorrectOptions
 from cast_sim.correct.relations import (
+    world_bounds,
     infer_relations_from_shapes,
     load_relations,
     merge_relations,
@@ -886,7 +887,7 @@ def _conform(child, parents, objects, bodies, shapes, up, offset, relations, opt
     body = bodies[child]
     com = body.shape.com
     rise = float((body.pose0[:3, :3] @ com + body.pose0[:3, 3] - body.observed[:3, :3] @ com - body.observed[:3, 3]) @ up)
-    if abs(rise) > options.conform_max:
+    if abs(rise) > options.conform_max or abs(rise) < 2e-5:  # too far, or where it was seen
         return None
     pose = body.pose0.copy()
     pose[:3, 3] -= rise * up
@@ -913,7 +914,12 @@ def _conform(child, parents, objects, bodies, shapes, up, offset, relations, opt
     old_pts, old_pose = world_points_all(shapes[child], body.pose0), body.pose0
     shapes[child] = shape
     bodies[child] = _Body(shape, body.observed, pose)
-    obstacles = _obstacles(child, parents, bodies, relations)
+    lo, hi = old_pts.min(0) - options.relation_options.contact_tol, old_pts.max(0) + options.relation_options.contact_tol
+    obstacles = []
+    for other in _obstacles(child, parents, bodies, relations):
+        o_lo, o_hi = world_bounds(shapes[other], bodies[other].pose0)
+        if np.all(o_lo <= hi) and np.all(lo <= o_hi):  # only what is near can be sunk into
+            obstacles.append(other)
     if options.snap:
         # The new faces span the support between vertices laid on it (across a ridge of its
         # top): the snap, measuring edge points too, lifts the object off that last bit.

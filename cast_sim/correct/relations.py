@@ -65,7 +65,7 @@ def penetration(
     for sign, (s, pose, t, target_pose) in ((1.0, (a, world_from_a, b, world_from_b)),
                                              (-1.0, (b, world_from_b, a, world_from_a))):
         pts = world_points_all(s, pose)
-        lo, hi = _world_bounds(t, target_pose)
+        lo, hi = world_bounds(t, target_pose)
         pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
         if not len(pts):
             continue
@@ -84,7 +84,8 @@ def world_points_all(shape: ObjectShape, world_from_object: np.ndarray) -> np.nd
     return pts @ world_from_object[:3, :3].T + world_from_object[:3, 3]
 
 
-def _world_bounds(shape: ObjectShape, world_from_object: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def world_bounds(shape: ObjectShape, world_from_object: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World axis-aligned bounds ``(lo, hi)`` of the object's hull's box at a pose."""
     corners = np.array(np.meshgrid(*zip(*shape.hull.bounds), indexing="ij")).reshape(3, -1).T
     w = corners @ world_from_object[:3, :3].T + world_from_object[:3, 3]
     return w.min(0), w.max(0)
