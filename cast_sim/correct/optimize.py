@@ -77,6 +77,9 @@ log = logging.getLogger(__name__)
 SEPARATION_TOL = 5e-5
 """Pairs interpenetrating less than this (m) after the optimiser are left as they are."""
 
+CONFORM_MIN = 1e-4
+"""A move along the support normal smaller than this (m) is kept as a move, not conformed."""
+
 MIN_ACROSS = 0.3
 """A penetration whose way out has less than this component across the support normal is
 cleared by the snap (along the normal), not by a sideways push."""
@@ -887,7 +890,9 @@ def _conform(child, parents, objects, bodies, shapes, up, offset, relations, opt
     body = bodies[child]
     com = body.shape.com
     rise = float((body.pose0[:3, :3] @ com + body.pose0[:3, 3] - body.observed[:3, :3] @ com - body.observed[:3, 3]) @ up)
-    if abs(rise) > options.conform_max or abs(rise) < 2e-5:  # too far, or where it was seen
+    # Too far to be hidden surfaces disagreeing; or too little to matter (a move that small
+    # costs the photo nothing, and reshaping costs a rebuilt shape).
+    if abs(rise) > options.conform_max or abs(rise) < CONFORM_MIN:
         return None
     pose = body.pose0.copy()
     pose[:3, 3] -= rise * up
