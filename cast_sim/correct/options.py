@@ -77,8 +77,8 @@ class CorrectOptions:
         contact_band: Child points closer than this (m) to a flat support form its
             contact polygon.
         conform_max: A supported object moved along the support normal by at most this
-            (m) is put back at its observed height and its underside reshaped to rest on
-            the support instead (:mod:`cast_sim.correct.conform`): the underside and the
+            (m; and by at least 0.1 mm, below which a move costs nothing) is put back at its
+            observed height and its underside reshaped to rest on the support instead (:mod:`cast_sim.correct.conform`): the underside and the
             top it rests on are hidden and inferred, what the photo shows of the object is
             not, and moving it moved that. 0 turns it off.
         samples_per_object: Surface points sampled per object (plus its hull vertices).
