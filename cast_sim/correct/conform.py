@@ -19,6 +19,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, QhullError
 
+from cast_sim.correct.relations import plane_basis
 from cast_sim.scene import SceneObject
 
 Distance = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -144,10 +145,7 @@ def conform_underside(obj: SceneObject, world_from_object: np.ndarray, distance:
 
 def _over(com: np.ndarray, contact: np.ndarray, up: np.ndarray) -> bool:
     """Whether ``com`` projects along ``up`` inside the convex hull of the ``contact`` points."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(up, a)
-    e1 /= np.linalg.norm(e1)
-    basis = np.stack([e1, np.cross(up, e1)])
+    basis = plane_basis(up)
     flat = contact @ basis.T
     if len(flat) < 3:
         return False

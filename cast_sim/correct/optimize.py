@@ -62,6 +62,7 @@ from cast_sim.correct.relations import (
     merge_relations,
     pair_distances,
     penetration,
+    plane_basis,
     plane_normal,
     resting_facet,
     world_points,
@@ -678,16 +679,9 @@ def _separate(movers, pairs, relations, bodies, shapes, up, warnings,  # noqa: A
     return {n: float(np.linalg.norm(v)) for n, v in shifted.items()}, sunk
 
 
-def _plane_basis(normal: np.ndarray) -> np.ndarray:
-    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(normal, a)
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(normal, e1)])
-
-
 def _contact_polygon(child_pts: np.ndarray, d: np.ndarray, normal: np.ndarray, band: float):  # noqa: ANN202
     """Half-planes ``A x <= b`` (2-D, in the support plane's basis) of the contact polygon."""
-    basis = _plane_basis(normal)
+    basis = plane_basis(normal)
     near = child_pts[np.abs(d) < band] @ basis.T
     if len(near) < 3:
         return None
@@ -768,7 +762,7 @@ def _resting_plane(child, child_pose, parent, parent_pose, normal, spacing=0.002
     ``band`` of its lowest point). Returns None when the envelope is degenerate
     (then the top is flat to the sampling and ``normal`` is right).
     """
-    basis = _plane_basis(normal)
+    basis = plane_basis(normal)
     pts = world_points(child, child_pose)
     h = pts @ normal
     foot = (pts[h < h.min() + band] @ basis.T)

@@ -78,9 +78,10 @@ class CorrectOptions:
             contact polygon.
         conform_max: A supported object moved along the support normal by at most this
             (m; and by at least 0.1 mm, below which a move costs nothing) is put back at its
-            observed height and its underside reshaped to rest on the support instead (:mod:`cast_sim.correct.conform`): the underside and the
-            top it rests on are hidden and inferred, what the photo shows of the object is
-            not, and moving it moved that. 0 turns it off.
+            observed height and its underside reshaped to rest on the support instead
+            (:mod:`cast_sim.correct.conform`): the underside and the top it rests on are
+            hidden and inferred, what the photo shows of the object is not, and moving it
+            moved that. 0 turns it off.
         samples_per_object: Surface points sampled per object (plus its hull vertices).
         tol: Early stop when the loss improved by less than this (m) over ``patience`` steps.
         patience: Steps over which the improvement is measured for early stopping.

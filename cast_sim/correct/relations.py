@@ -84,6 +84,14 @@ def world_points_all(shape: ObjectShape, world_from_object: np.ndarray) -> np.nd
     return pts @ world_from_object[:3, :3].T + world_from_object[:3, 3]
 
 
+def plane_basis(normal: np.ndarray) -> np.ndarray:
+    """Two orthonormal rows spanning the plane perpendicular to the unit ``normal``."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(normal, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(normal, e1)])
+
+
 def world_bounds(shape: ObjectShape, world_from_object: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World axis-aligned bounds ``(lo, hi)`` of the object's hull's box at a pose."""
     corners = np.array(np.meshgrid(*zip(*shape.hull.bounds), indexing="ij")).reshape(3, -1).T
@@ -134,9 +142,10 @@ def resting_facet(shape: ObjectShape, world_from_object: np.ndarray, up: np.ndar
         # Project the COM onto the facet plane along its normal, test each triangle.
         foot = shape.com - ((shape.com - tris[0, 0]) @ normal) * normal
         stable = bool(_inside_any_triangle(foot, tris, normal))
+        if fallback is not None and not stable:
+            continue  # neither returned nor kept: spare the edge distance
         margin = _edge_distance(foot, hull.vertices, hull.faces[faces])
-        height = float(np.linalg.norm(shape.com - foot))
-        tip = float(np.degrees(np.arctan2(margin, height)))
+        tip = float(np.degrees(np.arctan2(margin, float(np.linalg.norm(shape.com - foot)))))
         cand = RestingFacet(normal=normal, tilt_deg=tilt, stable=stable, tip_deg=tip if stable else -tip)
         if fallback is None:
             fallback = cand
