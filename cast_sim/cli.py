@@ -7,6 +7,7 @@ Every :class:`~cast_sim.errors.CastSimError` becomes one red line and exit code 
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import logging
 import math
@@ -14,9 +15,9 @@ import os
 import re
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, is_dataclass, replace
 from pathlib import Path
-from typing import Annotated, ClassVar
+from typing import Annotated, ClassVar, get_type_hints
 
 import typer
 from rich.console import Console
@@ -108,16 +109,26 @@ def _fail(message: str, code: int) -> typer.Exit:
 
 
 def command(name: str | None = None):
-    """``app.command`` whose errors become one red line: exit 2 for a cast-sim error or an
-    unusable file, 130 on Ctrl-C, 128 + N on SIGTERM/SIGHUP, 1 for an internal error (whose
-    traceback ``CAST_SIM_DEBUG=1`` shows)."""
+    """Register ``fn`` as a command whose errors become one red line: exit 2 for a cast-sim
+    error or an unusable file, 130 on Ctrl-C, 128 + N on SIGTERM/SIGHUP, 1 for an internal
+    error (whose traceback ``CAST_SIM_DEBUG=1`` shows).
+
+    A parameter typed with an option group (a frozen dataclass of ``Annotated`` option
+    fields, e.g. :class:`LearnedArgs`) appears on the command line as the group's fields and
+    reaches ``fn`` as one instance. ``fn`` itself is returned unchanged: other commands (``demo``)
+    call it with groups they build.
+    """
 
     def decorate(fn):
+        flat, groups = _expand_groups(fn)
+
         @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
+        def wrapper(**kwargs):
             try:
                 _check_numbers(kwargs)
-                return fn(*args, **kwargs)
+                for param, group in groups.items():
+                    kwargs[param] = group(**{f.name: kwargs.pop(f.name) for f in fields(group)})
+                return fn(**kwargs)
             except CastSimError as e:
                 raise _fail(str(e), 2) from None
             except KeyboardInterrupt:
@@ -136,9 +147,34 @@ def command(name: str | None = None):
                 raise _fail(f"internal error ({type(e).__name__}: {first}); rerun with "
                             "CAST_SIM_DEBUG=1 for the traceback and please report it", 1) from None
 
-        return app.command(name, cls=_Command)(wrapper)
+        del wrapper.__wrapped__  # typer reads the flat signature below, not fn's
+        wrapper.__signature__ = flat
+        wrapper.__annotations__ = {p.name: p.annotation for p in flat.parameters.values()}
+        app.command(name, cls=_Command)(wrapper)
+        return fn
 
     return decorate
+
+
+def _expand_groups(fn) -> tuple[inspect.Signature, dict[str, type]]:
+    """``fn``'s signature with each option-group parameter replaced by the group's fields
+    (in the group's order, at the parameter's place), and the groups by parameter name."""
+    hints = get_type_hints(fn, include_extras=True)
+    params: list[inspect.Parameter] = []
+    groups: dict[str, type] = {}
+    for p in inspect.signature(fn).parameters.values():
+        kind = hints[p.name]
+        if not is_dataclass(kind):
+            params.append(p.replace(annotation=kind, kind=inspect.Parameter.KEYWORD_ONLY))
+            continue
+        groups[p.name] = kind
+        field_hints = get_type_hints(kind, include_extras=True)
+        params += [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=f.default,
+                                     annotation=field_hints[f.name]) for f in fields(kind)]
+    names = [p.name for p in params]
+    if len(set(names)) != len(names):
+        raise TypeError(f"{fn.__name__}: two option groups declare the same parameter")
+    return inspect.Signature(params), groups
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 """Package data: the bundled example ships inside the package (``assets/`` at the top of a
@@ -405,20 +441,48 @@ def _model_ref(value: str, option: str) -> str:
 
 
 @dataclass(frozen=True)
-class LearnedArgs:
-    """The learned-backend options of export, reconstruct and batch, as given."""
+class SceneInputs:
+    """The files that come with the photo (export, reconstruct), as given."""
 
-    depth_model: str | None = None
-    segment_model: str | None = None
-    segment_masks: str = DEFAULT_SEGMENTER
-    prompt: str | None = None
-    box_threshold: float = 0.2
-    vlm_url: str | None = None
-    vlm_model: str | None = None
-    vlm_samples: int = 5
-    vlm_timeout: float = 30.0
-    vlm_filter: bool = False
-    generator: str | None = None
+    depth: DepthOpt = None
+    masks: MasksOpt = None
+    labels: LabelsOpt = None
+    intrinsics: IntrOpt = None
+
+
+@dataclass(frozen=True)
+class ImageArgs:
+    """How the input images are read and the camera is known (export, reconstruct, batch)."""
+
+    depth_scale: DepthScaleOpt = 0.001
+    max_pixels: MaxPixelsOpt = DEFAULT_MAX_PIXELS
+    fov: FovOpt = None
+
+
+@dataclass(frozen=True)
+class ReconstructArgs:
+    """Photo-only scale and the seed of every randomised step (export, reconstruct, batch)."""
+
+    camera_height: CamHeightOpt = None
+    object_size: ObjSizeOpt = None
+    seed: SeedOpt = 0
+
+
+@dataclass(frozen=True)
+class LearnedArgs:
+    """The learned-backend options (export, reconstruct, batch), as given."""
+
+    depth_model: DepthModelOpt = None
+    segment_model: SegModelOpt = None
+    segment_masks: SegMasksOpt = DEFAULT_SEGMENTER
+    prompt: PromptOpt = None
+    box_threshold: BoxThresholdOpt = 0.2
+    vlm_url: VlmUrlOpt = None
+    vlm_model: VlmModelOpt = None
+    vlm_samples: VlmSamplesOpt = 5
+    vlm_timeout: VlmTimeoutOpt = 30.0
+    vlm_filter: VlmFilterOpt = False
+    generator: GeneratorOpt = None
 
     def vlm(self, seed: int):
         """The VlmOptions, or None without --vlm-url."""
@@ -434,16 +498,46 @@ class LearnedArgs:
                           timeout_s=self.vlm_timeout, seed=seed)
 
 
-def _reconstruct_options(seed: int, camera_height: float | None, object_size: list[str] | None,
-                         learned: LearnedArgs = LearnedArgs()):
+@dataclass(frozen=True)
+class ExportArgs:
+    """Formats, collision shapes and physical properties (export, batch)."""
+
+    format: FormatOpt = "all"
+    coacd_threshold: ThresholdOpt = 0.05
+    max_hulls: MaxHullsOpt = 64
+    density: DensityOpt = None
+    friction: FrictionOpt = 0.8
+
+
+@dataclass(frozen=True)
+class SettleArgs:
+    """Whether and how the scene is settled in the simulators (export, batch)."""
+
+    no_validate: NoValidateOpt = False
+    engine: EngineOpt = "mujoco,pybullet"
+    seconds: SecondsOpt = 2.0
+
+
+@dataclass(frozen=True)
+class OutputArgs:
+    """Where the scene folder goes and what is printed (export, reconstruct)."""
+
+    out: OutOpt = None
+    overwrite: OverwriteOpt = False
+    json_out: JsonOpt = False
+    verbose: VerboseOpt = 0
+
+
+def _reconstruct_options(recon: ReconstructArgs, learned: LearnedArgs = LearnedArgs()):
     from cast_sim.reconstruct import ReconstructOptions
 
+    seed = recon.seed
     opts = ReconstructOptions()
     if learned.depth_model is not None:
         from cast_sim.backends.depth import DepthOptions
 
         opts = replace(opts, depth_model=_model_ref(learned.depth_model, "--depth-model"),
-                       depth=DepthOptions(camera_height=camera_height))
+                       depth=DepthOptions(camera_height=recon.camera_height))
     if learned.segment_model is not None:
         from cast_sim.backends.segment import SegmentModelOptions
 
@@ -471,7 +565,8 @@ def _reconstruct_options(seed: int, camera_height: float | None, object_size: li
         segment=replace(opts.segment, seed=seed),
         completion=replace(opts.completion, seed=seed),
     )
-    sizes = _object_sizes(object_size)
+    sizes = _object_sizes(recon.object_size)
+    camera_height = recon.camera_height
     if camera_height is not None or sizes:
         if camera_height is not None and not (0.05 <= camera_height <= 20.0):
             raise InputError(None, f"--camera-height {camera_height}: expected metres in [0.05, 20]")
@@ -493,193 +588,154 @@ class _PipelineOptions:
     validate: object | None  # None: validation skipped
 
 
+def _validate_options(settle: SettleArgs, formats: tuple[str, ...], format: str,
+                      rerun: Path | None, rerun_collision: bool):
+    """The ValidateOptions of the engines that can load the chosen formats (a note for each
+    one that cannot), or None when validation is off or no engine can run."""
+    from cast_sim.validate.report import ValidateOptions
+
+    engines = _engines(settle.engine)
+    if settle.seconds <= 0:
+        raise InputError(None, f"--seconds {settle.seconds}: expected > 0")
+    if settle.no_validate:
+        return None
+    usable = tuple(e for e in engines if ENGINE_FORMAT[e] in formats)
+    for e in engines:
+        if e not in usable:
+            console.print(f"[yellow]note:[/yellow] {e} check skipped: it loads the "
+                          f"{ENGINE_FORMAT[e]} file, which --format {safe(format)} does not write "
+                          f"(add {ENGINE_FORMAT[e]} to --format)")
+    if not usable:
+        console.print("[yellow]note:[/yellow] validation skipped: no chosen engine can load "
+                      "the chosen formats")
+        return None
+    return ValidateOptions(engines=usable, seconds=settle.seconds, rerun=rerun,
+                           rerun_collision=rerun_collision)
+
+
 def _pipeline_options(
-    *, format: str, engine: str, jobs: int, seed: int, coacd_threshold: float, max_hulls: int,
-    density: float | None, friction: float, seconds: float, relations: Path | None,
-    no_validate: bool, rerun: Path | None, camera_height: float | None,
-    object_size: list[str] | None, learned: LearnedArgs = LearnedArgs(),
+    export: ExportArgs = ExportArgs(), settle: SettleArgs = SettleArgs(),
+    recon: ReconstructArgs = ReconstructArgs(), learned: LearnedArgs = LearnedArgs(), *,
+    jobs: int = 0, relations: Path | None = None, rerun: Path | None = None,
     rerun_collision: bool = True,
 ) -> _PipelineOptions:
     """Check the shared export options and build each stage's options from them."""
     from cast_sim.correct import CorrectOptions
     from cast_sim.export.options import CoacdOptions, ExportOptions
-    from cast_sim.validate.report import ValidateOptions
 
-    formats = _formats(format)
-    engines = _engines(engine)
+    formats = _formats(export.format)
     if jobs < 0:
         raise InputError(None, f"--jobs {jobs}: expected 0 (all cores) or a positive count")
-    if not 0.0 < coacd_threshold <= 1.0:
-        raise InputError(None, f"--coacd-threshold {coacd_threshold}: expected a value in (0, 1]")
-    if max_hulls < 1:
-        raise InputError(None, f"--max-hulls {max_hulls}: expected at least 1")
-    if density is not None and density <= 0:
-        raise InputError(None, f"--density {density}: expected kg/m^3 > 0")
-    if friction <= 0:
-        raise InputError(None, f"--friction {friction}: expected > 0")
-    if seconds <= 0:
-        raise InputError(None, f"--seconds {seconds}: expected > 0")
+    if not 0.0 < export.coacd_threshold <= 1.0:
+        raise InputError(None, f"--coacd-threshold {export.coacd_threshold}: expected a value in (0, 1]")
+    if export.max_hulls < 1:
+        raise InputError(None, f"--max-hulls {export.max_hulls}: expected at least 1")
+    if export.density is not None and export.density <= 0:
+        raise InputError(None, f"--density {export.density}: expected kg/m^3 > 0")
+    if export.friction <= 0:
+        raise InputError(None, f"--friction {export.friction}: expected > 0")
+    validate = _validate_options(settle, formats, export.format, rerun, rerun_collision)
     if relations is not None and not relations.is_file():
         raise InputError(relations, "relations file not found")
-    validate = None
-    if not no_validate:
-        usable = tuple(e for e in engines if ENGINE_FORMAT[e] in formats)
-        for e in engines:
-            if e not in usable:
-                console.print(f"[yellow]note:[/yellow] {e} check skipped: it loads the "
-                              f"{ENGINE_FORMAT[e]} file, which --format {safe(format)} does not write "
-                              f"(add {ENGINE_FORMAT[e]} to --format)")
-        if usable:
-            validate = ValidateOptions(engines=usable, seconds=seconds, rerun=rerun,
-                                       rerun_collision=rerun_collision)
-        else:
-            console.print("[yellow]note:[/yellow] validation skipped: no chosen engine can load "
-                          "the chosen formats")
     return _PipelineOptions(
         formats=formats,
-        reconstruct=_reconstruct_options(seed, camera_height, object_size, learned),
-        correct=CorrectOptions(seed=seed, relations_file=relations, vlm=learned.vlm(seed)),
+        reconstruct=_reconstruct_options(recon, learned),
+        correct=CorrectOptions(seed=recon.seed, relations_file=relations, vlm=learned.vlm(recon.seed)),
         export=ExportOptions(
-            coacd=CoacdOptions(threshold=coacd_threshold, max_hulls=max_hulls, seed=seed),
-            jobs=jobs, density=density, friction=friction,
+            coacd=CoacdOptions(threshold=export.coacd_threshold, max_hulls=export.max_hulls,
+                               seed=recon.seed),
+            jobs=jobs, density=export.density, friction=export.friction,
         ),
         validate=validate,
     )
 
 
+def _default_out(photo: Path, output: OutputArgs) -> Path:
+    return output.out or Path(f"{photo.stem}_sim")
+
+
 @command()
 def export(
     photo: PhotoArg,
-    depth: DepthOpt = None,
-    depth_scale: DepthScaleOpt = 0.001,
-    masks: MasksOpt = None,
-    labels: LabelsOpt = None,
-    max_pixels: MaxPixelsOpt = DEFAULT_MAX_PIXELS,
-    intrinsics: IntrOpt = None,
-    fov: FovOpt = None,
-    camera_height: CamHeightOpt = None,
-    object_size: ObjSizeOpt = None,
-    seed: SeedOpt = 0,
+    inputs: SceneInputs = SceneInputs(),
+    image: ImageArgs = ImageArgs(),
+    recon: ReconstructArgs = ReconstructArgs(),
     relations: RelationsOpt = None,
     no_correct: NoCorrectOpt = False,
-    format: FormatOpt = "all",
+    exporting: ExportArgs = ExportArgs(),
     jobs: JobsOpt = 0,
-    coacd_threshold: ThresholdOpt = 0.05,
-    max_hulls: MaxHullsOpt = 64,
-    density: DensityOpt = None,
-    friction: FrictionOpt = 0.8,
-    no_validate: NoValidateOpt = False,
-    engine: EngineOpt = "mujoco,pybullet",
-    seconds: SecondsOpt = 2.0,
+    settle: SettleArgs = SettleArgs(),
     rerun: RerunOpt = None,
     no_rerun_collision: NoRerunCollisionOpt = False,
     strict: StrictOpt = False,
-    depth_model: DepthModelOpt = None,
-    segment_model: SegModelOpt = None,
-    segment_masks: SegMasksOpt = DEFAULT_SEGMENTER,
-    prompt: PromptOpt = None,
-    box_threshold: BoxThresholdOpt = 0.2,
-    vlm_url: VlmUrlOpt = None,
-    vlm_model: VlmModelOpt = None,
-    vlm_samples: VlmSamplesOpt = 5,
-    vlm_timeout: VlmTimeoutOpt = 30.0,
-    vlm_filter: VlmFilterOpt = False,
-    generator: GeneratorOpt = None,
-    out: OutOpt = None,
-    overwrite: OverwriteOpt = False,
-    json_out: JsonOpt = False,
-    verbose: VerboseOpt = 0,
+    learned: LearnedArgs = LearnedArgs(),
+    output: OutputArgs = OutputArgs(),
 ) -> None:
     """Photo (+ depth, + masks) -> scene folder with MJCF, URDF, USD, validated."""
-    out = out or Path(f"{photo.stem}_sim")
-    inputs = (photo, depth, intrinsics, masks, labels, relations)
-    check_target(out, overwrite=overwrite, inputs=inputs)  # before the heavy imports
+    out = _default_out(photo, output)
+    files = (photo, inputs.depth, inputs.intrinsics, inputs.masks, inputs.labels, relations)
+    check_target(out, overwrite=output.overwrite, inputs=files)  # before the heavy imports
 
-    from cast_sim.api import build_scene_folder, reconstruct_photo
+    from cast_sim.api import build_scene_folder
 
-    _setup_logging(verbose)
-    opts = _pipeline_options(
-        format=format, engine=engine, jobs=jobs, seed=seed, coacd_threshold=coacd_threshold,
-        max_hulls=max_hulls, density=density, friction=friction, seconds=seconds,
-        relations=relations, no_validate=no_validate, rerun=rerun,
-        rerun_collision=not no_rerun_collision, camera_height=camera_height, object_size=object_size,
-        learned=LearnedArgs(depth_model, segment_model, segment_masks, prompt, box_threshold, vlm_url,
-                              vlm_model, vlm_samples, vlm_timeout, vlm_filter, generator),
-    )
+    _setup_logging(output.verbose)
+    opts = _pipeline_options(exporting, settle, recon, learned, jobs=jobs, relations=relations,
+                             rerun=rerun, rerun_collision=not no_rerun_collision)
     if opts.validate is not None and opts.validate.rerun is not None:
         from cast_sim.validate.run import check_recording_path
 
         check_recording_path(out, opts.validate.rerun)
     progress = StageProgress()
-    with claim_output(out, overwrite=overwrite, inputs=inputs) as staging:
-        scene = reconstruct_photo(
-            photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov,
-            masks=masks, labels=labels, options=opts.reconstruct, progress=progress,
-            max_pixels=max_pixels,
-        )
-        _print_depth_honesty(scene)
+    with claim_output(out, overwrite=output.overwrite, inputs=files) as staging:
+        scene = _reconstruct(photo, inputs, image, opts.reconstruct, progress)
         scene = build_scene_folder(
             scene, staging.path, formats=opts.formats, correct=not no_correct,
             validate=opts.validate is not None, correct_options=opts.correct,
             export_options=opts.export, validate_options=opts.validate, progress=progress,
             final_dir=staging.target,
         )
-    _report(scene, out, json_out)
-    if not json_out:
+    _report(scene, out, output.json_out)
+    if not output.json_out:
         out_console.print(f"scene written to [bold]{safe(out)}[/bold] (open {safe(out / 'scene.xml')} in MuJoCo)")
     _strict_exit(scene.validation, strict)
+
+
+def _reconstruct(photo: Path, inputs: SceneInputs, image: ImageArgs, options, progress):
+    """The reconstruction of export and reconstruct, with the note on estimated depth."""
+    from cast_sim.api import reconstruct_photo
+
+    scene = reconstruct_photo(
+        photo, depth=inputs.depth, depth_scale=image.depth_scale, intrinsics=inputs.intrinsics,
+        fov=image.fov, masks=inputs.masks, labels=inputs.labels, options=options,
+        progress=progress, max_pixels=image.max_pixels,
+    )
+    _print_depth_honesty(scene)
+    return scene
 
 
 @command("reconstruct")
 def reconstruct_cmd(
     photo: PhotoArg,
-    depth: DepthOpt = None,
-    depth_scale: DepthScaleOpt = 0.001,
-    masks: MasksOpt = None,
-    labels: LabelsOpt = None,
-    max_pixels: MaxPixelsOpt = DEFAULT_MAX_PIXELS,
-    intrinsics: IntrOpt = None,
-    fov: FovOpt = None,
-    camera_height: CamHeightOpt = None,
-    object_size: ObjSizeOpt = None,
-    seed: SeedOpt = 0,
-    depth_model: DepthModelOpt = None,
-    segment_model: SegModelOpt = None,
-    segment_masks: SegMasksOpt = DEFAULT_SEGMENTER,
-    prompt: PromptOpt = None,
-    box_threshold: BoxThresholdOpt = 0.2,
-    vlm_url: VlmUrlOpt = None,
-    vlm_model: VlmModelOpt = None,
-    vlm_samples: VlmSamplesOpt = 5,
-    vlm_timeout: VlmTimeoutOpt = 30.0,
-    vlm_filter: VlmFilterOpt = False,
-    generator: GeneratorOpt = None,
-    out: OutOpt = None,
-    overwrite: OverwriteOpt = False,
-    json_out: JsonOpt = False,
-    verbose: VerboseOpt = 0,
+    inputs: SceneInputs = SceneInputs(),
+    image: ImageArgs = ImageArgs(),
+    recon: ReconstructArgs = ReconstructArgs(),
+    learned: LearnedArgs = LearnedArgs(),
+    output: OutputArgs = OutputArgs(),
 ) -> None:
     """Stop after reconstruction: write scene.json and the meshes."""
-    out = out or Path(f"{photo.stem}_sim")
-    inputs = (photo, depth, intrinsics, masks, labels)
-    check_target(out, overwrite=overwrite, inputs=inputs)  # before the heavy imports
+    out = _default_out(photo, output)
+    files = (photo, inputs.depth, inputs.intrinsics, inputs.masks, inputs.labels)
+    check_target(out, overwrite=output.overwrite, inputs=files)  # before the heavy imports
 
-    from cast_sim.api import reconstruct_photo
     from cast_sim.scene import save
 
-    _setup_logging(verbose)
+    _setup_logging(output.verbose)
     progress = StageProgress()
-    options = _reconstruct_options(seed, camera_height, object_size, LearnedArgs(
-        depth_model, segment_model, segment_masks, prompt, box_threshold, vlm_url, vlm_model,
-        vlm_samples, vlm_timeout, vlm_filter, generator))
-    with claim_output(out, overwrite=overwrite, inputs=inputs) as staging:
-        scene = reconstruct_photo(
-            photo, depth=depth, depth_scale=depth_scale, intrinsics=intrinsics, fov=fov,
-            masks=masks, labels=labels, options=options, progress=progress, max_pixels=max_pixels,
-        )
-        _print_depth_honesty(scene)
+    options = _reconstruct_options(recon, learned)
+    with claim_output(out, overwrite=output.overwrite, inputs=files) as staging:
+        scene = _reconstruct(photo, inputs, image, options, progress)
         save(scene, staging.path)
-    _report(scene, out, json_out)
+    _report(scene, out, output.json_out)
 
 
 def _scene_dir(path: Path) -> Path:
@@ -806,32 +862,12 @@ def decompose(
 @command("batch")
 def batch_cmd(
     input: Annotated[Path, typer.Argument(help="A folder of photos (NAME.png + NAME_depth.png ...) or a .csv/.jsonl manifest.")],
-    depth_scale: DepthScaleOpt = 0.001,
-    max_pixels: MaxPixelsOpt = DEFAULT_MAX_PIXELS,
-    fov: FovOpt = None,
-    camera_height: CamHeightOpt = None,
-    object_size: ObjSizeOpt = None,
-    seed: SeedOpt = 0,
+    image: ImageArgs = ImageArgs(),
+    recon: ReconstructArgs = ReconstructArgs(),
     no_correct: NoCorrectOpt = False,
-    format: FormatOpt = "all",
-    coacd_threshold: ThresholdOpt = 0.05,
-    max_hulls: MaxHullsOpt = 64,
-    density: DensityOpt = None,
-    friction: FrictionOpt = 0.8,
-    no_validate: NoValidateOpt = False,
-    engine: EngineOpt = "mujoco,pybullet",
-    seconds: SecondsOpt = 2.0,
-    depth_model: DepthModelOpt = None,
-    segment_model: SegModelOpt = None,
-    segment_masks: SegMasksOpt = DEFAULT_SEGMENTER,
-    prompt: PromptOpt = None,
-    box_threshold: BoxThresholdOpt = 0.2,
-    vlm_url: VlmUrlOpt = None,
-    vlm_model: VlmModelOpt = None,
-    vlm_samples: VlmSamplesOpt = 5,
-    vlm_timeout: VlmTimeoutOpt = 30.0,
-    vlm_filter: VlmFilterOpt = False,
-    generator: GeneratorOpt = None,
+    exporting: ExportArgs = ExportArgs(),
+    settle: SettleArgs = SettleArgs(),
+    learned: LearnedArgs = LearnedArgs(),
     jobs: Annotated[int, _opt("--jobs", "-j", panel=BATCH, help="Scenes converted at once (0 = all cores).")] = 0,
     ray: Annotated[str | None, _opt("--ray", panel=BATCH, help="Run on Ray: local, auto or a cluster ADDRESS.")] = None,
     cpus_per_task: Annotated[int, _opt("--cpus-per-task", panel=BATCH, help="CPUs per scene (CoACD workers).")] = 1,
@@ -848,21 +884,16 @@ def batch_cmd(
     _setup_logging(verbose)
     if cpus_per_task < 1 or max_retries < 0:
         raise InputError(None, "--cpus-per-task must be >= 1 and --max-retries >= 0")
-    opts = _pipeline_options(
-        format=format, engine=engine, jobs=jobs, seed=seed, coacd_threshold=coacd_threshold,
-        max_hulls=max_hulls, density=density, friction=friction, seconds=seconds, relations=None,
-        no_validate=no_validate, rerun=None, camera_height=camera_height, object_size=object_size,
-        learned=LearnedArgs(depth_model, segment_model, segment_masks, prompt, box_threshold, vlm_url,
-                              vlm_model, vlm_samples, vlm_timeout, vlm_filter, generator),
-    )
+    opts = _pipeline_options(exporting, settle, recon, learned, jobs=jobs)
     result = run_with_progress(
         input, out,
         BatchOptions(
             jobs=jobs, ray=ray, force=force, cpus_per_task=cpus_per_task, max_retries=max_retries,
-            depth_scale=depth_scale, fov=fov, formats=opts.formats, correct=not no_correct,
-            validate=opts.validate is not None, reconstruct_options=opts.reconstruct,
-            correct_options=opts.correct, export_options=opts.export,
-            validate_options=opts.validate, overwrite=overwrite, max_pixels=max_pixels,
+            depth_scale=image.depth_scale, fov=image.fov, formats=opts.formats,
+            correct=not no_correct, validate=opts.validate is not None,
+            reconstruct_options=opts.reconstruct, correct_options=opts.correct,
+            export_options=opts.export, validate_options=opts.validate, overwrite=overwrite,
+            max_pixels=image.max_pixels,
         ),
         console=out_console,
     )
@@ -880,13 +911,13 @@ def demo(
     example = ASSETS / "example"
     if not (example / "rgb.png").is_file():
         raise InputError(example, "the bundled example is missing from the installed package (reinstall cast-sim)")
-    export.__wrapped__(
-        photo=example / "rgb.png", depth=example / "depth.png", depth_scale=0.001,
-        intrinsics=example / "intrinsics.json", fov=None, masks=example / "masks.png",
-        labels=example / "labels.json", relations=None, format="all", out=out, jobs=0, seed=0,
-        coacd_threshold=0.05, max_hulls=64, density=None, friction=0.8, no_correct=False,
-        no_validate=no_validate, engine="mujoco,pybullet", seconds=2.0, rerun=Path("settle.rrd"),
-        strict=False, camera_height=None, object_size=None, overwrite=False, verbose=0,
+    export(
+        example / "rgb.png",
+        inputs=SceneInputs(depth=example / "depth.png", masks=example / "masks.png",
+                           labels=example / "labels.json", intrinsics=example / "intrinsics.json"),
+        settle=SettleArgs(no_validate=no_validate),
+        rerun=Path("settle.rrd"),
+        output=OutputArgs(out=out),
     )
 
 

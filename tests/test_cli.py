@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -161,9 +162,8 @@ def test_building_options_imports_no_torch():
     """Bad input must fail fast: the CLI builds every stage's options before it runs any."""
     code = (
         "import sys; from pathlib import Path; import cast_sim.cli as c; "
-        "c._pipeline_options(format='all', engine='mujoco,pybullet', jobs=0, seed=0, "
-        "coacd_threshold=0.05, max_hulls=16, density=None, friction=0.8, seconds=2.0, "
-        "relations=None, no_validate=False, rerun=None, camera_height=None, object_size=None); "
+        "c._pipeline_options(c.ExportArgs(max_hulls=16), c.SettleArgs(), c.ReconstructArgs(), "
+        "c.LearnedArgs()); "
         "print(sorted(m for m in ('torch', 'pybullet', 'coacd', 'transformers') if m in sys.modules))"
     )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
@@ -180,7 +180,23 @@ def test_cli_coacd_defaults_are_the_options_defaults() -> None:
     from cast_sim import cli
     from cast_sim.export import CoacdOptions
 
-    for fn in (cli.export, cli.decompose, cli.batch_cmd):
-        params = inspect.signature(inspect.unwrap(fn)).parameters
-        assert params["max_hulls"].default == CoacdOptions().max_hulls, fn.__name__
-        assert params["coacd_threshold"].default == CoacdOptions().threshold, fn.__name__
+    assert cli.ExportArgs().max_hulls == CoacdOptions().max_hulls
+    assert cli.ExportArgs().coacd_threshold == CoacdOptions().threshold
+    params = inspect.signature(cli.decompose).parameters
+    assert params["max_hulls"].default == CoacdOptions().max_hulls
+    assert params["coacd_threshold"].default == CoacdOptions().threshold
+
+
+def test_option_groups_expand_to_flat_flags() -> None:
+    """A command sees each option group as one instance; typer sees the group's fields."""
+    from typer.main import get_command
+
+    from cast_sim import cli
+
+    click_cmd = get_command(cli.app).commands["export"]
+    names = [p.name for p in click_cmd.params]
+    for group in (cli.SceneInputs, cli.ImageArgs, cli.ReconstructArgs, cli.ExportArgs,
+                  cli.SettleArgs, cli.LearnedArgs, cli.OutputArgs):
+        for f in fields(group):
+            assert names.count(f.name) == 1, f.name
+    assert "inputs" not in names and "learned" not in names
