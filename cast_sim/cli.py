@@ -34,6 +34,7 @@ from typer.core import TyperCommand, TyperGroup
 
 from cast_sim import __version__
 from cast_sim.display import safe
+from cast_sim.checks import OptionError
 from cast_sim.errors import CastSimError, InputError
 from cast_sim.outdir import Terminated, check_target, claim_output, exit_on_termination
 
@@ -124,11 +125,14 @@ def command(name: str | None = None):
 
         @functools.wraps(fn)
         def wrapper(**kwargs):
+            given = dict(kwargs)  # the flat flags, before the groups are built from them
             try:
                 _check_numbers(kwargs)
                 for param, group in groups.items():
                     kwargs[param] = group(**{f.name: kwargs.pop(f.name) for f in fields(group)})
                 return fn(**kwargs)
+            except OptionError as e:
+                raise _fail(_option_message(e, given), 2) from None
             except CastSimError as e:
                 raise _fail(str(e), 2) from None
             except KeyboardInterrupt:
@@ -154,6 +158,29 @@ def command(name: str | None = None):
         return fn
 
     return decorate
+
+
+FLAG_OF_FIELD = {
+    ("CoacdOptions", "threshold"): "--coacd-threshold",
+    ("ValidateOptions", "rotation_tol_deg"): "--rotation-tol",
+    ("SegmentModelOptions", "box_threshold"): "--box-threshold",
+    ("VlmOptions", "url"): "--vlm-url",
+    ("VlmOptions", "model"): "--vlm-model",
+    ("VlmOptions", "samples"): "--vlm-samples",
+    ("VlmOptions", "timeout_s"): "--vlm-timeout",
+}
+"""The flag that sets an options field whose name differs from the flag's; every other field
+set from the command line is set by the flag of its own name."""
+
+
+def _option_message(error: OptionError, flags: dict) -> str:
+    """An options class's rejection said with the flag the user typed, when one set it."""
+    flag = FLAG_OF_FIELD.get((error.owner, error.field))
+    if flag is None and error.field in flags:
+        flag = "--" + error.field.replace("_", "-")
+    if flag is None:
+        return str(error)
+    return f"{flag} {error.value}: expected {error.expected}"
 
 
 def _expand_groups(fn) -> tuple[inspect.Signature, dict[str, type]]:
