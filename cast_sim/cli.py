@@ -33,8 +33,8 @@ from rich.table import Table
 from typer.core import TyperCommand, TyperGroup
 
 from cast_sim import __version__
-from cast_sim.display import safe
 from cast_sim.checks import OptionError
+from cast_sim.display import safe
 from cast_sim.errors import CastSimError, InputError
 from cast_sim.outdir import Terminated, check_target, claim_output, exit_on_termination
 
