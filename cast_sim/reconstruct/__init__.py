@@ -18,6 +18,7 @@ import numpy as np
 import trimesh
 
 from cast_sim.errors import ReconstructError
+from cast_sim.reconstruct import checks
 from cast_sim.reconstruct.inputs import Inputs, load_inputs
 from cast_sim.reconstruct.plane import (
     PlaneOptions,
@@ -78,6 +79,16 @@ class ReconstructOptions:
     """A ``cast_sim.backends.generators.GeneratorOptions``: an image-to-3D model whose mesh,
     aligned to the visible points, replaces the shape completion of every object (the
     completion is the fallback, with a warning, when it fails on one object)."""
+
+    def __post_init__(self) -> None:
+        owner = "ReconstructOptions"
+        checks.instance(owner, "plane", self.plane, PlaneOptions)
+        checks.instance(owner, "segment", self.segment, SegmentOptions)
+        checks.instance(owner, "completion", self.completion, CompletionOptions)
+        checks.integer(owner, "min_object_points", self.min_object_points, 0)
+        checks.number(owner, "min_thickness", self.min_thickness, 0.0)
+        if self.depth_model is not None:
+            checks.text(owner, "depth_model", self.depth_model)
 
 
 @dataclass(frozen=True)

@@ -191,38 +191,17 @@ def load_inputs(
     limit = _check_max_pixels(max_pixels)
     photo_path = Path(photo)
     rgb, exif_focal = _load_photo(photo_path, warn, limit)
-    height, width = rgb.shape[:2]
-
+    size = (int(rgb.shape[0]), int(rgb.shape[1]))  # (height, width)
     depth_path = None if depth is None else Path(depth)
-    depth_m = None
-    if depth_path is not None:
-        depth_m = _load_depth(depth_path, depth_scale, (height, width), warn, limit)
-
-    fx, fy, cx, cy, source = _resolve_intrinsics(intrinsics, fov, exif_focal, (height, width), warn)
-
+    depth_m = None if depth_path is None else _load_depth(depth_path, depth_scale, size, warn, limit)
+    fx, fy, cx, cy, source = _resolve_intrinsics(intrinsics, fov, exif_focal, size, warn)
     masks_path = None if masks is None else Path(masks)
-    label_image = None
-    if masks_path is not None:
-        label_image = _load_masks(masks_path, (height, width), warn, limit)
-
-    label_map: dict[int, str] = {}
-    if labels is not None:
-        label_map = _load_labels(labels, label_image)
-
+    label_image = None if masks_path is None else _load_masks(masks_path, size, warn, limit)
+    label_map: dict[int, str] = {} if labels is None else _load_labels(labels, label_image)
     return Inputs(
-        photo=rgb,
-        photo_path=photo_path,
-        depth=depth_m,
-        depth_path=depth_path,
-        fx=fx,
-        fy=fy,
-        cx=cx,
-        cy=cy,
-        intrinsics_source=source,
-        masks=label_image,
-        masks_path=masks_path,
-        labels=label_map,
-        warnings=tuple(warnings_),
+        photo=rgb, photo_path=photo_path, depth=depth_m, depth_path=depth_path,
+        fx=fx, fy=fy, cx=cx, cy=cy, intrinsics_source=source,
+        masks=label_image, masks_path=masks_path, labels=label_map, warnings=tuple(warnings_),
     )
 
 

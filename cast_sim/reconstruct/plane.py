@@ -14,12 +14,30 @@ import numpy as np
 import open3d as o3d
 
 from cast_sim.errors import ReconstructError
+from cast_sim.reconstruct import checks
 
 log = logging.getLogger(__name__)
 
 PIXEL_CENTER = 0.5
 """Pixel (i, j) is sampled at continuous image coordinates (j + 0.5, i + 0.5), the
 convention of MuJoCo's renderer and of tests/synth.py (principal point W/2, H/2)."""
+
+# Tuned constants of the support-plane fit.
+MIN_POINTS = 10
+"""Fewest valid depth points a plane is fitted to."""
+MAX_OBJECT_POINTS = 20000
+"""Object points (subsampled) that choose among the candidate planes."""
+RESTING_FRACTION = 0.9
+"""A candidate lies below the objects when this share of their points are on or above it
+(within ``distance_threshold``)."""
+REFINE_ROUNDS = 3
+"""Least-squares refits of the chosen plane, each with a noise-adaptive inlier band."""
+NOISE_BAND = 2.0
+"""Residuals within this many inlier thresholds of the plane measure its noise."""
+NOISE_SIGMAS = 3.0
+"""The inlier band is this many noise sigmas (clipped, see ``PlaneOptions.max_threshold_factor``)."""
+MAD_TO_SIGMA = 1.4826
+"""Median absolute deviation -> standard deviation of a normal distribution."""
 
 
 def backproject(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -75,6 +93,19 @@ class PlaneOptions:
     parallel_deg: float = 15.0
     """Candidates within this angle of the most upward-facing one count as parallel
     (table top vs floor); among those the one right below the objects wins."""
+
+    def __post_init__(self) -> None:
+        owner = "PlaneOptions"
+        checks.number(owner, "distance_threshold", self.distance_threshold, 0.0, lo_open=True)
+        checks.integer(owner, "ransac_n", self.ransac_n, 3)
+        checks.integer(owner, "iterations", self.iterations, 1)
+        checks.number(owner, "min_inlier_fraction", self.min_inlier_fraction, 0.0, 1.0)
+        checks.integer(owner, "seed", self.seed, 0)
+        # A RANSAC sample must hold a hypothesis and the fewest points a plane is fitted to.
+        checks.integer(owner, "max_points", self.max_points, max(MIN_POINTS, self.ransac_n))
+        checks.integer(owner, "max_planes", self.max_planes, 1)
+        checks.number(owner, "max_threshold_factor", self.max_threshold_factor, 1.0)
+        checks.number(owner, "parallel_deg", self.parallel_deg, 0.0, 90.0)
 
 
 @dataclass(frozen=True)
@@ -134,31 +165,16 @@ def fit_support_plane(
     pts = np.asarray(points_camera, dtype=np.float64)
     if pts.ndim != 3 or pts.shape[2] != 3:
         raise ValueError(f"points_camera must be H x W x 3, got shape {pts.shape}")
-    valid = np.all(np.isfinite(pts), axis=-1)
-    objects = np.zeros(valid.shape, bool)
-    if exclude is not None:
-        exclude = np.asarray(exclude, bool)
-        if exclude.shape != valid.shape:
-            raise ValueError(f"exclude must be {valid.shape}, got {exclude.shape}")
-        objects = exclude & valid
-        valid &= ~exclude
+    valid, objects = _support_and_object_pixels(pts, exclude)
     idx = np.flatnonzero(valid)
     n_valid = idx.size
-    if n_valid < max(options.ransac_n, 10):
+    if n_valid < max(options.ransac_n, MIN_POINTS):
         raise ReconstructError(
             f"support plane: only {n_valid} valid depth points outside the object masks; "
             "expected a visible table or floor"
         )
-    rng = np.random.default_rng(options.seed)
-    sample = (
-        idx if n_valid <= options.max_points else rng.choice(idx, options.max_points, replace=False)
-    )
     flat = pts.reshape(-1, 3)
-    sample_pts = flat[sample]
-    object_pts = flat[objects.ravel()]
-    if len(object_pts) > 20000:
-        object_pts = object_pts[rng.choice(len(object_pts), 20000, replace=False)]
-
+    sample_pts, object_pts = _subsample(flat, idx, objects, options)
     candidates = _candidates(sample_pts, options)
     need = options.min_inlier_fraction * len(sample_pts)
     big = [c for c in candidates if c[2] >= need]
@@ -170,26 +186,8 @@ def fit_support_plane(
             "expected a visible table or floor (raise distance_threshold for noisy depth)"
         )
     normal, offset = _choose(big, object_pts, options)
-
-    # Refine on the full image: SVD on the inliers, then a noise-adaptive band.
-    thr = options.distance_threshold
     all_pts = flat[idx]
-    for _ in range(3):
-        dist = all_pts @ normal - offset
-        near = np.abs(dist) <= thr
-        if near.sum() < 3:
-            break
-        normal, offset = _svd_plane(all_pts[near], normal)
-        dist = all_pts @ normal - offset
-        band = np.abs(dist) <= 2.0 * thr
-        sigma = 1.4826 * float(np.median(np.abs(dist[band]))) if band.any() else 0.0
-        thr = float(
-            np.clip(
-                3.0 * sigma,
-                options.distance_threshold,
-                options.max_threshold_factor * options.distance_threshold,
-            )
-        )
+    normal, offset, thr = _refine(all_pts, normal, offset, options)
     dist = all_pts @ normal - offset
     on = np.abs(dist) <= thr
     if on.sum() < options.min_inlier_fraction * n_valid:
@@ -212,6 +210,61 @@ def fit_support_plane(
     )
 
 
+def _support_and_object_pixels(pts: np.ndarray, exclude: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """H x W bool of the valid points that may be support, and of the valid object points (``exclude``)."""
+    valid = np.all(np.isfinite(pts), axis=-1)
+    objects = np.zeros(valid.shape, bool)
+    if exclude is not None:
+        exclude = np.asarray(exclude, bool)
+        if exclude.shape != valid.shape:
+            raise ValueError(f"exclude must be {valid.shape}, got {exclude.shape}")
+        objects = exclude & valid
+        valid &= ~exclude
+    return valid, objects
+
+
+def _subsample(flat: np.ndarray, idx: np.ndarray, objects: np.ndarray,
+               options: PlaneOptions) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``options.max_points`` support candidates for RANSAC and :data:`MAX_OBJECT_POINTS` object points."""
+    rng = np.random.default_rng(options.seed)
+    n_valid = idx.size
+    sample = (
+        idx if n_valid <= options.max_points else rng.choice(idx, options.max_points, replace=False)
+    )
+    sample_pts = flat[sample]
+    object_pts = flat[objects.ravel()]
+    if len(object_pts) > MAX_OBJECT_POINTS:
+        object_pts = object_pts[rng.choice(len(object_pts), MAX_OBJECT_POINTS, replace=False)]
+    return sample_pts, object_pts
+
+
+def _refine(all_pts: np.ndarray, normal: np.ndarray, offset: float,
+            options: PlaneOptions) -> tuple[np.ndarray, float, float]:
+    """Least squares on the full image's inliers, with a band adapted to the measured noise.
+
+    Returns the refined normal and offset, and the inlier band (metres): 3 sigma of the
+    residuals near the plane, within [1, ``max_threshold_factor``] times ``distance_threshold``.
+    """
+    thr = options.distance_threshold
+    for _ in range(REFINE_ROUNDS):
+        dist = all_pts @ normal - offset
+        near = np.abs(dist) <= thr
+        if near.sum() < 3:
+            break
+        normal, offset = _svd_plane(all_pts[near], normal)
+        dist = all_pts @ normal - offset
+        band = np.abs(dist) <= NOISE_BAND * thr
+        sigma = MAD_TO_SIGMA * float(np.median(np.abs(dist[band]))) if band.any() else 0.0
+        thr = float(
+            np.clip(
+                NOISE_SIGMAS * sigma,
+                options.distance_threshold,
+                options.max_threshold_factor * options.distance_threshold,
+            )
+        )
+    return normal, offset, thr
+
+
 def _candidates(points: np.ndarray, options: PlaneOptions) -> list[tuple[np.ndarray, float, int]]:
     """Sequential RANSAC: (unit normal towards the camera, offset, inlier count) per plane."""
     o3d.utility.random.seed(int(options.seed))
@@ -219,7 +272,7 @@ def _candidates(points: np.ndarray, options: PlaneOptions) -> list[tuple[np.ndar
     out: list[tuple[np.ndarray, float, int]] = []
     need = options.min_inlier_fraction * len(points)
     for _ in range(options.max_planes):
-        if len(remaining) < max(options.ransac_n, need, 10):
+        if len(remaining) < max(options.ransac_n, need, MIN_POINTS):
             break
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
         (a, b, c, d), inl = pcd.segment_plane(
@@ -269,7 +322,7 @@ def _choose(
         below: list[tuple[float, tuple[np.ndarray, float, int]]] = []
         for c in group:
             h = object_pts @ c[0] - c[1]
-            if np.mean(h >= -options.distance_threshold) >= 0.9:  # objects rest on or above it
+            if np.mean(h >= -options.distance_threshold) >= RESTING_FRACTION:
                 below.append((float(np.median(h)), c))
         if below:
             return min(below, key=lambda t: t[0])[1][:2]

@@ -39,8 +39,34 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cast_sim.errors import InputError
+from cast_sim.reconstruct import checks
 
 log = logging.getLogger(__name__)
+
+# Tuned constants of the mask-free segmentation (lengths in metres).
+EPS_SPACINGS = 4.0
+"""The adaptive DBSCAN radius is this many neighbour spacings ..."""
+EPS_RANGE = (0.008, 0.03)
+"""... clamped to this range."""
+DEFAULT_SPACING = 0.003
+"""Neighbour spacing assumed when no two neighbouring pixels are both above the plane."""
+MAX_SPLIT_DEPTH = 6
+"""A cluster is split at most this many times over (each part may split again)."""
+HORIZONTAL_NZ = 0.95
+"""A pixel whose normal's z component exceeds this (in magnitude) is on a horizontal surface."""
+LAYER_BIN = 0.003
+"""Height histogram bin of the horizontal surfaces searched for a support layer."""
+SUPPORT_RING_AREA = 0.3
+"""A support's visible top around what stands on it covers at least this share of the
+area of what stands on it (a mug handle's top or a bowl's inner floor do not)."""
+SUPPORT_SURROUNDS = 0.25
+"""At least this share of what stands on a support lies within the hull of its visible top."""
+COLOUR_SAMPLES = 4000
+"""Pixels (subsampled) the two-class colour k-means is fitted on."""
+COHERENT_PART = 0.8
+"""A colour class is spatially coherent when its largest image component holds this share of it."""
+SLIVER_RATIO = 10
+"""A piece at most 1/this of its neighbour's size is a sliver of it (the tip of a handle)."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +102,20 @@ class SegmentOptions:
     """Fraction of a colour boundary that must be a crease or step to accept the split."""
     seed: int = 0
     """Seed of the k-means initialisation and of the colour subsampling."""
+
+    def __post_init__(self) -> None:
+        owner = "SegmentOptions"
+        checks.number(owner, "plane_clearance", self.plane_clearance, 0.0)
+        if self.cluster_eps is not None:
+            checks.number(owner, "cluster_eps", self.cluster_eps, 0.0, lo_open=True)
+        checks.integer(owner, "min_points", self.min_points, 1)
+        checks.integer(owner, "min_pixels", self.min_pixels, 1)
+        checks.number(owner, "min_extent", self.min_extent, 0.0)
+        checks.number(owner, "max_extent", self.max_extent, 0.0, lo_open=True)
+        checks.number(owner, "colour_distance", self.colour_distance, 0.0)
+        checks.number(owner, "crease_angle_deg", self.crease_angle_deg, 0.0, 180.0)
+        checks.number(owner, "min_discontinuous_boundary", self.min_discontinuous_boundary, 0.0, 1.0)
+        checks.integer(owner, "seed", self.seed, 0)
 
 
 @dataclass(frozen=True)
@@ -139,7 +179,7 @@ def segment_rgbd(
 
     pts = np.where(ok[..., None], points, np.nan)
     spacing = _neighbour_spacing(pts, above)
-    eps = options.cluster_eps or float(np.clip(4.0 * spacing, 0.008, 0.03))
+    eps = options.cluster_eps or float(np.clip(EPS_SPACINGS * spacing, EPS_RANGE[0], EPS_RANGE[1]))
     ctx = _Context(
         shape=(h, w),
         points=pts.reshape(-1, 3),
@@ -157,7 +197,7 @@ def segment_rgbd(
     work = [(c, 0) for c in clusters]
     while work:
         idx, depth = work.pop()
-        parts = _split(ctx, idx) if depth < 6 else None
+        parts = _split(ctx, idx) if depth < MAX_SPLIT_DEPTH else None
         if parts is None:
             segments.append(idx)
         else:
@@ -207,7 +247,7 @@ def _neighbour_spacing(pts: np.ndarray, above: np.ndarray) -> float:
     d = np.linalg.norm(pts[:, 1:] - pts[:, :-1], axis=2)
     both = above[:, 1:] & above[:, :-1]
     d = d[both]
-    return float(np.median(d)) if d.size else 0.003
+    return float(np.median(d)) if d.size else DEFAULT_SPACING
 
 
 def _nan_box_mean(pts: np.ndarray, k: int) -> np.ndarray:
@@ -413,12 +453,12 @@ def _split_height(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
     opts = ctx.options
     p = ctx.points[idx]
     nz = ctx.normals[idx, 2]
-    horiz = np.abs(np.nan_to_num(nz)) > 0.95
+    horiz = np.abs(np.nan_to_num(nz)) > HORIZONTAL_NZ
     z = p[:, 2]
     if horiz.sum() < opts.min_pixels // 4:
         return None
     tol = max(0.004, 1.5 * ctx.spacing)
-    bins = np.arange(opts.plane_clearance, z.max() + 0.003, 0.003)
+    bins = np.arange(opts.plane_clearance, z.max() + LAYER_BIN, LAYER_BIN)
     if bins.size < 4:
         return None
     hist, edges = np.histogram(z[horiz], bins=bins)
@@ -449,7 +489,7 @@ def _split_height(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
         ring_area = len(cells) * cell * cell
         # A support is wide: its visible top reaches well beyond what stands on it
         # (a mug handle's top or a bowl's inner floor do not).
-        if ring_area < 0.3 * hull_area:
+        if ring_area < SUPPORT_RING_AREA * hull_area:
             continue
         # Something standing on a support stands within its outline, which the visible top
         # surrounds on several sides; an L-bracket's upright arm rises from the end of its
@@ -458,7 +498,7 @@ def _split_height(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
             ring_hull = ConvexHull(p[ring, :2])
         except QhullError:
             continue
-        if _in_hull(ring_hull, up_xy, margin=tol).mean() < 0.25:
+        if _in_hull(ring_hull, up_xy, margin=tol).mean() < SUPPORT_SURROUNDS:
             continue
         top = in_column & ~(surface & _joined_to(ctx, idx, surface, ring))
         lower = ~top
@@ -495,7 +535,7 @@ def _split_colour(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
     opts = ctx.options
     feats = ctx.colour[idx]
     rng = np.random.default_rng(opts.seed)
-    sample = feats[rng.choice(idx.size, size=min(idx.size, 4000), replace=False)]
+    sample = feats[rng.choice(idx.size, size=min(idx.size, COLOUR_SAMPLES), replace=False)]
     centres, lab = kmeans2(sample, 2, minit="++", seed=opts.seed)
     if np.bincount(lab, minlength=2).min() < 10:
         return None
@@ -531,7 +571,7 @@ def _split_colour(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
         region = _mask_of(ctx, part).astype(np.uint8)
         n, comp = cv2.connectedComponents(region, connectivity=8)
         sizes = np.bincount(comp.ravel(), minlength=n)[1:]
-        if sizes.size == 0 or sizes.max() < 0.8 * part.size:
+        if sizes.size == 0 or sizes.max() < COHERENT_PART * part.size:
             return None  # not spatially coherent
         core = np.flatnonzero((comp == 1 + int(np.argmax(sizes))).ravel())
         # Objects side by side both stand on the cluster's ground; a coloured band or
@@ -592,7 +632,7 @@ def _clean(ctx: _Context, labels: np.ndarray) -> np.ndarray:
     kernel = np.ones((3, 3), np.uint8)
     sizes = np.bincount(out.ravel(), minlength=int(out.max()) + 1)
     for k in np.argsort(sizes):
-        sliver_possible = 10 * sizes[k] <= sizes[1:].max()
+        sliver_possible = SLIVER_RATIO * sizes[k] <= sizes[1:].max()
         if k == 0 or sizes[k] == 0 or (sizes[k] >= opts.min_pixels and not sliver_possible):
             continue
         # A small piece touching an object in the image and in 3D (a thin rim, a mug's
@@ -610,7 +650,7 @@ def _clean(ctx: _Context, labels: np.ndarray) -> np.ndarray:
             window = cv2.dilate(m.astype(np.uint8), kernel, iterations=8).astype(bool)
             theirs = flat_pts[window & (out == j)]
             d = float(cKDTree(theirs).query(mine)[0].min())
-            sliver = 10 * sizes[k] <= sizes[j]
+            sliver = SLIVER_RATIO * sizes[k] <= sizes[j]
             reach = 4.0 * ctx.eps if sliver else 2.0 * ctx.eps if sizes[k] < opts.min_pixels else 0.0
             if d < min(best_d, reach):
                 best, best_d = int(j), d

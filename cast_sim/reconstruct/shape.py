@@ -34,6 +34,7 @@ from skimage.morphology import convex_hull_image
 
 from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import InputError, ReconstructError
+from cast_sim.reconstruct import checks
 from cast_sim.reconstruct.voxels import (
     PIXEL_CENTER,
     Grid,
@@ -49,11 +50,16 @@ from cast_sim.reconstruct.voxels import (
 
 log = logging.getLogger(__name__)
 
+# Tuned constants of the completion (lengths in voxels where they say so).
+
 PRIORS = ("tilted", "ellipsoid", "rotational", "box", "mirror", "extrude")
 """Every shape prior :func:`complete_object` knows, the more specific first: near-ties in score
 go to the earlier one. A box is mirror-symmetric twice over, so it comes before the mirror: a
-box seen with its top partly hidden under another scored 0.994 as a mirror image of its
-visible part, which left out a corner (Chamfer 4.5 mm), and 1.0 as a box (2.2 mm)."""
+partly hidden box also scores nearly as well as the mirror image of its visible part, which
+leaves out the hidden corner."""
+
+TIE_SCORE = 0.01
+"""Priors scoring within this of the best one tie with it (the earlier in the order wins)."""
 
 MAX_VOXELS = 8_000_000
 """Largest voxel grid one object may use (memory and time stay bounded)."""
@@ -63,6 +69,26 @@ BASE_BAND = 0.6
 
 MIN_POINTS = 30
 """Fewer visible depth points than this cannot be completed meaningfully."""
+
+MIN_VOXELS = 8
+"""A completion left with fewer occupied voxels than this is no object (a wrong mask)."""
+
+ADAPTIVE_VOXELS = 48.0
+"""With ``voxel_size=None`` the voxel is the object's largest extent over this ..."""
+MIN_ADAPTIVE_VOXEL_M = 0.002
+"""... and at least this many metres."""
+
+SCORE_SAMPLES = 4000
+"""Visible points (subsampled) a candidate shape is scored on."""
+NEAR_SURFACE_VOXELS = 1.5
+"""A visible point within this many voxels of a candidate's surface is explained by it."""
+
+FIRM_RING = 0.03
+"""A ring of the rotational prior is empty when more than this share of it is firmly seen empty."""
+
+MIN_TILT_DEG = 8.0
+"""A box is a tilted box's only when none of its axes is within this of the vertical; an
+upright box is the other priors' to complete."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +117,18 @@ class CompletionOptions:
     """Objects whose completions overlap are completed again against each other: hidden volume
     both filled goes to the one whose visible points are nearer (the carving under each
     object's own visible surface is kept), so the scene does not start interpenetrating."""
+
+    def __post_init__(self) -> None:
+        owner = "CompletionOptions"
+        if self.voxel_size is not None:
+            checks.number(owner, "voxel_size", self.voxel_size, 0.0, lo_open=True)
+        if isinstance(self.priors, str):
+            raise InputError(None, f"{owner}.priors must be a tuple of prior names, got {self.priors!r}")
+        checks.choices(owner, "priors", self.priors, PRIORS)
+        checks.integer(owner, "max_faces", self.max_faces, 4)  # the fewest faces of a closed mesh
+        checks.integer(owner, "seed", self.seed, 0)
+        checks.number(owner, "min_score", self.min_score, 0.0, 1.0)
+        checks.number(owner, "max_contradiction", self.max_contradiction, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -155,25 +193,55 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
         The completed mesh with the chosen method and its score.
 
     Raises:
-        InputError: On an unknown prior or mismatched image sizes.
+        InputError: On mismatched image sizes, or a voxel grid too large.
         ReconstructError: When the object has too few depth points or the result is degenerate.
     """
-    unknown = [p for p in options.priors if p not in PRIORS]
-    if unknown:
-        raise InputError(None, f"unknown completion prior(s) {unknown}; valid: {list(PRIORS)}")
     if masks.shape != depth.shape:
         raise InputError(None, f"masks {masks.shape} and depth {depth.shape} must have the same size")
     rng = np.random.default_rng(options.seed)
+    view = _object_view(mask_id, masks, depth, K, world_from_camera, options)
+    method, score, occupied = _choose_shape(mask_id, view, options, rng)
+    occupied = occupied & ~(_above_hidden_tops(view) & ~view.carve)
+    if neighbours:
+        occupied = occupied & ~_contested(view, occupied, neighbours)
+    occupied = clean(occupied)
+    if occupied.sum() < MIN_VOXELS:
+        raise ReconstructError(f"object {mask_id}: completion left fewer than {MIN_VOXELS} voxels "
+                               f"(voxel {view.grid.voxel * 1000:.1f} mm); is the mask right?")
+    warnings: list[str] = []
+    mesh = _finish(to_mesh(_occupancy_field(view, occupied), view.grid), view.grid.origin[2], view.grid.voxel,
+                   options.max_faces, warnings)
+    if warnings:
+        warnings = [f"object {mask_id}: {w}" for w in warnings]
+    return Completion(mesh_world=mesh, method=method, visible_points=len(view.points), score=float(score),
+                      warnings=tuple(warnings))
+
+
+def _object_view(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,  # noqa: N803
+                 world_from_camera: np.ndarray, options: CompletionOptions) -> _View:
+    """The carved view of one object, its grid reaching down to a round object's own bottom.
+
+    A round object touches its support at its lowest point, which the ellipsoid fit
+    gives; the support read from around it is no floor there (around a fruit in a bowl
+    it is the bowl's wall, above the floor the fruit rests on), and a grid starting at
+    that support would cut the fruit's underside off flat.
+    """
     view = _carve(mask_id, masks, depth, K, world_from_camera, options)
     if "ellipsoid" in options.priors and (fit := _fit_ellipsoid(view.points, view.grid.voxel)) is not None:
-        # A round object touches its support at its lowest point, which the fit gives; the
-        # support read from around it is no floor there: around a fruit in a bowl it is the
-        # bowl's wall, 8 mm above the floor the fruit rests on, and the grid (which starts at
-        # the support) cut the fruit's underside off flat that high.
         bottom = float(fit[0][2] - 1.0 / np.sqrt(fit[1][2, 2]))
         if bottom < view.grid.origin[2] - view.grid.voxel:
             view = _carve(mask_id, masks, depth, K, world_from_camera, options, support=max(bottom, 0.0))
+    return view
 
+
+def _choose_shape(mask_id: int, view: _View, options: CompletionOptions,
+                  rng: np.random.Generator) -> tuple[str, float, np.ndarray]:
+    """The best acceptable prior's (method, score, occupancy), else the plain carving's.
+
+    A prior is acceptable when its score reaches ``options.min_score`` and it fills at most
+    ``options.max_contradiction`` of observed free space. Near-ties (within
+    :data:`TIE_SCORE`) go to the earlier prior in ``options.priors`` (the more specific one).
+    """
     candidates: list[tuple[float, str, np.ndarray]] = []
     carve_score = _score(view, view.carve, None, rng)
     for name in options.priors:
@@ -184,37 +252,28 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
         log.debug("object %d: prior %s score %.3f", mask_id, name, s)
         if s >= options.min_score and _contradiction(view, raw) <= options.max_contradiction:
             candidates.append((s, name, occupied))
-    method, score, occupied = "carve", carve_score, view.carve
-    if candidates:
-        best = max(c[0] for c in candidates)
-        # Near-ties go to the earlier prior in options.priors (the more specific one).
-        s, name, occupied = next(c for c in candidates if c[0] >= best - 0.01)
-        method, score = f"carve+{name}", s
-    occupied = occupied & ~(_above_hidden_tops(view) & ~view.carve)
-    if neighbours:
-        occupied = occupied & ~_contested(view, occupied, neighbours)
-    occupied = clean(occupied)
-    if occupied.sum() < 8:
-        raise ReconstructError(f"object {mask_id}: completion left fewer than 8 voxels "
-                               f"(voxel {view.grid.voxel * 1000:.1f} mm); is the mask right?")
-    # Observed voxels keep their partial occupancy so the surface lands between voxel
-    # centres where the view put it; prior-filled ones are solid unless partly seen through,
-    # and ramp down through the top layer so the surface lands at the seen top height, not
-    # up to half a voxel above it: a 4 mm voxel raised a book's hidden top under the can
-    # standing on it by 2 mm, and the can was lifted onto that. Carved voxels the chosen
-    # shape leaves out are empty: kept just under the iso-level, they pulled the surface
-    # most of a voxel out to their centres (a bowl's floor 3 mm up where its prior had it
-    # flat, under a fruit that was then lifted onto it).
+    if not candidates:
+        return "carve", carve_score, view.carve
+    best = max(c[0] for c in candidates)
+    s, name, occupied = next(c for c in candidates if c[0] >= best - TIE_SCORE)
+    return f"carve+{name}", s, occupied
+
+
+def _occupancy_field(view: _View, occupied: np.ndarray) -> np.ndarray:
+    """The occupancy fraction marching cubes meshes, for the chosen voxels.
+
+    Observed voxels keep their partial occupancy so the surface lands between voxel
+    centres where the view put it; prior-filled ones are solid unless partly seen through,
+    and ramp down through the top layer so the surface lands at the seen top height, not
+    up to half a voxel above it (where an object resting on this one would be lifted).
+    Carved voxels the chosen shape leaves out are empty: kept just under the iso-level,
+    they would pull the surface most of a voxel out to their centres.
+    """
     ramp = np.clip(0.5 + (view.top_z - view.grid.axis(2)) / view.grid.voxel, 0.0, 1.0)[None, None, :]
     field = np.where(occupied, np.where(view.carve, view.field, np.minimum(1.0 - view.seen, ramp)),
                      np.where(view.carve, 0.0, view.field))
     field[~ndimage.binary_dilation(occupied)] = 0.0
-    warnings: list[str] = []
-    mesh = _finish(to_mesh(field, view.grid), view.grid.origin[2], view.grid.voxel, options.max_faces, warnings)
-    if warnings:
-        warnings = [f"object {mask_id}: {w}" for w in warnings]
-    return Completion(mesh_world=mesh, method=method, visible_points=len(view.points), score=float(score),
-                      warnings=tuple(warnings))
+    return field
 
 
 # ----------------------------------------------------------------------------- carving
@@ -236,7 +295,7 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
     extent_xy = float(max(hi[0] - lo[0], hi[1] - lo[1]))
     z_min_own = float(lo[2])
-    voxel = options.voxel_size or max(0.002, max(extent_xy, hi[2]) / 48.0)
+    voxel = options.voxel_size or max(MIN_ADAPTIVE_VOXEL_M, max(extent_xy, hi[2]) / ADAPTIVE_VOXELS)
     if support is None:
         support = _support_height(points, others, z_min_own, voxel)
     points = points[points[:, 2] >= support - voxel]
@@ -312,9 +371,9 @@ def _above_hidden_tops(view: _View) -> np.ndarray:
     """Voxels above the filled top of the columns hidden under an object resting on this one.
 
     The priors fill up to the object's top height, but an object resting on it has its
-    bottom there: a noisy box's top height (the 99.5th percentile of its points) came out
-    5 mm above the true top, and the box prior raised the hidden top under the box standing
-    on it by as much, into it.
+    bottom there: on noisy depth the robust top height (the 99.5th percentile of the
+    points) lies above the true top, and a prior filled up to it would reach into the
+    object standing on it.
     """
     g = view.grid
     above = np.zeros(g.shape, bool)
@@ -395,9 +454,8 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
     occluder's bottom is there, so this object cannot reach higher. With ``behind``
     (which of some world points the view has behind a given object), the occluder's
     shadow gets that floor too: the columns inside this object's visible outline whose
-    top, at that height, the occluder hides. Under a fruit in a bowl whose near side a box
-    hides, the bowl's floor was missing on the fruit's far side, and the fruit rolled
-    into the gap.
+    top, at that height, the occluder hides (under a fruit in a bowl whose near side a box
+    hides, the bowl's floor continues on the fruit's far side instead of leaving a gap).
 
     Returns:
         The sub-column tops with those columns filled, and the filled tops as
@@ -414,7 +472,7 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
     own_cells = np.argwhere(foot)
     try:
         # A polygon test, not Delaunay.find_simplex: on integer cells lying exactly on
-        # simplex edges find_simplex falls back to a brute-force walk (20-60 s per object).
+        # simplex edges find_simplex falls back to a brute-force walk, tens of seconds an object.
         hull = own_cells[ConvexHull(own_cells).vertices]
     except QhullError:
         return sub_tops, none
@@ -440,8 +498,8 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
         if around.sum() < 4:
             continue
         # The low end of what shows around it: a plate's floor is flat around its mug, but a
-        # bowl's floor gives way to its wall close around a fruit, and the median raised the
-        # floor hidden under the fruit into a bump (4-10 mm) it rocked on.
+        # bowl's floor gives way to its wall close around a fruit, and a median would raise
+        # the floor hidden under the fruit into a bump it rocks on.
         height = min(float(np.percentile(sub_tops[around], 10)), bottom)
         hidden = occ & ~foot
         # The shadow gets a floor only: what stands higher there (a bowl's far wall behind
@@ -521,10 +579,6 @@ def _footprint(view: _View) -> np.ndarray:
     return view.carve.any(axis=2)
 
 
-FIRM_RING = 0.03
-"""A ring of the rotational prior is empty when more than this share of it is firmly seen empty."""
-
-
 def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     g = view.grid
     foot = ndimage.binary_fill_holes(_footprint(view))
@@ -568,8 +622,8 @@ def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
         solid[cavity] = (z <= g.origin[2] + view.wall)[None, :]
     # Symmetry: free space seen at some angles of a ring is free all round. What the view
     # cannot see (the far side, behind or under the object) is open to the profile; under a
-    # flaring bowl's near wall the camera sees the table, and filling the profile down to it
-    # contradicted that (a bowl came out 13 mm too wide underneath, another was rejected).
+    # flaring bowl's near wall the camera sees the table, so the profile does not fill down
+    # to it there (it would come out too wide underneath, or be rejected as contradicted).
     solid &= (empty_frac < 0.2) & (firm_frac < FIRM_RING)
     raw = solid[np.minimum(rb, nr - 1), zi]
     # Parts off the body (a handle) come from the carving, unchanged.
@@ -642,17 +696,12 @@ def _prior_box(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     c = g.centers()
     rel = np.stack([c[..., 0] - cx, c[..., 1] - cy], axis=-1)
     # The rectangle spans the footprint's voxel centres; the iso-surface puts the faces half a
-    # voxel out, on the voxel faces. Widening it as well inflated each tilted side by up to
-    # half a voxel (boxes came out 0.3-1.4 mm too large on average, and sank into neighbours).
+    # voxel out, on the voxel faces. Widening it as well would inflate each tilted side by up
+    # to half a voxel, and the box would sink into its neighbours.
     half = np.array([w, h]) / 2 + 0.01 * g.voxel  # the corners' own centres, against rounding
     inside = (np.abs(rel @ axes[0]) <= half[0]) & (np.abs(rel @ axes[1]) <= half[1])
     raw = inside & (c[..., 2] <= view.top_z)
     return raw, raw & ~view.empty
-
-
-MIN_TILT_DEG = 8.0
-"""A box is a tilted box's only when none of its axes is within this of the vertical; an
-upright box is the other priors' to complete."""
 
 
 def _dominant_plane(points: np.ndarray, tol: float, rng: np.random.Generator,
@@ -717,10 +766,10 @@ def _prior_tilted(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     rest_z = sum(min(lo[j] * axes[j, 2], hi[j] * axes[j, 2]) for j in others)
     lo[k] = min(lo[k], (g.origin[2] - rest_z) / axes[k, 2])
     # The extents are of depth samples, at pixel centres: the outermost lie half a pixel's
-    # footprint inside the faces, on average. (Widened by half a voxel instead, a leaning
-    # book came out 1.3 mm too thick and sank into what it leans on; not widened, another
-    # came out 0.6 mm too thin and stood off it.) The iso-surface of the voxels whose centres
-    # lie within the extents falls about on them.
+    # footprint inside the faces, on average, so the box is widened by that much (by half a
+    # voxel it would be too thick and sink into what it leans on; not at all, too thin and
+    # stand off it). The iso-surface of the voxels whose centres lie within the extents
+    # falls about on them.
     c = g.centers() @ axes.T
     half = 0.5 * view.pixel
     raw = np.all((c >= lo - half) & (c <= hi + half), axis=-1)
@@ -770,8 +819,8 @@ def _prior_ellipsoid(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     """A round object (a fruit, a ball): an ellipsoid through the visible points.
 
     The only prior with an underside: the carving fills every column down to the
-    support, and a fruit in a bowl then came out as a dome on a flat-bottomed column
-    whose rim sank into the bowl's wall. Below the support the solid is cut off (the grid
+    support, which makes a fruit in a bowl a dome on a flat-bottomed column whose rim
+    sinks into the bowl's wall. Below the support the solid is cut off (the grid
     starts there), so a dome resting on the table completes as a dome.
     """
     if len(view.points) < 50 or len(view.hidden_tops):
@@ -812,17 +861,17 @@ def _contradiction(view: _View, raw: np.ndarray) -> float:
 
     The voxels around the carving are partly seen through wherever a surface is seen at a
     grazing angle (a box's sides): a prior whose faces sit one voxel out there is right, not
-    contradicted. Without this margin a book's correct box lost 2-3 % to them and an
-    extrusion of its visible footprint, missing the occluded corner, won.
+    contradicted. Without this margin a correct box loses to an extrusion of its visible
+    footprint that misses the occluded corner.
     """
     return float((raw & view.firm_empty).sum() / max(raw.sum(), 1))
 
 
 def _score(view: _View, occupied: np.ndarray, raw: np.ndarray | None, rng: np.random.Generator) -> float:
     pts = view.points
-    if len(pts) > 4000:
-        pts = pts[rng.choice(len(pts), 4000, replace=False)]
-    near = float(np.mean(surface_distance(occupied, view.grid, pts) <= 1.5 * view.grid.voxel))
+    if len(pts) > SCORE_SAMPLES:
+        pts = pts[rng.choice(len(pts), SCORE_SAMPLES, replace=False)]
+    near = float(np.mean(surface_distance(occupied, view.grid, pts) <= NEAR_SURFACE_VOXELS * view.grid.voxel))
     free = 1.0 if raw is None else 1.0 - _contradiction(view, raw)
     return near * free
 
@@ -851,9 +900,8 @@ def _finish(mesh: trimesh.Trimesh, support: float, voxel: float, max_faces: int,
     v = mesh.vertices.copy()
     v[:, 2] = np.maximum(v[:, 2], support)  # smoothing may push the bottom a hair below its support
     # The carving fills every column down to the support, so the base is flat; the iso-surface
-    # and the smoothing leave it wavy by up to half a voxel, and the object then stands on a
-    # few bumps and rocks (a 12 mm column on a 2 mm voxel had a dome for a base and fell).
-    # Only z changes, so no face turns over.
+    # and the smoothing leave it wavy by up to half a voxel, and an object standing on a few
+    # bumps rocks (a narrow column topples). Only z changes, so no face turns over.
     flat = v.copy()
     flat[(v[:, 2] < support + BASE_BAND * voxel) & (mesh.vertex_normals[:, 2] < -0.5), 2] = support
     # Two base vertices one above the other would merge when flattened: then keep the wavy base.

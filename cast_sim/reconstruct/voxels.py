@@ -19,6 +19,14 @@ PIXEL_CENTER = 0.5
 """Pixel (i, j) is sampled at image coordinates (j + 0.5, i + 0.5), the convention
 of ``cast_sim.reconstruct.plane`` and tests/synth.py."""
 
+# Tuned constants of the voxel helpers.
+MIN_Z_CAM = 1e-9
+"""Points nearer the camera's image plane than this (metres, or behind it) project nowhere."""
+GRID_PAD = 2
+"""Empty voxels padded around a field before meshing, so the iso-surface is closed."""
+ISO_GUARD = 1e-3
+"""Field samples within this of the iso-level are pushed off it (see :func:`to_mesh`)."""
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -60,13 +68,13 @@ def project(points_world: np.ndarray, K: np.ndarray, world_from_camera: np.ndarr
     camera_from_world = np.linalg.inv(world_from_camera)
     p = points_world @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
     z = p[:, 2]
-    safe_z = np.where(z > 1e-9, z, 1.0)
+    safe_z = np.where(z > MIN_Z_CAM, z, 1.0)
     u = K[0, 0] * p[:, 0] / safe_z + K[0, 2]
     v = K[1, 1] * p[:, 1] / safe_z + K[1, 2]
     # Pixel j spans [j, j + 1) because its centre is at j + PIXEL_CENTER.
     cols = np.floor(u + PIXEL_CENTER - 0.5).astype(np.int64)
     rows = np.floor(v + PIXEL_CENTER - 0.5).astype(np.int64)
-    valid = (z > 1e-9) & (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+    valid = (z > MIN_Z_CAM) & (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
     return np.clip(rows, 0, height - 1), np.clip(cols, 0, width - 1), z, valid
 
 
@@ -103,10 +111,10 @@ def free_space(grid: Grid, depth: np.ndarray, K: np.ndarray, world_from_camera: 
             for oz in offsets:
                 p = centers + rot @ np.array([ox, oy, oz])  # the offset is in world axes
                 z = p[:, 2]
-                safe = np.where(z > 1e-9, z, 1.0)
+                safe = np.where(z > MIN_Z_CAM, z, 1.0)
                 cols = np.floor(fx * p[:, 0] / safe + cx).astype(np.int64)
                 rows = np.floor(fy * p[:, 1] / safe + cy).astype(np.int64)
-                valid = (z > 1e-9) & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+                valid = (z > MIN_Z_CAM) & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
                 observed = d[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)]
                 seen += valid & (z < observed - margin)
     return (seen / samples**3).reshape(grid.shape)
@@ -190,18 +198,18 @@ def to_mesh(field: np.ndarray, grid: Grid, smooth_sigma: float = 0.5) -> trimesh
     """
     from skimage.measure import marching_cubes
 
-    padded = np.pad(field.astype(np.float32), 2)
+    padded = np.pad(field.astype(np.float32), GRID_PAD)
     if smooth_sigma > 0:
         padded = ndimage.gaussian_filter(padded, smooth_sigma)
     # Samples exactly at the iso-level put vertices on grid points, shared by several
     # cells; merged, they leave degenerate faces and non-manifold edges.
-    near = np.abs(padded - 0.5) < 1e-3
-    padded[near] = np.where(padded[near] >= 0.5, 0.5 + 1e-3, 0.5 - 1e-3)
+    near = np.abs(padded - 0.5) < ISO_GUARD
+    padded[near] = np.where(padded[near] >= 0.5, 0.5 + ISO_GUARD, 0.5 - ISO_GUARD)
     if not padded.max() > 0.5:
         # A solid a voxel or two thick: the smoothing spreads it below the iso-level.
         raise ReconstructError(f"the completed solid is too thin to mesh at a {grid.voxel * 1000:.1f} mm voxel")
     verts, faces, _, _ = marching_cubes(padded, level=0.5, spacing=(grid.voxel,) * 3)
-    verts = verts + grid.origin + (0.5 - 2) * grid.voxel
+    verts = verts + grid.origin + (0.5 - GRID_PAD) * grid.voxel
     mesh = trimesh.Trimesh(verts, faces, process=True)
     if mesh.volume < 0:
         mesh.invert()

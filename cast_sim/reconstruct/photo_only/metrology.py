@@ -26,6 +26,40 @@ from cast_sim.reconstruct.photo_only.silhouette import fit_best_prism
 
 log = logging.getLogger(__name__)
 
+# Tuned constants of the single-view measurement (angles in degrees, lengths in pixels
+# where they say so, else dimensionless).
+MIN_CONTACTS = 3
+"""Fewest contact columns (lowest pixels over what the object stands on) that place an object."""
+BELOW_ROWS = 3
+"""Rows under a column's lowest pixel looked at for what the object stands on."""
+SIDE_EDGE_DEG = 12.0
+"""A run of lowest pixels whose tangent points within this of the vertical vanishing point
+is a silhouette's vertical side (a box's edge), not a contact, and is trimmed off."""
+OUTLINE_SECTIONS = 48
+"""Points of a round footprint's outline (and sections of its cylinder)."""
+ONE_FACE_RATIO = 1.5
+"""A boxy contact curve is one straight edge (a frontal face) when one line fits it within
+this factor of the residual of two edges meeting at a corner."""
+BARELY_SEEN_FACE = 0.35
+"""A box's second face shorter than this fraction of its first is barely seen: its length
+is unreliable and the main face is extruded instead."""
+TOP_EDGE_TOL_PX = 2.0
+"""Lowest pixels within this many rows of a parent's upper outline run along it (behind it)."""
+PARENT_SLACK = (1.15, 1.6)
+"""Growth of a parent's footprint when testing whether a child's contacts fall inside it:
+the first when less than :data:`PARENT_SLACK_SHARE` of the child's bottom rests on the
+parent's pixels, the second otherwise (a footprint from one view is rough)."""
+PARENT_SLACK_SHARE = 0.8
+"""See :data:`PARENT_SLACK`."""
+ON_PARENT_FRACTION = 0.5
+"""A child stands on its parent when at least this share of its contacts fall inside the grown footprint."""
+HEIGHT_SEARCH_CAMERA_HEIGHTS = 4.0
+"""The height bisection searches [0, this x the camera height]."""
+HEIGHT_SEARCH_STEPS = 40
+"""Bisection steps of the height search (the bracket shrinks 2^40-fold)."""
+TOP_OUTLINE_SAMPLES = 96
+"""Points of a round top outline projected to find its highest image row."""
+
 
 @dataclass(frozen=True)
 class ObjectEstimate:
@@ -110,14 +144,14 @@ def _bottom_contacts(m: np.ndarray, masks: np.ndarray, support: np.ndarray,
         to_vp = vertical_vp[None, :2] - pts * vertical_vp[2]
         cos = np.abs((tangent * to_vp).sum(1)) / (np.linalg.norm(tangent, axis=1)
                                                    * np.maximum(np.linalg.norm(to_vp, axis=1), 1e-12))
-        steep = cos > np.cos(np.radians(12.0))
+        steep = cos > np.cos(np.radians(SIDE_EDGE_DEG))
         if not steep.all():
             first = int(np.argmax(~steep))
             last = len(cols) - int(np.argmax(~steep[::-1]))
             cols, rows = cols[first:last], rows[first:last]
     below = np.full(len(cols), -1)
     for k, (c, r) in enumerate(zip(cols, rows)):
-        r2 = min(h - 1, r + 3)
+        r2 = min(h - 1, r + BELOW_ROWS)
         if r2 == r:
             continue
         labels = masks[r + 1:r2 + 1, c]
@@ -139,8 +173,8 @@ def _fit_footprint(q: np.ndarray, view: np.ndarray) -> tuple[str, np.ndarray]:
     if width <= 1e-6 or len(q) < 4:
         r = max(width / 2, 1e-3)
         c = q.mean(0) + view * r
-        return "round", c + r * np.column_stack([np.cos(np.linspace(0, 2 * np.pi, 48)),
-                                                 np.sin(np.linspace(0, 2 * np.pi, 48))])
+        return "round", c + r * np.column_stack([np.cos(np.linspace(0, 2 * np.pi, OUTLINE_SECTIONS)),
+                                                 np.sin(np.linspace(0, 2 * np.pi, OUTLINE_SECTIONS))])
     # Round: the front arc of a circle of radius width/2. The depth semi-axis b is fitted
     # (an ellipse) so that a few degrees of pitch error do not make a round thing boxy.
     r = width / 2
@@ -159,9 +193,9 @@ def _fit_footprint(q: np.ndarray, view: np.ndarray) -> tuple[str, np.ndarray]:
             best = (err, k)
     e_one = _line_residual(q)
     if e_round < min(best[0], e_one):
-        theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        theta = np.linspace(0, 2 * np.pi, OUTLINE_SECTIONS, endpoint=False)
         return "round", c + r * np.column_stack([np.cos(theta), np.sin(theta)])
-    if e_one <= best[0] * 1.5 or best[1] == 0:
+    if e_one <= best[0] * ONE_FACE_RATIO or best[1] == 0:
         a, b = q[0], q[-1]
         edge = b - a
         back = view - (view @ edge) / (edge @ edge) * edge
@@ -170,7 +204,7 @@ def _fit_footprint(q: np.ndarray, view: np.ndarray) -> tuple[str, np.ndarray]:
         return "box", np.array([a, b, b + back * d, a + back * d])
     a, corner, b = q[0], q[best[1]], q[-1]
     la, lb = np.linalg.norm(corner - a), np.linalg.norm(b - corner)
-    if min(la, lb) < 0.35 * max(la, lb):
+    if min(la, lb) < BARELY_SEEN_FACE * max(la, lb):
         # The second face is barely seen: its length is unreliable, extrude the main face.
         p0, p1 = (a, corner) if la >= lb else (corner, b)
         edge = p1 - p0
@@ -181,7 +215,8 @@ def _fit_footprint(q: np.ndarray, view: np.ndarray) -> tuple[str, np.ndarray]:
     return "box", np.array([a, corner, b, a + (b - corner)])
 
 
-def _along_top_edge(parent: np.ndarray, cols: np.ndarray, rows: np.ndarray, tol_px: float = 2.0) -> bool:
+def _along_top_edge(parent: np.ndarray, cols: np.ndarray, rows: np.ndarray,
+                    tol_px: float = TOP_EDGE_TOL_PX) -> bool:
     """Whether an object's lowest pixels over ``parent`` run along the parent's upper outline.
 
     Standing on a parent's top, an object's bottom lies inside the top face: beside the
@@ -233,7 +268,7 @@ def _solid(shape: str, footprint: np.ndarray, base_z: float, height: float) -> t
     if shape == "round":
         c = footprint.mean(0)
         r = float(np.linalg.norm(footprint - c, axis=1).mean())
-        m = trimesh.creation.cylinder(radius=r, height=height, sections=48)
+        m = trimesh.creation.cylinder(radius=r, height=height, sections=OUTLINE_SECTIONS)
         m.apply_translation((c[0], c[1], base_z + height / 2))
         return m
     poly = np.asarray(footprint)
@@ -252,7 +287,7 @@ def _top_row(shape: str, footprint: np.ndarray, z: float, K: np.ndarray,  # noqa
     if shape == "round":
         c = footprint.mean(0)
         r = float(np.linalg.norm(footprint - c, axis=1).mean())
-        theta = np.linspace(0, 2 * np.pi, 96, endpoint=False)
+        theta = np.linspace(0, 2 * np.pi, TOP_OUTLINE_SAMPLES, endpoint=False)
         pts = c + r * np.column_stack([np.cos(theta), np.sin(theta)])
     else:
         pts = footprint
@@ -265,14 +300,41 @@ def _top_row(shape: str, footprint: np.ndarray, z: float, K: np.ndarray,  # noqa
 
 def _solve_height(shape: str, footprint: np.ndarray, base_z: float, top_row: float,
                   K: np.ndarray, cam_from_plane: np.ndarray, camera_height: float) -> float:  # noqa: N803
-    lo, hi = 0.0, 4.0 * camera_height
-    for _ in range(40):
+    lo, hi = 0.0, HEIGHT_SEARCH_CAMERA_HEIGHTS * camera_height
+    for _ in range(HEIGHT_SEARCH_STEPS):
         mid = (lo + hi) / 2
         if _top_row(shape, footprint, base_z + mid, K, cam_from_plane) > top_row:
             lo = mid
         else:
             hi = mid
     return (lo + hi) / 2
+
+
+@dataclass(frozen=True)
+class _Survey:
+    """What every object of one photo is measured against: its masks, the camera and the support plane."""
+
+    masks: np.ndarray  # H x W instance masks
+    K: np.ndarray  # 3 x 3 intrinsics
+    cam_from_plane: np.ndarray  # 4 x 4 plane frame -> OpenCV camera
+    plane_from_cam: np.ndarray  # its inverse
+    camera_height: float  # metres above the support plane
+    min_height: float  # no object comes out lower than this, metres
+    min_height_ratio: float  # nor lower than this fraction of its footprint's extent
+
+    @property
+    def origin(self) -> np.ndarray:
+        """The camera centre in the plane frame."""
+        return self.plane_from_cam[:3, 3]
+
+
+@dataclass(frozen=True)
+class _Contacts:
+    """An object's lowest pixel per column and what lies just below it (see :func:`_bottom_contacts`)."""
+
+    cols: np.ndarray
+    rows: np.ndarray
+    below: np.ndarray  # 0 = support, k = object k, -1 = anything else
 
 
 def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # noqa: N803
@@ -292,80 +354,17 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
     Returns:
         The :class:`Metrology`.
     """
-    h, w = masks.shape
     warnings: list[str] = []
     cam_from_plane = camera_from_plane(n_up, camera_height)
-    plane_from_cam = np.linalg.inv(cam_from_plane)
-    origin = plane_from_cam[:3, 3]
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    dirs = _rays(u, v, K, plane_from_cam)
-    _, t_plane = _hit_height(dirs, origin, 0.0)
-
-    depth = np.full((h, w), np.nan, np.float32)
-    free = masks == 0
-    lab, _ = ndimage.label(free & ~support)
-    background = np.isin(lab, np.unique(lab[0][lab[0] > 0]))  # beyond the table, above its far edge
-    table = free & ~background
-    depth[table] = t_plane[table]
-
+    survey = _Survey(masks=masks, K=K, cam_from_plane=cam_from_plane, plane_from_cam=np.linalg.inv(cam_from_plane),
+                     camera_height=camera_height, min_height=min_height, min_height_ratio=min_height_ratio)
+    depth = _table_depth(survey, support)
     ids = [int(i) for i in np.unique(masks) if i != 0]
     vertical_vp = K @ n_up  # homogeneous image point of the vertical direction
-    info = {i: _bottom_contacts(masks == i, masks, support, vertical_vp) for i in ids}
-    # Objects standing on the table first, then those standing on them (a cup on a saucer).
-    done: dict[int, ObjectEstimate] = {}
-    pending = list(ids)
-    while pending:
-        progressed = []
-        for i in pending:
-            _, _, below = info[i]
-            on_objects = below[below > 0]
-            parent = int(np.bincount(on_objects).argmax()) if len(on_objects) > (below == 0).sum() else 0
-            if parent and parent not in done and parent in pending:
-                continue  # its supporter first
-            est = _estimate_object(i, masks == i, masks, *info[i], parent if parent in done else 0, done,
-                                   K, cam_from_plane, plane_from_cam, camera_height, warnings,
-                                   min_height, min_height_ratio)
-            if est is not None:
-                done[i] = est
-            progressed.append(i)
-        if not progressed:  # a cycle of "stands on": break it by putting the first on the table
-            i = pending[0]
-            est = _estimate_object(i, masks == i, masks, *info[i], 0, done, K, cam_from_plane,
-                                   plane_from_cam, camera_height, warnings, min_height, min_height_ratio)
-            if est is not None:
-                done[i] = est
-            progressed.append(i)
-        pending = [i for i in pending if i not in progressed]
-
+    contacts = {i: _Contacts(*_bottom_contacts(masks == i, masks, support, vertical_vp)) for i in ids}
+    done = _estimate_objects(survey, ids, contacts, warnings)
     for i, est in done.items():
-        m = masks == i
-        solid = _solid(est.shape, est.footprint, est.base_z, est.height)
-        solid.apply_transform(cam_from_plane)
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.asarray(solid.vertices, np.float32)),
-                            o3d.core.Tensor(np.asarray(solid.faces, np.uint32)))
-        vs, us = np.nonzero(m)
-        d_cam = np.stack([(us + 0.5 - K[0, 2]) / K[0, 0], (vs + 0.5 - K[1, 2]) / K[1, 1],
-                          np.ones(len(us))], -1)
-        rays = np.concatenate([np.zeros_like(d_cam), d_cam], -1).astype(np.float32)
-        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # d_cam has z = 1: t is depth
-        miss = ~np.isfinite(t)
-        if miss.any():
-            # Mask pixels outside the prior solid (a handle, a lid): a vertical plane through
-            # the footprint's centre, facing the camera.
-            c = est.footprint.mean(0)
-            view = c / max(np.linalg.norm(c), 1e-9)
-            dp = d_cam[miss] @ plane_from_cam[:3, :3].T
-            denom = dp[:, :2] @ view
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tt = ((c - origin[:2]) @ view) / denom
-            tt = np.where(denom > 1e-9, tt, np.nan)
-            # Nothing of it lies below the surface it stands on: a point that would is where
-            # the ray meets that surface (else the RGB-D path sees the object reach under its
-            # support and puts it on the table, through its support).
-            _, t_base = _hit_height(dp, origin, est.base_z)
-            below = np.isfinite(t_base) & (origin[2] + tt * dp[:, 2] < est.base_z)
-            t[miss] = np.where(below, t_base, tt)
+        vs, us, t = _front_surface_depth(survey, est, masks == i)
         depth[vs, us] = t.astype(np.float32)
     for i in ids:
         if i not in done:
@@ -377,77 +376,170 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
                      warnings=tuple(warnings))
 
 
-def _estimate_object(mask_id: int, m: np.ndarray, masks_all: np.ndarray, cols: np.ndarray, rows: np.ndarray,
-                     below: np.ndarray, parent: int, done: dict[int, ObjectEstimate],
-                     K: np.ndarray, cam_from_plane: np.ndarray, plane_from_cam: np.ndarray,  # noqa: N803
-                     camera_height: float, warnings: list[str], min_height: float,
-                     min_height_ratio: float) -> ObjectEstimate | None:
-    origin = plane_from_cam[:3, 3]
-    base_z = done[parent].base_z + done[parent].height if parent else 0.0
+def _table_depth(survey: _Survey, support: np.ndarray) -> np.ndarray:
+    """H x W float32 depth of the support plane's pixels (ray-plane intersection), NaN elsewhere.
+
+    Free pixels in a region of non-support that touches the photo's top row are the
+    background beyond the table, above its far edge, and get no depth.
+    """
+    masks = survey.masks
+    h, w = masks.shape
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    dirs = _rays(u, v, survey.K, survey.plane_from_cam)
+    _, t_plane = _hit_height(dirs, survey.origin, 0.0)
+    depth = np.full((h, w), np.nan, np.float32)
+    free = masks == 0
+    lab, _ = ndimage.label(free & ~support)
+    background = np.isin(lab, np.unique(lab[0][lab[0] > 0]))
+    table = free & ~background
+    depth[table] = t_plane[table]
+    return depth
+
+
+def _estimate_objects(survey: _Survey, ids: list[int], contacts: dict[int, _Contacts],
+                      warnings: list[str]) -> dict[int, ObjectEstimate]:
+    """Every object's estimate: those standing on the table first, then those standing on them (a cup on a saucer)."""
+    done: dict[int, ObjectEstimate] = {}
+    pending = list(ids)
+    while pending:
+        progressed = []
+        for i in pending:
+            below = contacts[i].below
+            on_objects = below[below > 0]
+            parent = int(np.bincount(on_objects).argmax()) if len(on_objects) > (below == 0).sum() else 0
+            if parent and parent not in done and parent in pending:
+                continue  # its supporter first
+            est = _estimate_object(survey, i, contacts[i], parent if parent in done else 0, done, warnings)
+            if est is not None:
+                done[i] = est
+            progressed.append(i)
+        if not progressed:  # a cycle of "stands on": break it by putting the first on the table
+            i = pending[0]
+            est = _estimate_object(survey, i, contacts[i], 0, done, warnings)
+            if est is not None:
+                done[i] = est
+            progressed.append(i)
+        pending = [i for i in pending if i not in progressed]
+    return done
+
+
+def _front_surface_depth(survey: _Survey, est: ObjectEstimate,
+                         m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows, columns and depth of an object's pixels: the front surface of its solid, ray-cast."""
+    K, plane_from_cam, origin = survey.K, survey.plane_from_cam, survey.origin  # noqa: N806
+    solid = _solid(est.shape, est.footprint, est.base_z, est.height)
+    solid.apply_transform(survey.cam_from_plane)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(solid.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(solid.faces, np.uint32)))
+    vs, us = np.nonzero(m)
+    d_cam = np.stack([(us + 0.5 - K[0, 2]) / K[0, 0], (vs + 0.5 - K[1, 2]) / K[1, 1],
+                      np.ones(len(us))], -1)
+    rays = np.concatenate([np.zeros_like(d_cam), d_cam], -1).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # d_cam has z = 1: t is depth
+    miss = ~np.isfinite(t)
+    if miss.any():
+        # Mask pixels outside the prior solid (a handle, a lid): a vertical plane through
+        # the footprint's centre, facing the camera.
+        c = est.footprint.mean(0)
+        view = c / max(np.linalg.norm(c), 1e-9)
+        dp = d_cam[miss] @ plane_from_cam[:3, :3].T
+        denom = dp[:, :2] @ view
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = ((c - origin[:2]) @ view) / denom
+        tt = np.where(denom > 1e-9, tt, np.nan)
+        # Nothing of it lies below the surface it stands on: a point that would is where
+        # the ray meets that surface (else the RGB-D path sees the object reach under its
+        # support and puts it on the table, through its support).
+        _, t_base = _hit_height(dp, origin, est.base_z)
+        below = np.isfinite(t_base) & (origin[2] + tt * dp[:, 2] < est.base_z)
+        t[miss] = np.where(below, t_base, tt)
+    return vs, us, t
+
+
+def _warn(warnings: list[str], msg: str) -> None:
+    log.warning(msg)
+    warnings.append(msg)
+
+
+def _contact_columns(mask_id: int, contacts: _Contacts, parent: int, warnings: list[str]) -> np.ndarray | None:
+    """Which of the object's columns touch what it stands on (``parent``, 0 = the table); None if too few."""
+    below = contacts.below
     sel = below == parent
-    if sel.sum() < 3:
+    if sel.sum() < MIN_CONTACTS:
         sel = below >= 0
-    if sel.sum() < 3 and not parent and len(cols) >= 3:
+    if sel.sum() < MIN_CONTACTS and not parent and len(contacts.cols) >= MIN_CONTACTS:
         # Nothing recognisable below it (a dark shadow of another colour, glare): its lowest
         # pixels are still the best guess of where it stands.
-        msg = (f"photo-only: object {mask_id} shows no clear contact with the support; "
-               "assuming its lowest pixels touch the table")
-        log.warning(msg)
-        warnings.append(msg)
-        sel = np.ones(len(cols), bool)
-    if sel.sum() < 3:
+        _warn(warnings, f"photo-only: object {mask_id} shows no clear contact with the support; "
+                        "assuming its lowest pixels touch the table")
+        sel = np.ones(len(contacts.cols), bool)
+    if sel.sum() < MIN_CONTACTS:
         return None
     if not parent and (below > 0).sum() > sel.sum():
-        msg = f"photo-only: object {mask_id}'s bottom is hidden behind another object; its distance is a guess"
-        log.warning(msg)
-        warnings.append(msg)
-    d = _rays(cols[sel] + 0.5, rows[sel] + 1.0, K, plane_from_cam)
-    pts, t = _hit_height(d, origin, base_z)
-    if parent:
-        # Standing on it, or only hidden behind it? On it, the contacts fall inside its footprint.
-        outline = done[parent].footprint
-        c = outline.mean(0)
-        # A parent's footprint from one view is rough (a box seen at a corner): the more of
-        # the child's bottom rests on the parent's pixels, the more slack it gets.
-        on_parent = float((below == parent).mean())
-        grown = c + (outline - c) * (1.15 if on_parent < 0.8 else 1.6)
-        ok = np.isfinite(t)
-        inside = points_in_poly(pts[ok, :2], grown) if ok.any() else np.zeros(0, bool)
-        if _along_top_edge(masks_all == parent, cols[below == parent], rows[below == parent]):
-            inside = np.zeros(0, bool)  # behind it, touching it: see _along_top_edge
-        if not len(inside) or inside.mean() < 0.5:
-            msg = (f"photo-only: object {mask_id}'s bottom is hidden behind object {parent}; "
-                   "its distance is a guess (it is placed just behind it)")
-            log.warning(msg)
-            warnings.append(msg)
-            base_z = 0.0
-            pts, t = _hit_height(d, origin, base_z)
-            parent = 0
+        _warn(warnings, f"photo-only: object {mask_id}'s bottom is hidden behind another object; "
+                        "its distance is a guess")
+    return sel
+
+
+def _stands_on_parent(survey: _Survey, contacts: _Contacts, parent: ObjectEstimate, parent_id: int,
+                      pts: np.ndarray, t: np.ndarray) -> bool:
+    """Whether the contacts (cast onto the parent's top at ``pts``) stand on it rather than hide behind it.
+
+    On it, the contacts fall inside its footprint. A parent's footprint from one view is
+    rough (a box seen at a corner): the more of the child's bottom rests on the parent's
+    pixels, the more slack it gets.
+    """
+    outline = parent.footprint
+    c = outline.mean(0)
+    on_parent = float((contacts.below == parent_id).mean())
+    grown = c + (outline - c) * (PARENT_SLACK[0] if on_parent < PARENT_SLACK_SHARE else PARENT_SLACK[1])
     ok = np.isfinite(t)
-    if ok.sum() < 3:
+    inside = points_in_poly(pts[ok, :2], grown) if ok.any() else np.zeros(0, bool)
+    on = contacts.below == parent_id
+    if _along_top_edge(survey.masks == parent_id, contacts.cols[on], contacts.rows[on]):
+        inside = np.zeros(0, bool)  # behind it, touching it: see _along_top_edge
+    return bool(len(inside)) and not inside.mean() < ON_PARENT_FRACTION
+
+
+def _estimate_object(survey: _Survey, mask_id: int, contacts: _Contacts, parent: int,
+                     done: dict[int, ObjectEstimate], warnings: list[str]) -> ObjectEstimate | None:
+    """One object's footprint, shape and height from its contacts with what it stands on (``parent``, 0 = table)."""
+    origin = survey.origin
+    base_z = done[parent].base_z + done[parent].height if parent else 0.0
+    sel = _contact_columns(mask_id, contacts, parent, warnings)
+    if sel is None:
+        return None
+    d = _rays(contacts.cols[sel] + 0.5, contacts.rows[sel] + 1.0, survey.K, survey.plane_from_cam)
+    pts, t = _hit_height(d, origin, base_z)
+    if parent and not _stands_on_parent(survey, contacts, done[parent], parent, pts, t):
+        _warn(warnings, f"photo-only: object {mask_id}'s bottom is hidden behind object {parent}; "
+                        "its distance is a guess (it is placed just behind it)")
+        base_z = 0.0
+        pts, t = _hit_height(d, origin, base_z)
+        parent = 0
+    ok = np.isfinite(t)
+    if ok.sum() < MIN_CONTACTS:
         return None
     q = pts[ok, :2]
     view = q.mean(0) - origin[:2]
     view /= max(np.linalg.norm(view), 1e-9)
     shape, outline = _fit_footprint(q, view)
-    top = _visible_top(m, mask_id, masks_all)
+    m = survey.masks == mask_id
+    top = _visible_top(m, mask_id, survey.masks)
     if top <= 0:
-        msg = f"photo-only: object {mask_id} is cut by the top of the photo; its height is a lower bound"
-        log.warning(msg)
-        warnings.append(msg)
-    height = _solve_height(shape, outline, base_z, top, K, cam_from_plane, camera_height)
+        _warn(warnings, f"photo-only: object {mask_id} is cut by the top of the photo; its height is a lower bound")
+    height = _solve_height(shape, outline, base_z, top, survey.K, survey.cam_from_plane, survey.camera_height)
     fit = fit_best_prism(_initial_prisms(shape, outline, height, q, view), base_z, m,
-                         (masks_all > 0) & ~m, K, cam_from_plane)
+                         (survey.masks > 0) & ~m, survey.K, survey.cam_from_plane)
     shape, outline, height = fit.shape, fit.footprint, fit.height
-    floor = plausible_min_height(outline, min_height, min_height_ratio)
+    floor = plausible_min_height(outline, survey.min_height, survey.min_height_ratio)
     clamped = height < floor
     if clamped:
         # A flared rim (a plate, a bowl) overhangs its foot: the lowest silhouette pixel is the
         # rim, so the footprint lands too far back and the solved height collapses to ~0.
-        msg = (f"photo-only: object {mask_id} measured {height * 1000:.1f} mm tall; "
-               f"raised to the plausible minimum {floor * 1000:.1f} mm for its footprint")
-        log.warning(msg)
-        warnings.append(msg)
+        _warn(warnings, f"photo-only: object {mask_id} measured {height * 1000:.1f} mm tall; "
+                        f"raised to the plausible minimum {floor * 1000:.1f} mm for its footprint")
         height = floor
     return ObjectEstimate(mask_id=mask_id, shape=shape, footprint=outline, base_z=base_z,
                           height=height, supported_by=parent, contact_points=int(ok.sum()),
@@ -465,7 +557,7 @@ def _initial_prisms(shape: str, outline: np.ndarray, height: float, q: np.ndarra
         circle = outline
     else:
         c = float((s.min() + s.max()) / 2) * lateral + (float((q @ view).min()) + r) * view
-        theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        theta = np.linspace(0, 2 * np.pi, OUTLINE_SECTIONS, endpoint=False)
         circle = c + r * np.column_stack([np.cos(theta), np.sin(theta)])
     if shape == "box" and len(outline) == 4:
         box = outline

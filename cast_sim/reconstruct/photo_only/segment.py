@@ -42,8 +42,8 @@ _ABOVE_BAND = 3.0  # a region this many times larger than its part in the seed b
 
 
 @dataclass(frozen=True)
-class Segmentation:
-    """Result of :func:`segment_photo`.
+class SupportSegmentation:
+    """Result of :func:`segment_objects_on_support`.
 
     Attributes:
         masks: H x W uint16, 0 = support/background, k = object k.
@@ -478,7 +478,16 @@ def _split_touching(comp: np.ndarray, min_pixels: int) -> list[np.ndarray]:
     return parts
 
 
-def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Segmentation:
+@dataclass(frozen=True)
+class _Texture:
+    """A strongly textured support (wood grain, patterned cloth): decisions are made per region."""
+
+    regions: np.ndarray  # H x W Felzenszwalb region labels
+    grain: np.ndarray  # H x W fine-detail energy of the lightness (see _grain)
+    ref: float  # the support's median grain energy over the seed band
+
+
+def segment_objects_on_support(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> SupportSegmentation:
     """Instance masks of the objects standing on the support surface of a photo.
 
     Args:
@@ -487,78 +496,24 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
         seed: Seed of the mixture fit and k-means (results are deterministic).
 
     Returns:
-        The :class:`Segmentation`.
+        The :class:`SupportSegmentation`.
     """
     h, w = photo.shape[:2]
     rng = np.random.default_rng(seed)
     warnings: list[str] = []
     feat, chroma, intensity = _features(photo)
     seed_mask = _seed_region(h, w)
-    textured = float(np.median(feat[..., 3][seed_mask])) > _TEXTURED_ENERGY
-    exclude = None
-    if textured:
-        regions = felzenszwalb(photo, scale=300, sigma=0.8, min_size=max(20, min_pixels // 4))
-        grain = _grain(photo)
-        exclude = _cut_by_border(regions, seed_mask, grain)
-        if exclude.any() and (seed_mask & ~exclude).sum() > 0.5 * seed_mask.sum():
-            seed_mask = seed_mask & ~exclude
-        else:
-            exclude = None
-    gmm, ll, thr = _support_model(feat, seed_mask, rng, seed, exclude)
-    if textured:
-        # Decide per graph-based region: texture makes single pixels unreliable.
-        n = int(regions.max()) + 1
-        med = ndimage.median(ll, regions, np.arange(n))
-        cand = np.asarray(med)[regions] < thr
-        # A region far smoother than the table's grain is glaze, paint or plastic even in
-        # the table's colour (a red-brown saucer on cherry wood), unless it lies on the seed
-        # band (a smooth patch of the table itself: a shadow, a worn spot).
-        ref = float(np.median(grain[seed_mask]))
-        smooth = np.asarray(ndimage.median(grain, regions, np.arange(n))) < _SMOOTH_FRACTION * ref
-        on_band = np.bincount(regions[seed_mask], minlength=n) > 0
-        cand |= (smooth & ~on_band)[regions]
-    else:
-        cand = ll < thr
+    texture, exclude = None, None
+    if float(np.median(feat[..., 3][seed_mask])) > _TEXTURED_ENERGY:
+        texture, seed_mask, exclude = _texture(photo, seed_mask, min_pixels)
+    _, ll, thr = _support_model(feat, seed_mask, rng, seed, exclude)
+    cand = _unlike_support(ll, thr, seed_mask, texture)
     lab, _ = ndimage.label(~cand)
     touching = np.unique(lab[seed_mask & ~cand])
     support = np.isin(lab, touching[touching > 0])
     shadow, highlight = _shadow_highlight(support, chroma, intensity, seed)
-    # Shadows go pixel by pixel (they hug the object); a highlight only as a whole region,
-    # since a white object's lit top looks like a highlight on a beige table pixel by pixel.
-    cand &= ~shadow
-    cc, n = ndimage.label(cand)
-    if n:
-        frac = ndimage.mean(highlight, cc, np.arange(1, n + 1))
-        cand &= ~np.isin(cc, np.flatnonzero(np.asarray(frac) > 0.7) + 1)
-    like = ~cand & (ll > thr)
-    if textured:
-        # Per pixel, a dark glossy body (a cup's side between its rim and its saucer) can
-        # match some shade of wood; a hole is table only if it also has the table's grain.
-        holes, nh = ndimage.label(_clean(cand) & ~cand)
-        if nh:
-            grainy = np.asarray(ndimage.median(grain, holes, np.arange(1, nh + 1))) >= _HOLE_GRAIN * ref
-            like &= ~np.isin(holes, np.flatnonzero(~grainy) + 1)
-    cand = _clean(cand) & ~like  # hole filling must not swallow table seen between objects
-
-    cc, n = ndimage.label(cand)
-    objects: list[np.ndarray] = []
-    bases: list[np.ndarray] = []
-    for k in range(1, n + 1):
-        comp = cc == k
-        if comp.sum() < min_pixels:
-            continue
-        ys, _ = np.nonzero(comp)
-        if ys.min() == 0:
-            # Reaching the top border: the background beyond the table, not an object on it.
-            continue
-        comp = _grabcut(photo, comp, support) & ~like
-        nested = _split_base(comp, regions, min_pixels) if textured else None
-        if nested is not None:
-            objects.extend(nested)
-            bases.append(nested[0])
-            continue
-        for part in _split_by_colour(comp, chroma, intensity, support, min_pixels, seed):
-            objects.extend(_split_touching(part, min_pixels))
+    cand, like = _object_pixels(cand, ll, thr, shadow, highlight, texture)
+    objects, bases = _components(photo, cand, like, support, chroma, intensity, texture, min_pixels, seed)
     objects = [o for o in objects if o.sum() >= min_pixels]
     objects = _absorb_rim_slivers(objects, bases)
     shadows = _cast_shadows(objects, support, chroma, intensity, seed)
@@ -581,4 +536,90 @@ def segment_photo(photo: np.ndarray, min_pixels: int = 300, seed: int = 0) -> Se
     # blur and texture window made "unlike the support" in between: that band is support.
     support = support | (shadow & ~cand) | cast
     support = (cv2.dilate(support.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0) & (masks == 0)
-    return Segmentation(masks=masks, support=support, textured=textured, warnings=tuple(warnings))
+    return SupportSegmentation(masks=masks, support=support, textured=texture is not None,
+                               warnings=tuple(warnings))
+
+
+def _texture(photo: np.ndarray, seed_mask: np.ndarray,
+             min_pixels: int) -> tuple[_Texture, np.ndarray, np.ndarray | None]:
+    """The textured support's regions and grain, the seed band without objects the border cuts, those objects.
+
+    The objects are None when there are none, or when leaving them out would leave less
+    than half of the seed band.
+    """
+    regions = felzenszwalb(photo, scale=300, sigma=0.8, min_size=max(20, min_pixels // 4))
+    grain = _grain(photo)
+    exclude: np.ndarray | None = _cut_by_border(regions, seed_mask, grain)
+    if exclude.any() and (seed_mask & ~exclude).sum() > 0.5 * seed_mask.sum():
+        seed_mask = seed_mask & ~exclude
+    else:
+        exclude = None
+    return _Texture(regions=regions, grain=grain, ref=float(np.median(grain[seed_mask]))), seed_mask, exclude
+
+
+def _unlike_support(ll: np.ndarray, thr: float, seed_mask: np.ndarray, texture: _Texture | None) -> np.ndarray:
+    """Pixels the support model does not explain: the object candidates."""
+    if texture is None:
+        return ll < thr
+    # Decide per graph-based region: texture makes single pixels unreliable.
+    regions = texture.regions
+    n = int(regions.max()) + 1
+    med = ndimage.median(ll, regions, np.arange(n))
+    cand = np.asarray(med)[regions] < thr
+    # A region far smoother than the table's grain is glaze, paint or plastic even in
+    # the table's colour (a red-brown saucer on cherry wood), unless it lies on the seed
+    # band (a smooth patch of the table itself: a shadow, a worn spot).
+    smooth = np.asarray(ndimage.median(texture.grain, regions, np.arange(n))) < _SMOOTH_FRACTION * texture.ref
+    on_band = np.bincount(regions[seed_mask], minlength=n) > 0
+    cand |= (smooth & ~on_band)[regions]
+    return cand
+
+
+def _object_pixels(cand: np.ndarray, ll: np.ndarray, thr: float, shadow: np.ndarray, highlight: np.ndarray,
+                   texture: _Texture | None) -> tuple[np.ndarray, np.ndarray]:
+    """The candidates without shadows and highlights, holes filled; and the pixels that look like the support.
+
+    Shadows go pixel by pixel (they hug the object); a highlight only as a whole region,
+    since a white object's lit top looks like a highlight on a beige table pixel by pixel.
+    """
+    cand = cand & ~shadow
+    cc, n = ndimage.label(cand)
+    if n:
+        frac = ndimage.mean(highlight, cc, np.arange(1, n + 1))
+        cand &= ~np.isin(cc, np.flatnonzero(np.asarray(frac) > 0.7) + 1)
+    like = ~cand & (ll > thr)
+    if texture is not None:
+        # Per pixel, a dark glossy body (a cup's side between its rim and its saucer) can
+        # match some shade of wood; a hole is table only if it also has the table's grain.
+        holes, nh = ndimage.label(_clean(cand) & ~cand)
+        if nh:
+            grain = np.asarray(ndimage.median(texture.grain, holes, np.arange(1, nh + 1)))
+            grainy = grain >= _HOLE_GRAIN * texture.ref
+            like &= ~np.isin(holes, np.flatnonzero(~grainy) + 1)
+    return _clean(cand) & ~like, like  # hole filling must not swallow table seen between objects
+
+
+def _components(photo: np.ndarray, cand: np.ndarray, like: np.ndarray, support: np.ndarray, chroma: np.ndarray,
+                intensity: np.ndarray, texture: _Texture | None, min_pixels: int,
+                seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Every connected component of the candidates, refined and split into objects; and the bases among them."""
+    cc, n = ndimage.label(cand)
+    objects: list[np.ndarray] = []
+    bases: list[np.ndarray] = []
+    for k in range(1, n + 1):
+        comp = cc == k
+        if comp.sum() < min_pixels:
+            continue
+        ys, _ = np.nonzero(comp)
+        if ys.min() == 0:
+            # Reaching the top border: the background beyond the table, not an object on it.
+            continue
+        comp = _grabcut(photo, comp, support) & ~like
+        nested = _split_base(comp, texture.regions, min_pixels) if texture is not None else None
+        if nested is not None:
+            objects.extend(nested)
+            bases.append(nested[0])
+            continue
+        for part in _split_by_colour(comp, chroma, intensity, support, min_pixels, seed):
+            objects.extend(_split_touching(part, min_pixels))
+    return objects, bases
