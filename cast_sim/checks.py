@@ -1,14 +1,16 @@
-"""The one way an options class rejects a field: :class:`OptionError` and its checks.
+"""The one way an options class rejects a field: :class:`OptionError` and the field checks.
 
-Every options dataclass calls these from ``__post_init__``. The error names the class and
-the field, what was given and what is valid, and keeps them as attributes, so the CLI can
-say the same with the flag the user typed (``--friction -1: expected a finite number >= 0``)
-instead of the field (``ExportOptions.friction``).
+Every options dataclass calls these from ``__post_init__``, so an options object never
+exists with a value its stage cannot use. The error names the field as ``Class.field``,
+says what was expected (the valid range or the valid values) and what was given, and keeps
+each of them as an attribute: the CLI says the same with the flag the user typed
+(``--friction -1.0: expected a finite number >= 0``) instead of the field.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Iterable
 from typing import Any
 
@@ -20,9 +22,9 @@ class OptionError(InputError):
 
     Attributes:
         owner: The options class (``"CorrectOptions"``).
-        field: The field (``"iterations"``).
+        field: The field (``"iterations"``, or ``"object_sizes['mug']"`` for an item).
         value: The rejected value.
-        expected: What is valid, phrased to follow "expected" (``"an integer >= 1"``).
+        expected: What is valid, phrased to follow "must be" (``"an integer >= 1"``).
     """
 
     def __init__(self, owner: str, field: str, value: Any, expected: str) -> None:
@@ -30,81 +32,71 @@ class OptionError(InputError):
         self.field = field
         self.value = value
         self.expected = expected
-        super().__init__(None, f"{owner}.{field} = {value!r}: expected {expected}")
+        super().__init__(None, f"{owner}.{field} must be {expected}, got {value!r}")
 
 
-def _owner(options: object) -> str:
-    return type(options).__name__
+def _interval(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
+    if lo is None and hi is None:
+        return ""
+    if hi is None:
+        return f" > {lo}" if lo_open else f" >= {lo}"
+    if lo is None:
+        return f" < {hi}" if hi_open else f" <= {hi}"
+    return f" in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
 
 
-def _is_real(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _bounds_text(low: float | None, high: float | None, low_open: bool, high_open: bool) -> str:
-    if low is not None and high is not None:
-        return f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
-    if low is not None:
-        return f"{'>' if low_open else '>='} {low:g}"
-    if high is not None:
-        return f"{'<' if high_open else '<='} {high:g}"
-    return ""
-
-
-def check_number(
-    options: object,
-    field: str,
-    *,
-    low: float | None = None,
-    high: float | None = None,
-    low_open: bool = False,
-    high_open: bool = False,
-    integer: bool = False,
-    optional: bool = False,
-    note: str = "",
-) -> None:
-    """Reject ``options.field`` unless it is a finite number (an int if ``integer``) within
-    the bounds (``low``/``high`` inclusive unless ``*_open``); None passes when ``optional``.
-    ``note`` says what a special value means (``"0 = all cores"``)."""
-    value = getattr(options, field)
-    if value is None and optional:
-        return
-    kind = "an integer" if integer else "a finite number"
-    expected = " ".join(x for x in (kind, _bounds_text(low, high, low_open, high_open)) if x)
-    if note:
-        expected += f" ({note})"
-    if optional:
-        expected += " or None"
-    ok = isinstance(value, int) and not isinstance(value, bool) if integer else _is_real(value)
-    if ok and not integer:
-        ok = math.isfinite(value)
-    if ok and low is not None:
-        ok = value > low if low_open else value >= low
-    if ok and high is not None:
-        ok = value < high if high_open else value <= high
+def number(owner: str, name: str, value: Any, lo: float | None = None, hi: float | None = None, *,
+           lo_open: bool = False, hi_open: bool = False, note: str = "") -> None:
+    """``value`` is a finite real number within the bounds (``None`` = unbounded on that
+    side; inclusive unless ``*_open``). ``note`` says what a special value means."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value < hi if hi_open else value <= hi
     if not ok:
-        raise OptionError(_owner(options), field, value, expected)
+        expected = f"a finite number{_interval(lo, hi, lo_open, hi_open)}"
+        raise OptionError(owner, name, value, f"{expected} ({note})" if note else expected)
 
 
-def check_choice(options: object, field: str, choices: Iterable[Any], *, optional: bool = False) -> None:
-    """Reject ``options.field`` unless it is one of ``choices`` (or None when ``optional``)."""
-    value = getattr(options, field)
-    valid = tuple(choices)
-    if value is None and optional:
-        return
-    if value not in valid:
-        listed = ", ".join(str(c) for c in valid)
-        raise OptionError(_owner(options), field, value,
-                          f"one of {listed}" + (" or None" if optional else ""))
+def integer(owner: str, name: str, value: Any, lo: int | None = None, hi: int | None = None, *,
+            note: str = "") -> None:
+    """``value`` is an integer (not a bool) within the bounds, both included."""
+    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if ok and lo is not None:
+        ok = value >= lo
+    if ok and hi is not None:
+        ok = value <= hi
+    if not ok:
+        expected = f"an integer{_interval(lo, hi, False, False)}"
+        raise OptionError(owner, name, value, f"{expected} ({note})" if note else expected)
 
 
-def check_type(options: object, field: str, kind: type | tuple[type, ...], what: str, *,
-               optional: bool = False) -> None:
-    """Reject ``options.field`` unless it is an instance of ``kind`` (``what`` names it)."""
-    value = getattr(options, field)
-    if value is None and optional:
-        return
-    if isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
-        raise OptionError(_owner(options), field, value, what + (" or None" if optional else ""))
-    if not isinstance(value, kind):
-        raise OptionError(_owner(options), field, value, what + (" or None" if optional else ""))
+def choice(owner: str, name: str, value: Any, valid: Iterable[Any]) -> None:
+    """``value`` is one of ``valid``."""
+    allowed = list(valid)
+    if value not in allowed:
+        raise OptionError(owner, name, value, f"one of {', '.join(map(str, allowed))}")
+
+
+def choices(owner: str, name: str, values: Iterable[Any], valid: Iterable[Any]) -> None:
+    """Every item of ``values`` is one of ``valid``."""
+    allowed = list(valid)
+    given = tuple(values)
+    bad = [v for v in given if v not in allowed]
+    if bad:
+        raise OptionError(owner, name, given,
+                          f"made of {', '.join(map(repr, allowed))} (unknown: {bad})")
+
+
+def text(owner: str, name: str, value: Any) -> None:
+    """``value`` is a non-empty string."""
+    if not isinstance(value, str) or not value:
+        raise OptionError(owner, name, value, "a non-empty string")
+
+
+def instance(owner: str, name: str, value: Any, cls: type | tuple[type, ...], what: str = "") -> None:
+    """``value`` is a ``cls`` (``what`` names it when the class name would not)."""
+    if not isinstance(value, cls):
+        names = " or ".join(c.__name__ for c in (cls if isinstance(cls, tuple) else (cls,)))
+        raise OptionError(owner, name, value, what or f"a {names}")

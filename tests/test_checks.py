@@ -3,70 +3,65 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cast_sim.checks import OptionError, check_choice, check_number, check_type
+from cast_sim import checks
+from cast_sim.checks import OptionError
 from cast_sim.errors import InputError
-
-
-@dataclass(frozen=True)
-class _Opts:
-    value: object = 1.0
 
 
 @pytest.mark.parametrize(
     ("value", "kw", "ok"),
     [
-        (0.5, {"low": 0.0, "high": 1.0}, True),
-        (0.0, {"low": 0.0, "low_open": True}, False),
-        (0.0, {"low": 0.0}, True),
-        (1.0, {"high": 1.0, "high_open": True}, False),
+        (0.5, {"lo": 0.0, "hi": 1.0}, True),
+        (0.0, {"lo": 0.0, "lo_open": True}, False),
+        (0.0, {"lo": 0.0}, True),
+        (1.0, {"hi": 1.0, "hi_open": True}, False),
         (math.nan, {}, False),
-        (math.inf, {"low": 0.0}, False),
+        (math.inf, {"lo": 0.0}, False),
         (True, {}, False),
         ("1", {}, False),
-        (3, {"integer": True, "low": 1}, True),
-        (3.0, {"integer": True}, False),
-        (None, {"optional": True}, True),
         (None, {}, False),
     ],
 )
-def test_check_number(value, kw, ok) -> None:
+def test_number(value, kw, ok) -> None:
     if ok:
-        check_number(_Opts(value), "value", **kw)
+        checks.number("Opts", "value", value, **kw)
     else:
         with pytest.raises(OptionError) as e:
-            check_number(_Opts(value), "value", **kw)
-        assert e.value.owner == "_Opts" and e.value.field == "value"
-        assert str(e.value).startswith("_Opts.value = ")
+            checks.number("Opts", "value", value, **kw)
+        assert (e.value.owner, e.value.field, e.value.value) == ("Opts", "value", value) or math.isnan(value)
+        assert str(e.value).startswith("Opts.value must be a finite number")
         assert isinstance(e.value, InputError)
 
 
-def test_messages_say_the_valid_range() -> None:
-    with pytest.raises(OptionError, match=r"expected a finite number in \(0, 1\]"):
-        check_number(_Opts(2.0), "value", low=0.0, high=1.0, low_open=True)
-    with pytest.raises(OptionError, match=r"expected an integer >= 1 \(0 = off\)"):
-        check_number(_Opts(-1), "value", low=1, integer=True, note="0 = off")
-    with pytest.raises(OptionError, match="expected one of a, b"):
-        check_choice(_Opts("c"), "value", ("a", "b"))
-    with pytest.raises(OptionError, match="expected a path or None"):
-        check_type(_Opts(3), "value", str, "a path", optional=True)
-    check_type(_Opts(None), "value", str, "a path", optional=True)
-    with pytest.raises(OptionError):
-        check_type(_Opts(True), "value", int, "an integer")
+def test_integer_choice_text_instance() -> None:
+    checks.integer("Opts", "n", 3, 1)
+    for bad in (3.0, True, 0):
+        with pytest.raises(OptionError, match=r"Opts.n must be an integer >= 1"):
+            checks.integer("Opts", "n", bad, 1)
+    with pytest.raises(OptionError, match=r"an integer >= 0 \(0 = all cores\), got -1"):
+        checks.integer("Opts", "jobs", -1, 0, note="0 = all cores")
+    with pytest.raises(OptionError, match="must be one of a, b, got 'c'"):
+        checks.choice("Opts", "mode", "c", ("a", "b"))
+    with pytest.raises(OptionError, match="unknown: \\['z'\\]"):
+        checks.choices("Opts", "priors", ("a", "z"), ("a", "b"))
+    with pytest.raises(OptionError, match="a non-empty string"):
+        checks.text("Opts", "name", "")
+    with pytest.raises(OptionError, match="must be a Path or str"):
+        checks.instance("Opts", "path", 3, (type(None).__class__, str), what="a Path or str")
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.floats(allow_nan=True, allow_infinity=True), st.floats(-10, 10), st.floats(-10, 10))
 def test_a_value_passes_exactly_when_finite_and_in_range(x, a, b) -> None:
-    low, high = min(a, b), max(a, b)
-    inside = math.isfinite(x) and low <= x <= high
+    lo, hi = min(a, b), max(a, b)
+    inside = math.isfinite(x) and lo <= x <= hi
     try:
-        check_number(_Opts(x), "value", low=low, high=high)
+        checks.number("Opts", "value", x, lo, hi)
     except OptionError:
         assert not inside
     else:
@@ -81,4 +76,4 @@ def test_the_cli_says_the_flag_not_the_field() -> None:
     e = OptionError("CoacdOptions", "threshold", 2.0, "a finite number in (0, 1]")
     assert _option_message(e, {}) == "--coacd-threshold 2.0: expected a finite number in (0, 1]"
     e = OptionError("CorrectOptions", "iterations", 0, "an integer >= 1")
-    assert _option_message(e, {}) == "CorrectOptions.iterations = 0: expected an integer >= 1"
+    assert _option_message(e, {}) == "CorrectOptions.iterations must be an integer >= 1, got 0"

@@ -14,7 +14,7 @@ import numpy as np
 import open3d as o3d
 
 from cast_sim.errors import ReconstructError
-from cast_sim.reconstruct import checks
+from cast_sim import checks
 
 log = logging.getLogger(__name__)
 

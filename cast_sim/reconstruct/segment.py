@@ -39,7 +39,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cast_sim.errors import InputError
-from cast_sim.reconstruct import checks
+from cast_sim import checks
 
 log = logging.getLogger(__name__)
 
