@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from benchmarks.metrics import box_iou, chamfer_fscore, match_masks, sample_surface, settle_mujoco_file
+from benchmarks.metrics import (
+    box_iou,
+    chamfer_fscore,
+    match_masks,
+    sample_surface,
+    settle_mujoco_file,
+)
 from benchmarks.scenes import SceneOptions, backproject, generate_scene, write_scene
 from cast_sim.validate.report import judge
 

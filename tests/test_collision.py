@@ -10,11 +10,16 @@ import pytest
 import synth
 import trimesh
 
-from cast_sim.export import CoacdOptions, ExportOptions, compute_collision, decompose_meshes, export
-from cast_sim.export import collision
+from cast_sim.export import (
+    CoacdOptions,
+    ExportOptions,
+    collision,
+    compute_collision,
+    decompose_meshes,
+    export,
+)
 from cast_sim.export.collision import cap_parts, capped_hull
 from cast_sim.scene import Camera, Scene, SceneObject, load
-
 
 # Lighter than the defaults (tests only); test_export.py uses the same values, so the
 # session-wide CoACD cache (CAST_SIM_CACHE, set by conftest) decomposes the mug once.

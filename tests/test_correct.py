@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import synth
 import trimesh
 from scipy.spatial.transform import Rotation
 
@@ -12,7 +13,6 @@ from cast_sim.correct.relations import pair_distances, world_points
 from cast_sim.correct.sdf import object_shape
 from cast_sim.errors import CorrectError
 from cast_sim.scene import PLANE, Camera, Relation, Scene, SceneObject
-import synth
 
 
 def box(ext: tuple[float, float, float]) -> trimesh.Trimesh:

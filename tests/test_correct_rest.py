@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import synth
 import trimesh
 from scipy.spatial.transform import Rotation
 
-import synth
 from cast_sim.correct import correct
 from cast_sim.export import ExportOptions, export
 from cast_sim.scene import Camera, Scene, SceneObject, load

@@ -7,7 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import synth
 import trimesh
+from test_correct import box, obj, pose, scene
 
 from cast_sim.correct import (
     CorrectOptions,
@@ -19,8 +21,6 @@ from cast_sim.correct import (
 )
 from cast_sim.errors import InputError
 from cast_sim.scene import PLANE, Relation
-from test_correct import box, obj, pose, scene
-import synth
 
 
 def _kinds(rels: tuple[Relation, ...]) -> dict[tuple[str, str], tuple[str, str]]:

@@ -12,7 +12,12 @@ from scipy.spatial import cKDTree
 from synth import Rendered, mug, orbit_camera, render
 
 from cast_sim.errors import InputError, ReconstructError
-from cast_sim.reconstruct.shape import Completion, CompletionOptions, _fit_ellipsoid, complete_object
+from cast_sim.reconstruct.shape import (
+    Completion,
+    CompletionOptions,
+    _fit_ellipsoid,
+    complete_object,
+)
 from cast_sim.reconstruct.voxels import project
 
 TARGET = np.array([0.0, 0.0, 0.04])

@@ -28,7 +28,7 @@ import numpy as np
 import trimesh
 
 from cast_sim.backends import require
-from cast_sim.backends.align import AlignOptions, Alignment, align_to_points
+from cast_sim.backends.align import Alignment, AlignOptions, align_to_points
 from cast_sim.errors import BackendError
 
 log = logging.getLogger(__name__)

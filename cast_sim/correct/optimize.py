@@ -56,7 +56,6 @@ from scipy.spatial import ConvexHull, QhullError
 from cast_sim.correct.conform import conform_underside
 from cast_sim.correct.options import CorrectOptions
 from cast_sim.correct.relations import (
-    world_bounds,
     infer_relations_from_shapes,
     load_relations,
     merge_relations,
@@ -65,6 +64,7 @@ from cast_sim.correct.relations import (
     plane_basis,
     plane_normal,
     resting_facet,
+    world_bounds,
     world_points,
     world_points_all,
 )

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import trimesh
 
-from cast_sim.errors import ReconstructError
 from cast_sim import checks
+from cast_sim.errors import ReconstructError
 from cast_sim.reconstruct.inputs import Inputs, load_inputs
 from cast_sim.reconstruct.plane import (
     PlaneOptions,

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from cast_sim.errors import ReconstructError
 from cast_sim import checks
+from cast_sim.errors import ReconstructError
 
 log = logging.getLogger(__name__)
 

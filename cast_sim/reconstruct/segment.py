@@ -38,8 +38,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from cast_sim.errors import InputError
 from cast_sim import checks
+from cast_sim.errors import InputError
 
 log = logging.getLogger(__name__)
 

@@ -32,9 +32,9 @@ import trimesh
 from scipy import ndimage
 from skimage.morphology import convex_hull_image
 
+from cast_sim import checks
 from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import InputError, ReconstructError
-from cast_sim import checks
 from cast_sim.reconstruct.voxels import (
     PIXEL_CENTER,
     Grid,

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cast_sim.errors import InputError
 from cast_sim import checks
+from cast_sim.errors import InputError
 from cast_sim.reconstruct.photo_only.intrinsics import (
     DEFAULT_FOV_DEG,
     detect_segments,
