@@ -843,7 +843,7 @@ def batch_cmd(
 ) -> None:
     """Convert many inputs: a local process pool, or Ray; resumable, with a summary."""
     from cast_sim.batch import BatchOptions
-    from cast_sim.batch.summary import run_with_progress
+    from cast_sim.batch.run import run_with_progress
 
     _setup_logging(verbose)
     if cpus_per_task < 1 or max_retries < 0:

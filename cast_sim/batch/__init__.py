@@ -9,13 +9,10 @@ run skips it; ``ROOT/summary.csv`` and ``ROOT/summary.json`` list every input's 
 """
 
 from cast_sim.batch.inputs import BatchItem, discover_inputs
-from cast_sim.batch.run import MARKER, BatchOptions, BatchResult, convert_one, run_batch
-from cast_sim.batch.summary import (
-    RichBatchProgress,
-    render_summary,
-    run_with_progress,
-    write_summary,
-)
+from cast_sim.batch.options import BatchOptions
+from cast_sim.batch.rows import BatchResult
+from cast_sim.batch.run import MARKER, convert_one, run_batch, run_with_progress
+from cast_sim.batch.summary import RichBatchProgress, render_summary, write_summary
 
 __all__ = [
     "MARKER",

@@ -10,7 +10,6 @@ on every node.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import multiprocessing
@@ -20,136 +19,28 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field, is_dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cast_sim.batch.inputs import BatchItem
+from cast_sim.batch.options import BatchOptions
+from cast_sim.batch.rows import (  # noqa: F401 - STAGES, STATUSES: importable from here too
+    ENGINES,
+    STAGES,
+    STATUSES,
+    BatchProgress,
+    BatchResult,
+    Row,
+    empty_row,
+)
 from cast_sim.errors import CastSimError, InputError
+
+if TYPE_CHECKING:
+    from rich.console import Console
 
 log = logging.getLogger(__name__)
 
 MARKER = ".cast-sim-done.json"
-STAGES = ("reconstruct", "correct", "export", "validate")
-ENGINES = ("mujoco", "pybullet")
-STATUSES = ("done", "skipped", "failed")
-
-Row = dict[str, Any]
-BatchProgress = Callable[[Row, int, int], None]
-"""Called in the driver after each input with (its row, inputs finished, inputs in total)."""
-
-
-@dataclass(frozen=True)
-class BatchOptions:
-    """Options of a batch run (the per-scene options are passed through to ``export_photo``)."""
-
-    jobs: int = 0
-    """Scenes converted at once: local pool workers, or the CPUs of a ``local`` Ray instance
-    (0 = cores // ``cpus_per_task``)."""
-    ray: str | None = None
-    """None: local process pool. ``"local"``: start a private Ray instance (shut down after);
-    ``"auto"`` or an address (``ray://host:10001``, ``host:6379``): join a running cluster."""
-    force: bool = False
-    """Convert every input again, even those with a valid completion marker."""
-    cpus_per_task: int = 1
-    """CPUs one scene may use: declared to Ray as the task's ``num_cpus`` and used as the CoACD
-    worker count of each scene (``export_options.jobs`` is replaced by it)."""
-    max_retries: int = 2
-    """Times a scene is retried when its worker process dies (not when the input is bad)."""
-    depth_scale: float = 0.001
-    """Metres per unit of PNG depth maps."""
-    fov: float | None = None
-    """Horizontal field of view (degrees) for inputs without an intrinsics file."""
-    formats: tuple[str, ...] | None = None
-    """Formats to write (None = all)."""
-    correct: bool = True
-    """Run the physics-aware pose correction."""
-    validate: bool = True
-    """Settle every scene in the simulators."""
-    reconstruct_options: Any = None
-    """``ReconstructOptions`` for every scene (None = defaults)."""
-    correct_options: Any = None
-    """``CorrectOptions`` for every scene (None = defaults)."""
-    export_options: Any = None
-    """``ExportOptions`` for every scene (None = defaults; ``jobs`` is set from ``cpus_per_task``)."""
-    validate_options: Any = None
-    """``ValidateOptions`` for every scene (None = defaults)."""
-    max_pixels: int | None = None
-    """Largest photo, depth map or mask accepted, pixels (None: the loader's default)."""
-    overwrite: bool = False
-    """Replace a scene folder under the root that cast-sim did not make (a protected folder,
-    such as one holding an input, never)."""
-
-    def __post_init__(self) -> None:
-        if self.jobs < 0:
-            raise InputError(None, f"jobs must be 0 (all cores) or positive, got {self.jobs}")
-        if self.cpus_per_task < 1:
-            raise InputError(None, f"cpus_per_task must be at least 1, got {self.cpus_per_task}")
-        if self.max_retries < 0:
-            raise InputError(None, f"max_retries must be >= 0, got {self.max_retries}")
-        if self.ray is not None and not self.ray.strip():
-            raise InputError(None, "ray must be 'local', 'auto' or a cluster address, got ''")
-
-    def resolved_jobs(self) -> int:
-        """Scenes at once: ``jobs``, or the cores divided by ``cpus_per_task``."""
-        if self.jobs > 0:
-            return self.jobs
-        return max(1, (os.cpu_count() or 1) // self.cpus_per_task)
-
-    def scene_export_options(self) -> Any:
-        """The ``ExportOptions`` each scene runs with (CoACD limited to ``cpus_per_task``)."""
-        from cast_sim.export import ExportOptions
-
-        # Each scene runs beside others: CoACD's own pool must not claim every core.
-        return replace(self.export_options or ExportOptions(), jobs=self.cpus_per_task)
-
-    def options_hash(self) -> str:
-        """SHA-256 of everything that changes a scene's output (not how the batch is run)."""
-        export = asdict(self.scene_export_options())
-        export.pop("jobs", None)
-        key = {
-            "depth_scale": self.depth_scale,
-            "fov": self.fov,
-            "formats": list(self.formats) if self.formats else None,
-            "correct": self.correct,
-            "validate": self.validate,
-            "reconstruct": _plain(self.reconstruct_options),
-            "correct_options": _plain(self.correct_options),
-            "export": export,
-            "validate_options": _plain(self.validate_options),
-        }
-        blob = json.dumps(key, sort_keys=True, default=str)
-        return hashlib.sha256(blob.encode()).hexdigest()
-
-
-@dataclass(frozen=True)
-class BatchResult:
-    """What a batch run did."""
-
-    rows: list[Row]
-    """One dict per input, in input order: ``name, status, objects, stable_mujoco,
-    stable_pybullet, seconds_<stage>..., seconds, error`` (see :func:`empty_row`)."""
-    seconds: float
-    """Wall time of the run."""
-    scenes_per_minute: float
-    """Scenes converted (status ``done``) per minute of wall time."""
-    failures: int
-    """Inputs that failed."""
-    out_root: Path = field(default=Path("."))
-    """The output root holding the scene folders and the summary."""
-
-    def count(self, status: str) -> int:
-        """Inputs with this status (``done``, ``skipped`` or ``failed``)."""
-        return sum(1 for r in self.rows if r["status"] == status)
-
-
-def empty_row(name: str) -> Row:
-    """The row layout of the summary, with nothing filled in."""
-    row: Row = {"name": name, "status": "failed", "objects": None}
-    row.update({f"stable_{e}": None for e in ENGINES})
-    row.update({f"seconds_{s}": None for s in STAGES})
-    row.update({"seconds": None, "warnings": None, "error": ""})
-    return row
 
 
 def one_line(exc: BaseException) -> str:
@@ -345,6 +236,33 @@ def run_batch(
     return result
 
 
+def run_with_progress(
+    input_path: str | Path,
+    out_root: str | Path,
+    options: BatchOptions | None = None,
+    *,
+    console: Console | None = None,
+) -> BatchResult:
+    """Discover the inputs, run the batch behind a progress bar, print the totals table.
+
+    What ``cast-sim batch`` does; see :func:`cast_sim.batch.run_batch` for the behaviour.
+
+    Raises:
+        InputError: Bad input folder or manifest, or Ray asked for but not installed.
+    """
+    from rich.console import Console
+
+    from cast_sim.batch.inputs import discover_inputs
+    from cast_sim.batch.summary import RichBatchProgress, render_summary
+
+    console = console or Console()
+    items = discover_inputs(input_path)
+    with RichBatchProgress(len(items), console=console) as bar:
+        result = run_batch(items, out_root, options, progress=bar)
+    console.print(render_summary(result))
+    return result
+
+
 def _result(names: list[str], rows: dict[str, Row], t0: float, out_root: Path, *,
             interrupted: bool = False) -> BatchResult:
     """The rows in input order; with ``interrupted``, inputs not finished are ``failed``
@@ -483,7 +401,3 @@ def _run_ray(
     finally:
         if started:  # for a cluster this only disconnects the driver
             ray.shutdown()
-
-
-def _plain(obj: Any) -> Any:
-    return asdict(obj) if is_dataclass(obj) and not isinstance(obj, type) else obj

@@ -21,11 +21,11 @@ from rich.progress import (
 from rich.table import Table
 
 from cast_sim import __version__
-from cast_sim.batch.run import STATUSES, empty_row
+from cast_sim.batch.rows import STATUSES, BatchResult, Row, empty_row
 from cast_sim.display import safe as escape
 
 if TYPE_CHECKING:
-    from cast_sim.batch.run import BatchOptions, BatchResult, Row
+    from cast_sim.batch.options import BatchOptions
 
 SUMMARY_CSV = "summary.csv"
 SUMMARY_JSON = "summary.json"
@@ -146,28 +146,3 @@ class RichBatchProgress:
         self._failed += row["status"] == "failed"
         last = escape(f"{row['name']}: {row['status']}") + (f" ({self._failed} failed)" if self._failed else "")
         self._progress.update(self._task, completed=done, total=total, last=last)
-
-
-def run_with_progress(
-    input_path: str | Path,
-    out_root: str | Path,
-    options: BatchOptions | None = None,
-    *,
-    console: Console | None = None,
-) -> BatchResult:
-    """Discover the inputs, run the batch behind a progress bar, print the totals table.
-
-    What ``cast-sim batch`` does; see :func:`cast_sim.batch.run_batch` for the behaviour.
-
-    Raises:
-        InputError: Bad input folder or manifest, or Ray asked for but not installed.
-    """
-    from cast_sim.batch.inputs import discover_inputs
-    from cast_sim.batch.run import run_batch
-
-    console = console or Console()
-    items = discover_inputs(input_path)
-    with RichBatchProgress(len(items), console=console) as bar:
-        result = run_batch(items, out_root, options, progress=bar)
-    console.print(render_summary(result))
-    return result

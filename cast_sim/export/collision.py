@@ -32,7 +32,7 @@ import trimesh
 from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import ExportError
 from cast_sim.export.options import CoacdOptions, ExportOptions
-from cast_sim.export.refine import SurfaceQuery, refine_parts
+from cast_sim.export.refine import MIN_PART_VOLUME, SurfaceQuery, refine_parts
 from cast_sim.progress import Progress, report_count
 from cast_sim.scene import Scene
 
@@ -41,7 +41,6 @@ log = logging.getLogger(__name__)
 _CACHE_VERSION = "coacd-v6"
 DECOMPOSE_STEP = "convex decomposition"
 """The step name :func:`decompose_meshes` counts objects under (see :mod:`cast_sim.progress`)."""
-_MIN_PART_VOLUME = 1e-10  # m^3: slivers below this are dropped (MuJoCo rejects them)
 
 
 
@@ -85,7 +84,7 @@ def _hull_once(points: np.ndarray) -> trimesh.Trimesh | None:
             h = trimesh.convex.convex_hull(points)
     except Exception:  # noqa: BLE001 - qhull fails on flat/degenerate point sets
         return None
-    if len(h.faces) < 4 or not h.is_volume or h.volume < _MIN_PART_VOLUME:
+    if len(h.faces) < 4 or not h.is_volume or h.volume < MIN_PART_VOLUME:
         return None
     return h
 

@@ -29,6 +29,8 @@ from functools import cached_property
 import numpy as np
 import trimesh
 
+MIN_PART_VOLUME = 1e-10
+"""Convex parts smaller than this (m^3) are slivers and are dropped (MuJoCo rejects them)."""
 SAMPLE_SPACING = 2e-3
 """Spacing (m) of the samples on the object's surface and on each part's hull."""
 MAX_HULL_SAMPLES = 400
@@ -126,13 +128,11 @@ def _make(points: np.ndarray, surface: SurfaceQuery, rng: np.random.Generator,
     among ``candidates`` (those of a part it was cut from: the cut's hull lies inside it)."""
     from scipy.spatial import ConvexHull, QhullError
 
-    from cast_sim.export.collision import _MIN_PART_VOLUME
-
     try:
         hull = ConvexHull(points)
     except (QhullError, ValueError):
         return None
-    if hull.volume < _MIN_PART_VOLUME:
+    if hull.volume < MIN_PART_VOLUME:
         return None
     # Re-index on the hull's own vertices: later cuts only look at those.
     keep = hull.vertices
