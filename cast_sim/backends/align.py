@@ -15,41 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-
-@dataclass(frozen=True)
-class AlignOptions:
-    """How a generated mesh is fitted to the visible points."""
-
-    yaw_hypotheses: int = 12
-    """Start rotations about gravity, evenly spaced over 360 degrees."""
-    icp_iterations: int = 30
-    """Scaled-ICP iterations per hypothesis."""
-    refine_best: int = 3
-    """The hypotheses with the lowest Chamfer after the first pass are refined further."""
-    refine_iterations: int = 300
-    """Scaled-ICP iterations of that refinement (point-to-point ICP slides slowly along
-    near-symmetric surfaces)."""
-    trim_fraction: float = 0.9
-    """Fraction of the closest correspondences each first-pass ICP step uses (robust to
-    outliers). The refinement uses every point: trimming would drop exactly the few points
-    (a handle) that break a symmetry."""
-    tolerance: float = 1e-8
-    """ICP stops when the mean residual changes less than this (m)."""
-    plane_iterations: int = 60
-    """Point-to-plane scaled-ICP iterations finishing each refined hypothesis (it slides
-    along the surface far faster than point-to-point; 0 = off)."""
-    yaw_refine_deg: float = 0.0
-    """With a camera and mask: yaw offsets within +-this about the vertical axis are tried on
-    each refined fit (then re-fitted), keeping the best Chamfer + silhouette score; the
-    silhouette pins the yaw of near-symmetric shapes (a mug's handle) that ICP leaves loose."""
-    silhouette_weight: float = 1.0
-    """Weight of (1 - silhouette IoU) against the normalised Chamfer distance."""
-    upright: bool = True
-    """The generated mesh is z up and the object rests on a horizontal support: the fit only
-    turns it about gravity and keeps its bottom on the support height, leaving yaw,
-    horizontal position and scale free (4 unknowns instead of 7). A partial view leaves a
-    full similarity loose (it tilts and slides along the unseen side); this pins it.
-    False fits all 7 (a leaning object, a generator whose up axis is unknown)."""
+from cast_sim.backends.options import AlignOptions
 
 
 @dataclass(frozen=True)
@@ -283,7 +249,7 @@ def silhouette_iou(mesh_world: trimesh.Trimesh, K: np.ndarray, world_from_camera
 def align_to_points(
     mesh: trimesh.Trimesh,
     visible: np.ndarray,
-    options: AlignOptions = AlignOptions(),
+    options: AlignOptions = AlignOptions(),  # noqa: B008 - frozen, shared
     camera: tuple[np.ndarray, np.ndarray] | None = None,
     mask: np.ndarray | None = None,
     rest_z: float | None = None,

@@ -26,36 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from cast_sim.backends import require
+from cast_sim.backends.options import OUTPUT_KINDS, DepthOptions
 from cast_sim.errors import BackendError
 
 log = logging.getLogger(__name__)
 
-OUTPUT_KINDS = ("auto", "metric", "disparity", "depth")
-
-
-@dataclass(frozen=True)
-class DepthOptions:
-    """How a learned depth model is run and its output made metric."""
-
-    backend: str = "auto"
-    """``auto`` (MoGe when the name says so, else transformers), ``transformers`` or ``moge``."""
-    output: str = "auto"
-    """What the model predicts: ``auto`` (from its config: Depth Anything ``metric`` ->
-    metres, anything else -> disparity), ``metric`` (metres), ``disparity`` (relative
-    inverse depth) or ``depth`` (relative depth)."""
-    camera_height: float | None = None
-    """Height of the camera above the support plane, metres, to scale relative output."""
-    object_size: float | None = None
-    """Largest extent of a known object, metres, to scale relative output (needs masks)."""
-    object_mask_id: int | None = None
-    """Mask id of that object (None = the largest mask)."""
-    assumed_camera_height: float = 0.6
-    """Camera height used, with a warning, when relative output has no other scale."""
-    device: str = "cpu"
-    """Torch device (``cpu``, ``cuda``, ``auto``)."""
-    max_relative_range: float = 100.0
-    """Relative output: pixels whose disparity is below ``max / this`` (sky, far walls) are
-    set missing rather than given a huge depth."""
 
 
 @dataclass(frozen=True)
@@ -119,7 +94,7 @@ def estimate_depth(
     fy: float,
     cx: float,
     cy: float,
-    options: DepthOptions = DepthOptions(),
+    options: DepthOptions = DepthOptions(),  # noqa: B008 - frozen, shared
     masks: np.ndarray | None = None,
 ) -> DepthEstimate:
     """Run a depth model on ``photo`` and return metric depth at the photo's size.

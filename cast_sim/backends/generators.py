@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import metadata
 from typing import Protocol, runtime_checkable
 
@@ -28,7 +28,8 @@ import numpy as np
 import trimesh
 
 from cast_sim.backends import require
-from cast_sim.backends.align import AlignOptions, Alignment, align_to_points
+from cast_sim.backends.align import Alignment, align_to_points
+from cast_sim.backends.options import GeneratorOptions
 from cast_sim.errors import BackendError
 
 log = logging.getLogger(__name__)
@@ -74,24 +75,6 @@ class ObjectGenerator(Protocol):
     def generate(self, item: GeneratorInput) -> trimesh.Trimesh:
         """A mesh of the object, z up, in the generator's own frame and scale."""
         ...
-
-
-@dataclass(frozen=True)
-class GeneratorOptions:
-    """Which generator replaces the shape completion, and how its mesh is aligned."""
-
-    name: str
-    """Registry name (``triposr``, ``trellis``, ``sf3d``, ``sam3d`` or a plugin's)."""
-    weights: str | None = None
-    """Weights folder or Hugging Face id (None = the adapter's default id, from the cache)."""
-    device: str = "cpu"
-    """Torch device for the built-in adapters."""
-    seed: int = 0
-    """Seed of the generator's sampling."""
-    margin: float = 0.15
-    """Crop margin around the mask's box, as a fraction of the box size."""
-    align: AlignOptions = field(default_factory=AlignOptions)
-    """Alignment of the generated mesh to the visible points."""
 
 
 @dataclass(frozen=True)

@@ -17,41 +17,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cast_sim.backends import require
+from cast_sim.backends.options import SegmentModelOptions
 from cast_sim.errors import BackendError
 
 log = logging.getLogger(__name__)
 
 DETECTOR_TYPES = ("owlv2", "owlvit", "grounding-dino", "florence2")
 SEGMENTER_TYPES = ("sam", "sam2")
-
-
-@dataclass(frozen=True)
-class SegmentModelOptions:
-    """Open-vocabulary segmentation with a detector and a box-prompted segmenter."""
-
-    detector: str
-    """Detector weights (folder or Hugging Face id): OWLv2/OWL-ViT, GroundingDINO or Florence-2."""
-    segmenter: str
-    """SAM or SAM2 weights (folder or Hugging Face id)."""
-    prompt: tuple[str, ...] = ()
-    """Object names to look for (``("mug", "plate")``); Florence-2 needs none."""
-    box_threshold: float = 0.2
-    """Minimum detection score."""
-    text_threshold: float = 0.25
-    """GroundingDINO: minimum score of the text tokens that name a box."""
-    merge_iou: float = 0.6
-    """Detections whose masks overlap more than this (IoU, or the smaller mask's covered
-    fraction) are one object."""
-    box_margin: float = 0.1
-    """Mask pixels farther outside their prompting box than this fraction of the box's size
-    are dropped (a box-prompted mask that bleeds into the table or a neighbour); negative
-    keeps SAM's masks as they are."""
-    min_area_px: int = 30
-    """Masks with fewer pixels are dropped."""
-    max_objects: int = 64
-    """At most this many detections (highest scores) are segmented."""
-    device: str = "cpu"
-    """Torch device (``cpu``, ``cuda``, ``auto``)."""
 
 
 @dataclass(frozen=True)

@@ -32,28 +32,32 @@ import http.client
 import io
 import json
 import logging
-import math
-import numbers
 import os
 import re
 import socket
 import ssl
 import time
-import unicodedata
 import urllib.error
 import urllib.parse
 import urllib.request
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from PIL import Image
 
+from cast_sim.backends.options import (  # noqa: F401 - the limits and redact_url: importable from here
+    _DEFAULT_PORTS,
+    MAX_SAMPLES,
+    MAX_TIMEOUT_S,
+    VlmOptions,
+    _is_int,
+    _is_real,
+    redact_url,
+)
 from cast_sim.backends.som import draw_marks
 from cast_sim.display import printable
-from cast_sim.errors import InputError
 from cast_sim.jsonfile import MAX_DEPTH, parse_json
 from cast_sim.scene import Relation, Scene
 
@@ -81,12 +85,6 @@ MAX_ANSWER_CHARS = 256 * 2**10
 MAX_JSON_STARTS = 256
 #: Characters of server text (reason phrase, error message, answer) quoted in a warning.
 QUOTE_CHARS = 200
-#: Largest ``timeout_s``, seconds (one day): larger values are typing mistakes.
-MAX_TIMEOUT_S = 86400.0
-#: Largest ensemble size.
-MAX_SAMPLES = 100
-
-_DEFAULT_PORTS = {"http": 80, "https": 443}
 
 # Fine relation names as the model is asked to write them -> Relation.detail.
 FINE_RELATIONS = {
@@ -125,37 +123,6 @@ RETRY_PROMPT = (
 
 # --------------------------------------------------------------------------- URLs
 
-_AUTHORITY = re.compile(r"(?P<pre>(?:[A-Za-z][A-Za-z0-9+.\-]*:)?/*)(?P<auth>[^/]*)")
-
-
-def _redact_param(param: str) -> str:
-    name, eq, value = param.partition("=")
-    if eq:
-        return f"{name}=***" if value else param
-    return "***" if param else param
-
-
-def redact_url(url: str) -> str:
-    """``url`` safe to write down: the userinfo and every query value replaced by ``***``.
-
-    ``http://user:pw@h:8000/v1?key=abc&api-version=1`` becomes
-    ``http://***@h:8000/v1?key=***&api-version=***``. Every query value is hidden, not only
-    key-like names, since servers take credentials under any name (``sig``, ``code``,
-    ``se``, ...); a bare parameter without ``=`` is hidden whole, and so is a fragment.
-    Scheme, host, port, path and parameter names stay; a credential inside the path is
-    not recognised. Works on text, never raises: a string that is no valid URL (the
-    subject of an error message) is redacted the same way.
-    """
-    text = str(url)
-    head, hash_, fragment = text.partition("#")
-    head, qmark, query = head.partition("?")
-    m = _AUTHORITY.match(head)
-    if m is not None and "@" in m.group("auth"):
-        auth = m.group("auth")
-        head = m.group("pre") + "***" + auth[auth.rfind("@"):] + head[m.end():]
-    if qmark:
-        query = "&".join(_redact_param(p) for p in query.split("&"))
-    return head + qmark + query + (hash_ + "***" if fragment else hash_)
 
 
 def endpoint(url: str) -> str:
@@ -211,99 +178,6 @@ def _printable(text: object, limit: int = QUOTE_CHARS) -> str:
 
 
 # --------------------------------------------------------------------------- options
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_real(value: object) -> bool:
-    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
-            and math.isfinite(float(value)))
-
-
-def _check_url(url: object) -> None:
-    """Raise InputError unless ``url`` is an http(s) URL with a host and a valid port."""
-    if not isinstance(url, str):
-        raise InputError(None, f"--vlm-url {url!r}: expected a URL string")
-    shown = redact_url(url)
-
-    def bad(why: str) -> InputError:
-        return InputError(None, f"--vlm-url {shown!r}: expected an http:// or https:// URL with a "
-                                f"host, such as http://127.0.0.1:8000/v1 ({why})")
-
-    if any(c.isspace() or unicodedata.category(c).startswith("C") for c in url):
-        raise bad("it holds spaces or control characters")
-    try:
-        parts = urllib.parse.urlsplit(url)
-    except ValueError as e:
-        raise bad(f"it does not parse: {e}") from None
-    if parts.scheme.lower() not in _DEFAULT_PORTS:
-        raise bad(f"the scheme is {parts.scheme + '://' if parts.scheme else 'missing'}")
-    if not parts.hostname:
-        raise bad("the host is missing")
-    try:
-        port = parts.port
-    except ValueError:
-        port = 0
-    if port is not None and not 1 <= port <= 65535:
-        raise bad("the port is not a number in 1-65535")
-    try:
-        parts.hostname.encode("idna")
-    except UnicodeError:
-        raise bad(f"{parts.hostname!r} is not a valid host name") from None
-
-
-@dataclass(frozen=True)
-class VlmOptions:
-    """How the VLM relation graph is queried. Checked on construction (:class:`InputError`)."""
-
-    url: str
-    """Base URL of an OpenAI-compatible API (``.../v1``) or the full ``.../chat/completions``
-    URL; http or https. A ``user:password@`` in it is sent as HTTP Basic auth when no API key
-    is set; query parameters are sent as given. Written down only through :func:`redact_url`."""
-    model: str
-    """Model name sent in the request."""
-    samples: int = 5
-    """Ensemble size (1 to :data:`MAX_SAMPLES`): marked images with re-drawn colours and
-    shuffled ids, one request each."""
-    timeout_s: float = 30.0
-    """Deadline of one HTTP request, seconds (up to :data:`MAX_TIMEOUT_S`): connecting, sending
-    the image and receiving the whole answer end within it, however slowly the server
-    trickles bytes. The whole call, every sample and retry included, ends within
-    ``timeout_s * (samples + SPARE_REQUESTS)``; samples not answered by then are not counted.
-    Resolving the host name is left to the system resolver's own timeout."""
-    seed: int = 0
-    """Seed of the mark colours and id shuffles."""
-    api_key_env: str = "CAST_SIM_VLM_API_KEY"
-    """Environment variable holding the API key (sent as a bearer token when set)."""
-    temperature: float = 0.7
-    """Sampling temperature (finite, >= 0); the ensemble relies on some sampling noise."""
-    max_tokens: int = 1024
-    """Upper bound on the answer length (>= 1)."""
-
-    def __post_init__(self) -> None:
-        _check_url(self.url)
-        if not isinstance(self.model, str) or not self.model.strip() or printable(self.model) != self.model:
-            raise InputError(None, f"--vlm-model {self.model!r}: expected the name of a model the "
-                                   "server serves (non-empty, no control characters)")
-        if not _is_int(self.samples) or not 1 <= self.samples <= MAX_SAMPLES:
-            raise InputError(None, f"--vlm-samples {self.samples!r}: expected an integer in "
-                                   f"1-{MAX_SAMPLES} (5 recommended)")
-        if not _is_real(self.timeout_s) or not 0 < self.timeout_s <= MAX_TIMEOUT_S:
-            raise InputError(None, f"--vlm-timeout {self.timeout_s!r}: expected seconds > 0 and at "
-                                   f"most {MAX_TIMEOUT_S:g}")
-        if not _is_int(self.seed):
-            raise InputError(None, f"--seed {self.seed!r}: expected an integer")
-        if not isinstance(self.api_key_env, str) or not re.fullmatch(r"[^\x00=]+", self.api_key_env):
-            raise InputError(None, f"VlmOptions.api_key_env {self.api_key_env!r}: expected the name "
-                                   "of an environment variable")
-        if not _is_real(self.temperature) or self.temperature < 0:
-            raise InputError(None, f"VlmOptions.temperature {self.temperature!r}: expected a finite "
-                                   "number >= 0")
-        if not _is_int(self.max_tokens) or self.max_tokens < 1:
-            raise InputError(None, f"VlmOptions.max_tokens {self.max_tokens!r}: expected an "
-                                   "integer >= 1")
 
 
 # --------------------------------------------------------------------------- HTTP
