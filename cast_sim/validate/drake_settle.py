@@ -28,7 +28,19 @@ import numpy as np
 
 from cast_sim.errors import ValidationError
 from cast_sim.scene import Scene
-from cast_sim.validate.motion import MotionTracker, PoseCallback, bounding_radius, engine_report
+from cast_sim.validate.motion import (  # noqa: F401 - FELL_THROUGH, START_OFFSET: importable here
+    FELL_THROUGH,
+    START_OFFSET,
+    EngineNotes,
+    MotionTracker,
+    PoseCallback,
+    bounding_radius,
+    engine_report,
+    left_simulation,
+    note_start_offsets,
+    run_steps,
+    step_counts,
+)
 from cast_sim.validate.report import DEFAULT_OPTIONS, Contact, EngineReport, ValidateOptions
 
 log = logging.getLogger(__name__)
@@ -47,10 +59,6 @@ CONTACT_APPROXIMATION = "sap"
 """Drake's discrete contact approximation (see the module docstring)."""
 CONTACT_DISTANCE = 1e-4
 """Bodies closer than this at t = 0 are touching (Drake's distances are exact: no margin), m."""
-FELL_THROUGH = 0.05
-"""An object whose centre of mass ends this far below the floor fell through it, m."""
-START_OFFSET = 1e-3
-"""A body that starts farther than this from its ``scene.json`` pose gets a note, m."""
 INSTALL_HINT = "pip install 'cast-sim[drake]'"
 """How to install the optional engine."""
 _IGNORED_PARSER_WARNINGS = ("Ignoring unsupported SDFormat element in world: gravity",)
@@ -142,6 +150,52 @@ def _object_bodies(plant: Any, scene_dir: Path, names: list[str], source: str) -
     return bodies
 
 
+def _build(drake: SimpleNamespace, scene_dir: Path, scene: Scene) -> tuple[Any, Any, Any, str]:
+    """The diagram builder, the finalised plant holding the scene, its scene graph, and what
+    was parsed (for messages)."""
+    builder = drake.DiagramBuilder()
+    plant, scene_graph = drake.AddMultibodyPlant(
+        drake.MultibodyPlantConfig(
+            time_step=TIMESTEP,
+            contact_model=CONTACT_MODEL,
+            discrete_contact_approximation=CONTACT_APPROXIMATION,
+        ),
+        builder,
+    )
+    source = _add_models(drake, plant, scene_dir, scene)
+    # Drake ignores SDFormat's world <gravity>: the plant takes the scene's.
+    plant.mutable_gravity_field().set_gravity_vector(np.asarray(scene.gravity, float))
+    try:
+        plant.Finalize()
+    except RuntimeError as e:
+        raise ValidationError(f"{source}: Drake cannot build the plant ({e})") from None
+    return builder, plant, scene_graph, source
+
+
+def _final_energy(
+    context: Any, bodies: list[Any], names: list[str], final: dict[str, np.ndarray],
+    note: EngineNotes,
+) -> tuple[np.ndarray, int]:
+    """Each object's kinetic energy at the end, J, and how many left the simulation (noted)."""
+    kinetic = np.zeros(len(names))
+    issues = 0
+    for i, body in enumerate(bodies):
+        world_from_body = body.EvalPoseInWorld(context)
+        # Spatial inertia about the body origin, in world axes, against the body's spatial
+        # velocity (rotational part first, like Drake's 6-vectors): 1/2 V.M.V.
+        inertia = body.CalcSpatialInertiaInBodyFrame(context).ReExpress(
+            world_from_body.rotation()
+        )
+        velocity = body.EvalSpatialVelocityInWorld(context).get_coeffs()
+        kinetic[i] = 0.5 * velocity @ inertia.CopyToFullMatrix6() @ velocity
+        z = float((world_from_body @ body.CalcCenterOfMassInBodyFrame(context))[2])
+        message = left_simulation(names[i], final[names[i]], z)
+        if message is not None:
+            note(message)
+            issues += 1
+    return kinetic, issues
+
+
 def _initial_contacts(
     query: Any, plant: Any, body_names: dict[Any, str]
 ) -> tuple[Contact, ...]:
@@ -201,91 +255,48 @@ def settle_drake(
     scene_dir = Path(scene_dir)
     drake = import_drake()
     names = scene.names
-
-    builder = drake.DiagramBuilder()
-    plant, scene_graph = drake.AddMultibodyPlant(
-        drake.MultibodyPlantConfig(
-            time_step=TIMESTEP,
-            contact_model=CONTACT_MODEL,
-            discrete_contact_approximation=CONTACT_APPROXIMATION,
-        ),
-        builder,
-    )
-    source = _add_models(drake, plant, scene_dir, scene)
-    # Drake ignores SDFormat's world <gravity>: the plant takes the scene's.
-    plant.mutable_gravity_field().set_gravity_vector(np.asarray(scene.gravity, float))
-    try:
-        plant.Finalize()
-    except RuntimeError as e:
-        raise ValidationError(f"{source}: Drake cannot build the plant ({e})") from None
+    builder, plant, scene_graph, source = _build(drake, scene_dir, scene)
     bodies = _object_bodies(plant, scene_dir, names, source)
     simulator = drake.Simulator(builder.Build())
     root = simulator.get_mutable_context()
     context = plant.GetMyContextFromRoot(root)
     query = scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(root))
     contacts = _initial_contacts(query, plant, {b.index(): n for b, n in zip(bodies, names)})
-
-    notes: list[str] = []
-
-    def note(message: str) -> None:
-        log.warning("%s: %s", ENGINE, message)
-        notes.append(f"{ENGINE}: {message}")
+    note = EngineNotes(ENGINE, log)
 
     def poses() -> dict[str, np.ndarray]:
         return {n: b.EvalPoseInWorld(context).GetAsMatrix4() for n, b in zip(names, bodies)}
 
     reference = {o.name: o.world_from_object for o in scene.objects}
-    for name, world_from_body in poses().items():
-        offset = float(np.linalg.norm(world_from_body[:3, 3] - reference[name][:3, 3]))
-        if offset > START_OFFSET:
-            note(f"{name} starts {offset * 1000:.1f} mm from its scene.json pose")
+    note_start_offsets(poses(), reference, note)
 
     def speeds() -> tuple[np.ndarray, np.ndarray]:
         linear = [b.CalcCenterOfMassTranslationalVelocityInWorld(context) for b in bodies]
         angular = [b.EvalSpatialVelocityInWorld(context).rotational() for b in bodies]
         return np.linalg.norm(linear, axis=1), np.linalg.norm(angular, axis=1)
 
-    steps = max(1, round(options.seconds / TIMESTEP))
-    log_stride = max(1, round(options.log_every / TIMESTEP))
-    tracker = MotionTracker(
-        names, [bounding_radius(o.mesh) for o in scene.objects], options.rest_speed
-    )
-    simulator.Initialize()
-    if on_poses is not None:
-        on_poses(0.0, poses())
-    for step in range(1, steps + 1):
+    def advance(step: int) -> float:
         try:
             simulator.AdvanceTo(step * TIMESTEP)
         except RuntimeError as e:
             raise ValidationError(
                 f"{source}: the Drake simulation failed at t = {(step - 1) * TIMESTEP:.3f} s ({e})"
             ) from None
-        tracker.update(step * TIMESTEP, *speeds())
-        if on_poses is not None and (step % log_stride == 0 or step == steps):
-            on_poses(step * TIMESTEP, poses())
+        return step * TIMESTEP
 
+    steps, log_stride = step_counts(options, TIMESTEP)
+    tracker = MotionTracker(
+        names, [bounding_radius(o.mesh) for o in scene.objects], options.rest_speed
+    )
+    simulator.Initialize()
+    run_steps(steps, log_stride, tracker, advance, speeds, poses, on_poses)
     final = poses()
-    kinetic = np.zeros(len(names))
-    issues = 0
-    for i, body in enumerate(bodies):
-        world_from_body = body.EvalPoseInWorld(context)
-        # Spatial inertia about the body origin, in world axes, against the body's spatial
-        # velocity (rotational part first, like Drake's 6-vectors): 1/2 V.M.V.
-        inertia = body.CalcSpatialInertiaInBodyFrame(context).ReExpress(
-            world_from_body.rotation()
-        )
-        velocity = body.EvalSpatialVelocityInWorld(context).get_coeffs()
-        kinetic[i] = 0.5 * velocity @ inertia.CopyToFullMatrix6() @ velocity
-        z = float((world_from_body @ body.CalcCenterOfMassInBodyFrame(context))[2])
-        if not np.all(np.isfinite(final[names[i]])) or z < -FELL_THROUGH:
-            note(f"{names[i]} left the simulation (centre of mass at z = {z:.3f} m)")
-            issues += 1
-
+    kinetic, issues = _final_energy(context, bodies, names, final, note)
     objects = tracker.results(
         reference, final, kinetic, options.translation_tol, options.rotation_tol_deg
     )
     return engine_report(
         ENGINE, objects=objects, contacts=contacts, warnings=issues,
         seconds=time.perf_counter() - start, sim_seconds=steps * TIMESTEP, final=final, options=options,
-        notes=notes,
+        notes=note.notes,
     )

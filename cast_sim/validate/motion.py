@@ -1,7 +1,15 @@
-"""Per-object motion bookkeeping shared by the engines: peak speed, time to rest, drifts."""
+"""What the engines' settle runs share: the stepping loop, motion bookkeeping (peak speed,
+time to rest, drifts), the notes of a run and the report builder.
+
+Each engine (:mod:`.mujoco_settle`, :mod:`.pybullet_settle`, :mod:`.drake_settle`) loads the
+scene its own way and supplies three callables to :func:`run_steps`: advance one step, the
+objects' speeds, their poses. The loop itself, and so the step count, the logging rate and
+the rest bookkeeping, is the same for every engine.
+"""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -11,6 +19,82 @@ from cast_sim.validate.report import Contact, EngineReport, ObjectStability, Val
 
 PoseCallback = Callable[[float, dict[str, np.ndarray]], None]
 """Called with ``(sim_time_s, {name: world_from_object})`` at the logging rate."""
+
+# ----------------------------------------------------------------------------- constants
+FELL_THROUGH = 0.05
+"""An object whose centre of mass ends this far below the floor fell through it, m."""
+START_OFFSET = 1e-3
+"""A body that starts farther than this from its ``scene.json`` pose gets a note, m."""
+
+
+class EngineNotes:
+    """The notes of one settle run: each is logged as a warning and kept for the report.
+
+    Args:
+        engine: The engine's name, prefixed to every note (``mujoco: ...``).
+        logger: The engine module's logger.
+    """
+
+    def __init__(self, engine: str, logger: logging.Logger) -> None:
+        self.engine = engine
+        self.logger = logger
+        self.notes: list[str] = []
+
+    def __call__(self, message: str) -> None:
+        self.logger.warning("%s: %s", self.engine, message)
+        self.notes.append(f"{self.engine}: {message}")
+
+
+def note_start_offsets(
+    poses: dict[str, np.ndarray], reference: dict[str, np.ndarray], note: Callable[[str], None]
+) -> None:
+    """Note every body that starts more than :data:`START_OFFSET` from its reference pose."""
+    for name, world_from_body in poses.items():
+        offset = float(np.linalg.norm(world_from_body[:3, 3] - reference[name][:3, 3]))
+        if offset > START_OFFSET:
+            note(f"{name} starts {offset * 1000:.1f} mm from its scene.json pose")
+
+
+def left_simulation(name: str, world_from_body: np.ndarray, com_z: float) -> str | None:
+    """Why ``name`` left the simulation (a non-finite pose, or its centre of mass at height
+    ``com_z`` fell through the floor), or None while it is still in it."""
+    if not np.all(np.isfinite(world_from_body)) or com_z < -FELL_THROUGH:
+        return f"{name} left the simulation (centre of mass at z = {com_z:.3f} m)"
+    return None
+
+
+def step_counts(options: ValidateOptions, timestep: float) -> tuple[int, int]:
+    """Steps of ``timestep`` s in ``options.seconds``, and steps between two logged poses."""
+    return max(1, round(options.seconds / timestep)), max(1, round(options.log_every / timestep))
+
+
+def run_steps(
+    steps: int,
+    log_stride: int,
+    tracker: MotionTracker,
+    advance: Callable[[int], float],
+    speeds: Callable[[], tuple[np.ndarray, np.ndarray]],
+    poses: Callable[[], dict[str, np.ndarray]],
+    on_poses: PoseCallback | None,
+) -> None:
+    """Step ``steps`` times, tracking every object's motion and logging poses.
+
+    Args:
+        steps: How many steps.
+        log_stride: Poses go to ``on_poses`` every this many steps (and at t = 0 and at the end).
+        tracker: Records the speeds after every step.
+        advance: Advances the engine by step ``k`` (1-based); returns the simulated time, s.
+        speeds: The objects' centre-of-mass speeds (m/s) and angular speeds (rad/s) now.
+        poses: The objects' ``world_from_object`` poses now.
+        on_poses: Called with ``(sim_time, poses)``; None logs nothing.
+    """
+    if on_poses is not None:
+        on_poses(0.0, poses())
+    for step in range(1, steps + 1):
+        sim_time = advance(step)
+        tracker.update(sim_time, *speeds())
+        if on_poses is not None and (step % log_stride == 0 or step == steps):
+            on_poses(sim_time, poses())
 
 
 def bounding_radius(mesh: trimesh.Trimesh) -> float:

@@ -11,13 +11,27 @@ import numpy as np
 
 from cast_sim.errors import ValidationError
 from cast_sim.scene import Scene
-from cast_sim.validate.motion import MotionTracker, PoseCallback, bounding_radius, engine_report
+from cast_sim.validate.motion import (
+    EngineNotes,
+    MotionTracker,
+    PoseCallback,
+    bounding_radius,
+    engine_report,
+    note_start_offsets,
+    run_steps,
+    step_counts,
+)
 from cast_sim.validate.report import DEFAULT_OPTIONS, Contact, EngineReport, ValidateOptions
 
 log = logging.getLogger(__name__)
 
+# ----------------------------------------------------------------------------- constants
+ENGINE = "mujoco"
+"""This engine's name in :data:`cast_sim.validate.report.ENGINES` and in the reports."""
 FLOOR = "floor"
+"""Name the reports give to every body fixed to the world (the floor plane, a fixed table)."""
 KEYFRAME = "initial"
+"""The ``scene.xml`` keyframe holding the objects' ``scene.json`` poses."""
 
 
 def _load_model(scene_dir: Path, scene: Scene) -> mujoco.MjModel:
@@ -28,6 +42,43 @@ def _load_model(scene_dir: Path, scene: Scene) -> mujoco.MjModel:
         return mujoco.MjModel.from_xml_path(str(xml))
     except ValueError as e:
         raise ValidationError(f"{xml}: MuJoCo cannot load it ({e})") from None
+
+
+def _object_body_ids(model: mujoco.MjModel, scene_dir: Path, names: list[str]) -> list[int]:
+    """The body id of each object; ValidationError naming the bodies when one is missing."""
+    body_names = {model.body(i).name for i in range(model.nbody)}
+    missing = [n for n in names if n not in body_names]
+    if missing:
+        raise ValidationError(
+            f"{scene_dir / 'scene.xml'}: no body for object(s) {', '.join(missing)}; bodies are: "
+            f"{', '.join(sorted(body_names - {'world'})) or '(none)'}"
+        )
+    return [model.body(n).id for n in names]
+
+
+def _reset(model: mujoco.MjModel, data: mujoco.MjData, note: EngineNotes) -> None:
+    """Reset to keyframe :data:`KEYFRAME` (else, noted, to the default poses) and forward."""
+    key_names = [model.key(i).name for i in range(model.nkey)]
+    if KEYFRAME in key_names:
+        mujoco.mj_resetDataKeyframe(model, data, model.key(KEYFRAME).id)
+    else:
+        note(
+            f"scene.xml has no keyframe {KEYFRAME!r} (keyframes: {', '.join(key_names) or 'none'}); "
+            "started from the bodies' default poses"
+        )
+        mujoco.mj_resetData(model, data)
+    mujoco.mj_forward(model, data)
+
+
+def _count_warnings(data: mujoco.MjData, note: EngineNotes) -> int:
+    """How many MuJoCo warnings the run raised (each kind noted once with its count)."""
+    warnings = 0
+    for k in range(int(mujoco.mjtWarning.mjNWARNING)):
+        count = int(data.warning[k].number)
+        if count:
+            note(f"{mujoco.mjtWarning(k).name} raised {count} time(s)")
+            warnings += count
+    return warnings
 
 
 def _body_name(model: mujoco.MjModel, geom_id: int) -> str:
@@ -93,48 +144,26 @@ def settle_mujoco(
     model = _load_model(scene_dir, scene)
     data = mujoco.MjData(model)
     names = scene.names
-    body_names = {model.body(i).name for i in range(model.nbody)}
-    missing = [n for n in names if n not in body_names]
-    if missing:
-        raise ValidationError(
-            f"{scene_dir / 'scene.xml'}: no body for object(s) {', '.join(missing)}; bodies are: "
-            f"{', '.join(sorted(body_names - {'world'})) or '(none)'}"
-        )
-    body_ids = [model.body(n).id for n in names]
-
-    notes: list[str] = []
-
-    def note(message: str) -> None:
-        log.warning("mujoco: %s", message)
-        notes.append(f"mujoco: {message}")
-
-    key_names = [model.key(i).name for i in range(model.nkey)]
-    if KEYFRAME in key_names:
-        mujoco.mj_resetDataKeyframe(model, data, model.key(KEYFRAME).id)
-    else:
-        note(
-            f"scene.xml has no keyframe {KEYFRAME!r} (keyframes: {', '.join(key_names) or 'none'}); "
-            "started from the bodies' default poses"
-        )
-        mujoco.mj_resetData(model, data)
-    mujoco.mj_forward(model, data)
+    body_ids = _object_body_ids(model, scene_dir, names)
+    note = EngineNotes(ENGINE, log)
+    _reset(model, data, note)
     contacts = initial_contacts(model, data)
 
+    def poses() -> dict[str, np.ndarray]:
+        return {n: _world_from_body(data, b) for n, b in zip(names, body_ids)}
+
     reference = {o.name: o.world_from_object for o in scene.objects}
-    for name, bid in zip(names, body_ids):
-        offset = np.linalg.norm(_world_from_body(data, bid)[:3, 3] - reference[name][:3, 3])
-        if offset > 1e-3:
-            note(f"{name} starts {offset * 1000:.1f} mm from its scene.json pose")
+    note_start_offsets(poses(), reference, note)
 
     dt = float(model.opt.timestep)
-    steps = max(1, round(options.seconds / dt))
-    log_stride = max(1, round(options.log_every / dt))
+    steps, log_stride = step_counts(options, dt)
     radii = [bounding_radius(o.mesh) for o in scene.objects]
     tracker = MotionTracker(names, radii, options.rest_speed)
     velocities = np.zeros((len(names), 6))  # rotation:translation per body
 
-    def poses() -> dict[str, np.ndarray]:
-        return {n: _world_from_body(data, b) for n, b in zip(names, body_ids)}
+    def advance(_step: int) -> float:
+        mujoco.mj_step(model, data)
+        return float(data.time)
 
     def measure() -> tuple[np.ndarray, np.ndarray]:
         for i, bid in enumerate(body_ids):
@@ -142,28 +171,15 @@ def settle_mujoco(
             mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, bid, velocities[i], 0)
         return np.linalg.norm(velocities[:, 3:], axis=1), np.linalg.norm(velocities[:, :3], axis=1)
 
-    if on_poses is not None:
-        on_poses(0.0, poses())
-    for step in range(1, steps + 1):
-        mujoco.mj_step(model, data)
-        tracker.update(float(data.time), *measure())
-        if on_poses is not None and (step % log_stride == 0 or step == steps):
-            on_poses(float(data.time), poses())
-
+    run_steps(steps, log_stride, tracker, advance, measure, poses, on_poses)
     kinetic = np.array([kinetic_energy(model, data, bid) for bid in body_ids])
-
     final = poses()
     objects = tracker.results(
         reference, final, kinetic, options.translation_tol, options.rotation_tol_deg
     )
-    warnings = 0
-    for k in range(int(mujoco.mjtWarning.mjNWARNING)):
-        count = int(data.warning[k].number)
-        if count:
-            note(f"{mujoco.mjtWarning(k).name} raised {count} time(s)")
-            warnings += count
+    warnings = _count_warnings(data, note)
     return engine_report(
-        "mujoco", objects=objects, contacts=contacts, warnings=warnings,
+        ENGINE, objects=objects, contacts=contacts, warnings=warnings,
         seconds=time.perf_counter() - start, sim_seconds=steps * dt, final=final, options=options,
-        notes=notes,
+        notes=note.notes,
     )

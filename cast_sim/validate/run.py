@@ -14,8 +14,9 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from cast_sim.errors import ValidationError
 from cast_sim.scene import SCENE_FILE, Scene, load, save
@@ -157,64 +158,13 @@ def validate_scene(
     """
     say = progress or (lambda _message: None)
     scene_dir = Path(scene_dir)
-    bad = [e for e in options.engines if e not in ENGINES]
-    if bad or not options.engines:
-        raise ValidationError(
-            f"engines {', '.join(options.engines) or '(none)'}: expected one or more of {', '.join(ENGINES)}"
-        )
-    if options.seconds <= 0:
-        raise ValidationError(f"seconds must be > 0, got {options.seconds}")
+    _check_engines(options)
     start = time.perf_counter()
     engines = tuple(dict.fromkeys(options.engines))
-
     recording = None
     if options.rerun is not None:
-        from cast_sim.validate.recording import SettleRecording
-
-        write_to, final_path, in_folder = _recording_paths(scene_dir, options.rerun, final_dir)
-        recording = SettleRecording(write_to, scene, engines, scene_dir=scene_dir,
-                                    log_collision=options.rerun_collision)
-
-    reports: dict[str, EngineReport] = {}
-    finished = False
-    try:
-        for engine in engines:
-            say(f"{engine}: settling {len(scene.objects)} object(s) for {options.seconds:g} s")
-            on_poses: PoseCallback | None = None
-            if recording is not None:
-                on_poses = lambda t, poses, engine=engine: recording.record(engine, t, poses)
-            report = _SETTLE[engine](scene_dir, scene, options, on_poses=on_poses)
-            for name in report.unstable:
-                o = next(x for x in report.objects if x.name == name)
-                log.warning(
-                    "%s: %s is unstable (moved %.1f mm, turned %.1f deg)",
-                    engine,
-                    name,
-                    o.translation_drift * 1000,
-                    o.rotation_drift_deg,
-                )
-            if report.max_penetration > options.translation_tol:
-                log.warning(
-                    "%s: bodies start %.1f mm inside each other",
-                    engine,
-                    report.max_penetration * 1000,
-                )
-            reports[engine] = report
-        finished = True
-    finally:
-        # Close even when an engine fails, so that what was recorded is a readable file.
-        if recording is not None and finished:
-            recording.close()
-            say(f"rerun recording: {final_path}")
-        elif recording is not None:
-            try:
-                recording.close()
-            except ValidationError as e:  # the engine's error is the one to raise
-                log.warning("%s", e)
-            else:
-                if write_to == final_path:  # not in a staging folder the failure discards
-                    say(f"rerun recording (partial, validation failed): {final_path}")
-
+        recording = _Recording.open(scene_dir, scene, engines, options, final_dir)
+    reports = _settle_all(scene_dir, scene, engines, options, recording, say)
     result = StabilityReport(
         engines=reports,
         tolerances={
@@ -225,27 +175,133 @@ def validate_scene(
     warnings = list(scene.warnings)
     for report in reports.values():
         warnings += [note for note in report.notes if note not in warnings]
-
     doc = result.to_json()
-    tmp = scene_dir / (REPORT_FILE + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    os.replace(tmp, scene_dir / REPORT_FILE)
+    _write_report(scene_dir, doc)
     files = dict(scene.files)
-    if recording is not None and in_folder is not None:
-        files["rerun"] = in_folder  # a recording written outside is not one of the folder's files
-    had_preview = (scene_dir / PREVIEW_FILE).is_file()
-    if options.preview and "mujoco" in reports and (make_preview or had_preview):
-        if _refresh_preview(scene_dir, replace(scene, validation=doc), reports["mujoco"]):
-            files["preview"] = PREVIEW_FILE
-        elif make_preview and not had_preview:
-            message = "preview skipped: MuJoCo offscreen rendering unavailable"
-            log.warning(message)
-            warnings.append(message)
+    if recording is not None and recording.in_folder is not None:
+        files["rerun"] = recording.in_folder  # a recording outside is not one of the folder's files
+    if _preview_settled(scene_dir, replace(scene, validation=doc), reports, options,
+                        make_preview, warnings):
+        files["preview"] = PREVIEW_FILE
     scene = replace(scene, validation=doc, files=files, warnings=tuple(warnings)).with_timing(
         "validate", time.perf_counter() - start
     )
     save(scene, scene_dir, meshes=False)
     return result, scene
+
+
+def _check_engines(options: ValidateOptions) -> None:
+    """ValidationError for an unknown engine, no engine, or no simulated time."""
+    bad = [e for e in options.engines if e not in ENGINES]
+    if bad or not options.engines:
+        raise ValidationError(
+            f"engines {', '.join(options.engines) or '(none)'}: expected one or more of {', '.join(ENGINES)}"
+        )
+    if options.seconds <= 0:
+        raise ValidationError(f"seconds must be > 0, got {options.seconds}")
+
+
+@dataclass(frozen=True)
+class _Recording:
+    """The Rerun recording of one validation and where it goes (see :func:`_recording_paths`)."""
+
+    recording: Any
+    """The :class:`~cast_sim.validate.recording.SettleRecording` being written."""
+    write_to: Path
+    final_path: Path
+    in_folder: str | None
+
+    @classmethod
+    def open(cls, scene_dir: Path, scene: Scene, engines: tuple[str, ...],
+             options: ValidateOptions, final_dir: Path | None) -> _Recording:
+        from cast_sim.validate.recording import SettleRecording
+
+        write_to, final_path, in_folder = _recording_paths(scene_dir, options.rerun, final_dir)
+        recording = SettleRecording(write_to, scene, engines, scene_dir=scene_dir,
+                                    log_collision=options.rerun_collision)
+        return cls(recording, write_to, final_path, in_folder)
+
+    def callback(self, engine: str) -> PoseCallback:
+        return lambda t, poses: self.recording.record(engine, t, poses)
+
+    def close(self, finished: bool, say: Callable[[str], None]) -> None:
+        """Close the file, even after an engine failed, so that what was recorded is readable."""
+        if finished:
+            self.recording.close()
+            say(f"rerun recording: {self.final_path}")
+            return
+        try:
+            self.recording.close()
+        except ValidationError as e:  # the engine's error is the one to raise
+            log.warning("%s", e)
+        else:
+            if self.write_to == self.final_path:  # not in a staging folder the failure discards
+                say(f"rerun recording (partial, validation failed): {self.final_path}")
+
+
+def _settle_all(
+    scene_dir: Path, scene: Scene, engines: tuple[str, ...], options: ValidateOptions,
+    recording: _Recording | None, say: Callable[[str], None],
+) -> dict[str, EngineReport]:
+    """Settle the scene in each engine in turn (recorded when ``recording``), logging problems."""
+    reports: dict[str, EngineReport] = {}
+    finished = False
+    try:
+        for engine in engines:
+            say(f"{engine}: settling {len(scene.objects)} object(s) for {options.seconds:g} s")
+            on_poses = None if recording is None else recording.callback(engine)
+            report = _SETTLE[engine](scene_dir, scene, options, on_poses=on_poses)
+            _log_problems(engine, report, options)
+            reports[engine] = report
+        finished = True
+    finally:
+        if recording is not None:
+            recording.close(finished, say)
+    return reports
+
+
+def _log_problems(engine: str, report: EngineReport, options: ValidateOptions) -> None:
+    """Warn about each unstable object and about bodies that start inside each other."""
+    for name in report.unstable:
+        o = next(x for x in report.objects if x.name == name)
+        log.warning(
+            "%s: %s is unstable (moved %.1f mm, turned %.1f deg)",
+            engine,
+            name,
+            o.translation_drift * 1000,
+            o.rotation_drift_deg,
+        )
+    if report.max_penetration > options.translation_tol:
+        log.warning(
+            "%s: bodies start %.1f mm inside each other",
+            engine,
+            report.max_penetration * 1000,
+        )
+
+
+def _write_report(scene_dir: Path, doc: dict[str, Any]) -> None:
+    """Write ``report.json`` atomically."""
+    tmp = scene_dir / (REPORT_FILE + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    os.replace(tmp, scene_dir / REPORT_FILE)
+
+
+def _preview_settled(
+    scene_dir: Path, scene: Scene, reports: dict[str, EngineReport], options: ValidateOptions,
+    make_preview: bool, warnings: list[str],
+) -> bool:
+    """Re-render ``preview.png`` with the MuJoCo-settled panel when asked and possible; True
+    when it was written. A preview that had to be made and could not adds to ``warnings``."""
+    had_preview = (scene_dir / PREVIEW_FILE).is_file()
+    if not (options.preview and "mujoco" in reports and (make_preview or had_preview)):
+        return False
+    if _refresh_preview(scene_dir, scene, reports["mujoco"]):
+        return True
+    if make_preview and not had_preview:
+        message = "preview skipped: MuJoCo offscreen rendering unavailable"
+        log.warning(message)
+        warnings.append(message)
+    return False
 
 
 def _refresh_preview(scene_dir: Path, scene: Scene, mujoco_report: EngineReport) -> bool:
