@@ -142,9 +142,7 @@ def build_scene_folder(
     Returns:
         The exported scene (with ``validation`` filled when ``validate``).
     """
-    from cast_sim.correct import CorrectOptions
-    from cast_sim.correct import correct as correct_stage
-    from cast_sim.export import FORMATS, ExportOptions, compute_collision, export
+    from cast_sim.export import FORMATS, ExportOptions, export
 
     say = progress or _noop
     tmp = Path(folder)
@@ -160,25 +158,9 @@ def build_scene_folder(
         validate and export_options.preview and "mjcf" in formats
         and validate_options.preview and "mujoco" in validate_options.engines
     )
-    t0 = time.perf_counter()
-    say("convex decomposition")
-    preloads: list[threading.Thread] = []
-
-    def preload_optimiser() -> None:
-        if (thread := _preload("cast_sim.correct.optimize")) is not None:
-            preloads.append(thread)
-
-    scene = compute_collision(scene, export_options, progress=say,
-                              on_wait=preload_optimiser if correct else None)
-    t_collision = time.perf_counter() - t0
-    if correct:
-        for thread in preloads:
-            thread.join()
-        say("correcting poses")
-        # The correction reports (fraction, message); the pipeline shows the message.
-        scene = correct_stage(
-            scene, correct_options or CorrectOptions(), progress=lambda _f, msg: say(msg)
-        )
+    scene, t_collision = _collision_and_correction(
+        scene, export_options, correct, correct_options, say
+    )
     t1 = time.perf_counter()
     say("writing " + ", ".join(formats))
     result = export(
@@ -202,6 +184,41 @@ def build_scene_folder(
 
         save(scene, tmp, meshes=False)
     return scene
+
+
+def _collision_and_correction(
+    scene: Scene, export_options, correct: bool, correct_options, say: Progress
+) -> tuple[Scene, float]:
+    """The convex decomposition, then (when ``correct``) the pose correction; returns the
+    scene and the decomposition's wall time, s (counted in the export stage's timing).
+
+    The correction's optimiser is imported in the background while the decomposition waits
+    for its CoACD workers (see :func:`_preload`).
+    """
+    from cast_sim.correct import CorrectOptions
+    from cast_sim.correct import correct as correct_stage
+    from cast_sim.export import compute_collision
+
+    t0 = time.perf_counter()
+    say("convex decomposition")
+    preloads: list[threading.Thread] = []
+
+    def preload_optimiser() -> None:
+        if (thread := _preload("cast_sim.correct.optimize")) is not None:
+            preloads.append(thread)
+
+    scene = compute_collision(scene, export_options, progress=say,
+                              on_wait=preload_optimiser if correct else None)
+    t_collision = time.perf_counter() - t0
+    if correct:
+        for thread in preloads:
+            thread.join()
+        say("correcting poses")
+        # The correction reports (fraction, message); the pipeline shows the message.
+        scene = correct_stage(
+            scene, correct_options or CorrectOptions(), progress=lambda _f, msg: say(msg)
+        )
+    return scene, t_collision
 
 
 def export_photo(

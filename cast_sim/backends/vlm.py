@@ -715,38 +715,12 @@ def vlm_relations(scene: Scene, options: VlmOptions) -> tuple[tuple[Relation, ..
     answers: list[set[tuple[str, str, str]]] = []
     problems: list[str] = []
     for sample in range(options.samples):
-        numbers = rng.permutation(len(objects)) + 1
-        names_by_mark = {int(n): o.name for n, o in zip(numbers, objects)}
-        marks = {o.mask_id: int(n) for n, o in zip(numbers, objects)}
-        image = draw_marks(scene.photo, scene.masks, marks, rng)
-        listing = ", ".join(f"{n}: {o.label}" for n, o in sorted(zip(numbers.tolist(), objects), key=lambda t: t[0]))
-        messages: list[dict[str, Any]] = [
-            {"role": "user", "content": [
-                {"type": "text", "text": PROMPT.format(objects=listing)},
-                {"type": "image_url", "image_url": {"url": _data_url(image)}},
-            ]},
-        ]
-        items = None
-        text = ""
-        spent = False
-        for attempt in range(2):
-            payload = {"model": options.model, "messages": messages,
-                       "temperature": options.temperature, "max_tokens": options.max_tokens}
-            try:
-                text = client.ask(payload)
-            except _BudgetSpent:
-                spent = True
-                break
-            except _Unreachable as e:
-                warn(_failure("VLM relations", shown, e, "using the geometric graph"))
-                return (), warnings
-            try:
-                items = parse_answer(text)
-                break
-            except ValueError:
-                if attempt == 0:
-                    messages = [*messages, {"role": "assistant", "content": text[:MAX_ANSWER_CHARS]},
-                                {"role": "user", "content": RETRY_PROMPT}]
+        names_by_mark, messages = _marked_request(scene, objects, rng)
+        try:
+            items, text, spent = _ask_with_retry(client, options, messages)
+        except _Unreachable as e:
+            warn(_failure("VLM relations", shown, e, "using the geometric graph"))
+            return (), warnings
         if spent:
             problems.append(_budget_problem(client, sample, options.samples))
             break
@@ -761,6 +735,53 @@ def vlm_relations(scene: Scene, options: VlmOptions) -> tuple[tuple[Relation, ..
         warn("VLM relations: no readable answer; using the geometric graph")
         return (), warnings
     return vote(answers), warnings
+
+
+def _marked_request(
+    scene: Scene, objects: list[Any], rng: np.random.Generator
+) -> tuple[dict[int, str], list[dict[str, Any]]]:
+    """One ensemble sample's request: the objects re-numbered at random and marked on the
+    photo; returns (object name by mark number, the chat messages)."""
+    numbers = rng.permutation(len(objects)) + 1
+    names_by_mark = {int(n): o.name for n, o in zip(numbers, objects)}
+    marks = {o.mask_id: int(n) for n, o in zip(numbers, objects)}
+    image = draw_marks(scene.photo, scene.masks, marks, rng)
+    listing = ", ".join(f"{n}: {o.label}" for n, o in sorted(zip(numbers.tolist(), objects), key=lambda t: t[0]))
+    messages: list[dict[str, Any]] = [
+        {"role": "user", "content": [
+            {"type": "text", "text": PROMPT.format(objects=listing)},
+            {"type": "image_url", "image_url": {"url": _data_url(image)}},
+        ]},
+    ]
+    return names_by_mark, messages
+
+
+def _ask_with_retry(
+    client: _Client, options: VlmOptions, messages: list[dict[str, Any]]
+) -> tuple[Any, str, bool]:
+    """Ask, and once more with :data:`RETRY_PROMPT` when the answer is no JSON list:
+    ``(parsed items or None, the last answer's text, whether the time budget ran out)``.
+
+    Raises:
+        _Unreachable: The server cannot be reached or refuses.
+    """
+    items = None
+    text = ""
+    for attempt in range(2):
+        payload = {"model": options.model, "messages": messages,
+                   "temperature": options.temperature, "max_tokens": options.max_tokens}
+        try:
+            text = client.ask(payload)
+        except _BudgetSpent:
+            return items, text, True
+        try:
+            items = parse_answer(text)
+            break
+        except ValueError:
+            if attempt == 0:
+                messages = [*messages, {"role": "assistant", "content": text[:MAX_ANSWER_CHARS]},
+                            {"role": "user", "content": RETRY_PROMPT}]
+    return items, text, False
 
 
 FILTER_PROMPT = """\

@@ -58,7 +58,7 @@ def convert_one(item: BatchItem, out_root: str | Path, options: BatchOptions) ->
     Runs in a worker (pool process or Ray task). Never raises for a bad input: the row's
     ``status`` is ``failed`` and ``error`` holds the one-line message.
     """
-    import open3d  # noqa: F401  - before anything that may import coacd (std::bad_cast otherwise)
+    import open3d  # noqa: F401 - first: see docs/conventions.md, Imports (open3d before coacd)
 
     from cast_sim.api import export_photo
     from cast_sim.outdir import Terminated, exit_on_termination

@@ -216,8 +216,19 @@ class PickPlaceEnv(SceneEnv):
         self.lift_height = float(lift_height)
         self._opening = float(opening)
         super().__init__(scene, action_mode=control_mode, **kwargs)
-
+        self.target = self._choose_target(target)
         m = self.model
+        self._target_index = self.object_names.index(self.target)
+        self._target_body = m.body(self.target).id
+        self._ee_site = m.site(self.robot.ee_site).id
+        self._index_robot()
+        self._start_z = 0.0
+        self._target_start = np.zeros(3)
+        self.observation_space = self._make_observation_space()
+
+    def _choose_target(self, target: str | None) -> str:
+        """``target`` when the jaws can take it (else InputError), or :func:`default_target`;
+        sets :attr:`targets`."""
         report = grasp_report(self.scene, self._opening)
         self.targets: tuple[str, ...] = tuple(n for n, why in report.items() if why is None)
         """The objects this env accepts as ``target`` (graspable by its jaws)."""
@@ -234,10 +245,12 @@ class PickPlaceEnv(SceneEnv):
                 f"target {target!r} cannot be grasped by a {self._opening * 100:.0f} cm gripper "
                 f"({report[target]}); graspable targets: {offered}",
             )
-        self.target = target or default_target(self.scene, self._opening)
-        self._target_index = self.object_names.index(self.target)
-        self._target_body = m.body(self.target).id
-        self._ee_site = m.site(self.robot.ee_site).id
+        return target or default_target(self.scene, self._opening)
+
+    def _index_robot(self) -> None:
+        """The robot's joints and their qpos/dof addresses, its home pose and controls in the
+        initial state, and its actuators' control ranges (checked for ``delta`` control)."""
+        m = self.model
         self._robot_joints = [j for j in range(m.njnt) if m.joint(j).name.startswith(ROBOT_PREFIX)]
         self._robot_qpos = np.concatenate(
             [np.arange(m.jnt_qposadr[j], m.jnt_qposadr[j] + len(self.robot.home_qpos[m.joint(j).name]))
@@ -255,7 +268,7 @@ class PickPlaceEnv(SceneEnv):
         for a in range(m.nu):
             self._initial_ctrl[a] = self.robot.home_ctrl.get(m.actuator(a).name, 0.0)
         self._ctrl_low, self._ctrl_high = m.actuator_ctrlrange.T.copy()
-        if control_mode == "delta" and not self.robot.builtin:
+        if self.control_mode == "delta" and not self.robot.builtin:
             unlimited = [
                 m.actuator(a).name for a in range(m.nu) if self._ctrl_high[a] <= self._ctrl_low[a]
             ]
@@ -265,9 +278,6 @@ class PickPlaceEnv(SceneEnv):
                     f"control_mode 'delta' needs a ctrlrange on every actuator; none on: "
                     f"{', '.join(unlimited)} (give one, or pass control_mode='absolute')",
                 )
-        self._start_z = 0.0
-        self._target_start = np.zeros(3)
-        self.observation_space = self._make_observation_space()
 
     # ----------------------------------------------------------------------- the robot
 

@@ -127,19 +127,7 @@ class SceneEnv(MujocoEnv):
         camera: str = "input",
         sleep: bool = True,
     ) -> None:
-        if action_mode not in self.action_modes:
-            raise InputError(
-                None,
-                f"action_mode {action_mode!r} is not one of {', '.join(self.action_modes)}",
-            )
-        if obs_mode not in OBS_MODES:
-            raise InputError(None, f"obs_mode {obs_mode!r} is not one of {', '.join(OBS_MODES)}")
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise InputError(
-                None, f"render_mode {render_mode!r} is not one of {', '.join(RENDER_MODES)}"
-            )
-        if reset_noise < 0 or (reset_yaw_noise is not None and reset_yaw_noise < 0):
-            raise InputError(None, "reset_noise and reset_yaw_noise must be >= 0")
+        self._check_modes(action_mode, obs_mode, render_mode, reset_noise, reset_yaw_noise)
         # Absolute: MujocoEnv resolves relative model paths against its own assets folder.
         self.scene_dir = Path(scene).resolve()
         self.scene: Scene = load(self.scene_dir)
@@ -156,19 +144,7 @@ class SceneEnv(MujocoEnv):
         height = int(height or self.scene.camera.height)
 
         xml = self.scene_dir / str(self.scene.files.get("mjcf", "scene.xml"))
-        if not xml.is_file():
-            raise SceneFormatError(f"{xml}: missing (export the scene with the mjcf format)")
-        spec = mujoco.MjSpec.from_file(str(xml))
-        object_qpos = _keyframe_object_poses(spec, self.object_names)
-        for key in list(spec.keys):
-            spec.delete(key)  # an attached robot changes nq: initial poses are set by name instead
-        self._customize_spec(spec)
-        if sleep:
-            spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
-        try:
-            self._compiled = spec.compile()
-        except ValueError as e:
-            raise SceneFormatError(f"{xml}: MuJoCo could not compile the scene: {e}") from e
+        object_qpos = self._compile(xml, sleep)
         self.metadata = {
             **self.metadata,
             "render_fps": round(1.0 / (self._compiled.opt.timestep * frame_skip)),
@@ -183,6 +159,49 @@ class SceneEnv(MujocoEnv):
             height=height,
             camera_name=camera,
         )
+        self._index_model(xml, camera, object_qpos)
+        self._roots = _support_roots(self.scene)
+        self._renderers: dict[str, mujoco.Renderer] = {}
+        self._segment_of_geom = self._segment_table()
+        self.observation_space = self._make_observation_space()
+
+    def _check_modes(self, action_mode: str, obs_mode: str, render_mode: str | None,
+                     reset_noise: float, reset_yaw_noise: float | None) -> None:
+        """InputError for a mode not among the valid ones, or a negative reset noise."""
+        if action_mode not in self.action_modes:
+            raise InputError(
+                None,
+                f"action_mode {action_mode!r} is not one of {', '.join(self.action_modes)}",
+            )
+        if obs_mode not in OBS_MODES:
+            raise InputError(None, f"obs_mode {obs_mode!r} is not one of {', '.join(OBS_MODES)}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise InputError(
+                None, f"render_mode {render_mode!r} is not one of {', '.join(RENDER_MODES)}"
+            )
+        if reset_noise < 0 or (reset_yaw_noise is not None and reset_yaw_noise < 0):
+            raise InputError(None, "reset_noise and reset_yaw_noise must be >= 0")
+
+    def _compile(self, xml: Path, sleep: bool) -> list[np.ndarray]:
+        """Compile ``xml`` through MjSpec (keyframes removed, :meth:`_customize_spec` applied)
+        into ``self._compiled``; returns the objects' keyframe poses (qpos, 7 each)."""
+        if not xml.is_file():
+            raise SceneFormatError(f"{xml}: missing (export the scene with the mjcf format)")
+        spec = mujoco.MjSpec.from_file(str(xml))
+        object_qpos = _keyframe_object_poses(spec, self.object_names)
+        for key in list(spec.keys):
+            spec.delete(key)  # an attached robot changes nq: initial poses are set by name instead
+        self._customize_spec(spec)
+        if sleep:
+            spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
+        try:
+            self._compiled = spec.compile()
+        except ValueError as e:
+            raise SceneFormatError(f"{xml}: MuJoCo could not compile the scene: {e}") from e
+        return object_qpos
+
+    def _index_model(self, xml: Path, camera: str, object_qpos: list[np.ndarray]) -> None:
+        """Look up the cameras, the objects' joints and bodies, the pusher; set the initial state."""
         m = self.model
         if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "input") < 0:
             raise SceneFormatError(f"{xml}: no camera named 'input'")
@@ -201,10 +220,6 @@ class SceneEnv(MujocoEnv):
         self._pusher: int | None = None
         if self.action_mode == "push":
             self._pusher = int(m.body(PUSHER_BODY).mocapid[0])
-        self._roots = _support_roots(self.scene)
-        self._renderers: dict[str, mujoco.Renderer] = {}
-        self._segment_of_geom = self._segment_table()
-        self.observation_space = self._make_observation_space()
 
     # --------------------------------------------------------------- hooks for subclasses
 

@@ -1,8 +1,8 @@
 """One CoACD worker process: ``python _coacd_worker.py`` < pickled job > pickled result.
 
 Run as a plain script (not ``-m``, not multiprocessing) so that the worker imports numpy
-and coacd only: neither the cast_sim package nor the parent's ``__main__`` (which may import
-open3d, and open3d fails after coacd with ``ImportError: std::bad_cast``). A crash or a hang
+and coacd only: neither the cast_sim package nor the parent's ``__main__``, which may import
+open3d (see docs/conventions.md, Imports: open3d before coacd). A crash or a hang
 here costs one object, which the parent replaces with its convex hull.
 
 stdin: pickle of ``(vertices, faces, params)``; stdout: pickle of ``("ok", [(v, f), ...])`` or

@@ -11,7 +11,7 @@ the object's mask; texels the camera never saw take the object's mean photo colo
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
@@ -22,9 +22,20 @@ from cast_sim.scene import Scene, SceneObject
 
 log = logging.getLogger(__name__)
 
-_MIN_CELL_PX = 4.0  # below this a face's chart is too small to carry a colour
+# ----------------------------------------------------------------------------- constants
+_MIN_CELL_PX = 4.0
+"""A face's chart smaller than this (px per grid cell) is too small to carry a colour."""
 _MAX_TEXTURE = 2048
+"""Largest texture side (px) a mesh with many faces may grow its texture to."""
 _GUTTER_PX = 1.0
+"""Margin (px) between a chart and its cell's edges, so texture filtering does not bleed."""
+MIN_DEPTH = 1e-6
+"""A point is in front of the camera when its camera-frame depth exceeds this, m."""
+SEEN_SLACK = 2e-3
+"""A texel is seen when the first hit of the ray from the eye is at most this much (m), plus
+:data:`SEEN_SLACK_PER_M` per metre of distance, nearer than the texel itself."""
+SEEN_SLACK_PER_M = 2e-3
+"""The part of the seen-test slack that grows with the distance from the eye (m per m)."""
 
 
 def atlas_layout(n_faces: int, size: int) -> tuple[np.ndarray, float, int]:
@@ -84,6 +95,120 @@ def _mean_colour(photo: np.ndarray, mask: np.ndarray | None, fallback: np.ndarra
     return fallback
 
 
+def _raycaster(scene: Scene, geoms: list[trimesh.Trimesh]):
+    """An open3d ray-casting scene of every object's surface, world frame."""
+    import open3d as o3d  # lazily, as every open3d user: docs/conventions.md, Imports
+
+    rc = o3d.t.geometry.RaycastingScene()
+    for o, g in zip(scene.objects, geoms, strict=True):
+        wm = g.copy().apply_transform(o.world_from_object)
+        rc.add_triangles(
+            o3d.core.Tensor(np.asarray(wm.vertices, np.float32)),
+            o3d.core.Tensor(np.asarray(wm.faces, np.uint32)),
+        )
+    return rc
+
+
+def _texture_side(name: str, requested: int, n_faces: int) -> tuple[int, str | None]:
+    """The texture side for ``n_faces`` charts: ``requested`` doubled until each chart gets
+    :data:`_MIN_CELL_PX`, at most :data:`_MAX_TEXTURE`; 0 (and why) when they do not fit."""
+    size = requested
+    if size > 0:
+        while size < _MAX_TEXTURE and size / np.ceil(np.sqrt((n_faces + 1) / 2)) < _MIN_CELL_PX:
+            size *= 2
+        if size / np.ceil(np.sqrt((n_faces + 1) / 2)) < _MIN_CELL_PX:
+            return 0, f"{name}: {n_faces} faces do not fit a {_MAX_TEXTURE} px texture; colour only"
+    return size, None
+
+
+@dataclass(frozen=True)
+class _View:
+    """The photo and the camera the texels are looked up through."""
+
+    photo: np.ndarray
+    scale: np.ndarray
+    camera_from_world: np.ndarray
+    eye: np.ndarray
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+def _view(scene: Scene) -> _View:
+    photo = np.asarray(scene.photo)[..., :3]
+    h_img, w_img = photo.shape[:2]
+    cam = scene.camera
+    return _View(
+        photo=photo, scale=np.array([w_img / cam.width, h_img / cam.height]),
+        camera_from_world=np.linalg.inv(cam.world_from_camera), eye=cam.world_from_camera[:3, 3],
+        fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+    )
+
+
+def _sample_photo(
+    view: _View, rc, o: SceneObject, g: trimesh.Trimesh, face: np.ndarray, bary: np.ndarray,
+    mask: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The texels the camera sees of ``o`` (indices into the atlas) and their photo colours.
+
+    A texel is seen when its point faces the eye, lies in front of the camera, projects into
+    the photo (and the object's mask) and is the first surface the ray from the eye meets.
+    """
+    import open3d as o3d  # lazily, as every open3d user: docs/conventions.md, Imports
+
+    photo, eye, camera_from_world = view.photo, view.eye, view.camera_from_world
+    h_img, w_img = photo.shape[:2]
+    rot, trans = o.world_from_object[:3, :3], o.world_from_object[:3, 3]
+    tri_world = g.vertices[g.faces] @ rot.T + trans  # F x 3 x 3
+    face_normals = g.face_normals @ rot.T
+    # Facing the eye and lying in front of the camera are affine in the point, so a face
+    # none of whose corners passes a test has no texel that does: skip those texels.
+    corner_facing = np.einsum("fd,fkd->fk", face_normals, eye - tri_world) > 0
+    corner_depth = tri_world @ camera_from_world[2, :3] + camera_from_world[2, 3]
+    maybe = corner_facing.any(axis=1) & (corner_depth > MIN_DEPTH).any(axis=1)
+    sub = np.flatnonzero(maybe[face])
+    f_sub = face[sub]
+    points = np.einsum("tk,tkd->td", bary[sub], tri_world[f_sub])
+    to_eye = eye - points
+    facing = (face_normals[f_sub] * to_eye).sum(axis=1) > 0
+    pc = points @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
+    in_front = pc[:, 2] > MIN_DEPTH
+    uv = np.full((len(points), 2), -1.0)
+    uv[in_front] = (pc[in_front, :2] / pc[in_front, 2:3]) * [view.fx, view.fy] + [view.cx, view.cy]
+    pix = np.floor(uv * view.scale).astype(int)
+    inside = in_front & (pix[:, 0] >= 0) & (pix[:, 0] < w_img) & (pix[:, 1] >= 0) & (pix[:, 1] < h_img)
+    candidate = facing & inside
+    if mask is not None:
+        candidate[candidate] = mask[pix[candidate, 1], pix[candidate, 0]]
+    seen = np.zeros(len(points), bool)
+    idx = np.flatnonzero(candidate)
+    if len(idx):
+        dist = np.linalg.norm(to_eye[idx], axis=1)
+        dirs = -to_eye[idx] / dist[:, None]
+        rays = np.concatenate([np.broadcast_to(eye, dirs.shape), dirs], axis=1).astype(np.float32)
+        t_hit = rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        seen[idx] = t_hit >= dist - (SEEN_SLACK + SEEN_SLACK_PER_M * dist)
+    sampled = photo[pix[seen, 1], pix[seen, 0]].astype(float)
+    return sub[seen], sampled
+
+
+def _textured(g: trimesh.Trimesh, corners: np.ndarray, size: int, texture: np.ndarray) -> trimesh.Trimesh:
+    """``g`` as a triangle soup carrying the atlas UVs and the baked texture."""
+    from PIL import Image
+
+    n_faces = len(g.faces)
+    # UVs in the OBJ/trimesh convention: origin bottom-left, v up (image row 0 is v = 1).
+    uvs = corners.reshape(-1, 2) / size
+    uvs[:, 1] = 1.0 - uvs[:, 1]
+    return trimesh.Trimesh(
+        vertices=g.vertices[g.faces].reshape(-1, 3),
+        faces=np.arange(3 * n_faces).reshape(n_faces, 3),
+        visual=trimesh.visual.TextureVisuals(uv=uvs, image=Image.fromarray(texture)),
+        process=False,
+    )
+
+
 def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> Scene:
     """Give every object its photo colours: a baked texture (UVs on the mesh) and a mean colour.
 
@@ -98,40 +223,21 @@ def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> S
     """
     if scene.photo is None or not scene.objects:
         return scene
-    import open3d as o3d  # imported here: never before coacd in any process that has both
-
-    photo = np.asarray(scene.photo)[..., :3]
-    h_img, w_img = photo.shape[:2]
-    cam = scene.camera
-    scale = np.array([w_img / cam.width, h_img / cam.height])
-    camera_from_world = np.linalg.inv(cam.world_from_camera)
-    eye = cam.world_from_camera[:3, 3]
-
+    view = _view(scene)
     geoms = [geometry_only(o.mesh) for o in scene.objects]
-    rc = o3d.t.geometry.RaycastingScene()
-    for o, g in zip(scene.objects, geoms, strict=True):
-        wm = g.copy().apply_transform(o.world_from_object)
-        rc.add_triangles(
-            o3d.core.Tensor(np.asarray(wm.vertices, np.float32)),
-            o3d.core.Tensor(np.asarray(wm.faces, np.uint32)),
-        )
+    rc = _raycaster(scene, geoms)
 
     objects: list[SceneObject] = []
     warnings: list[str] = []
     layouts: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
     for o, g in zip(scene.objects, geoms, strict=True):
         mask = _object_mask(scene, o)
-        mean = _mean_colour(photo, mask, None)
-        size = options.texture_size
+        mean = _mean_colour(view.photo, mask, None)
         n_faces = len(g.faces)
-        if size > 0:
-            while size < _MAX_TEXTURE and size / np.ceil(np.sqrt((n_faces + 1) / 2)) < _MIN_CELL_PX:
-                size *= 2
-            if size / np.ceil(np.sqrt((n_faces + 1) / 2)) < _MIN_CELL_PX:
-                msg = f"{o.name}: {n_faces} faces do not fit a {_MAX_TEXTURE} px texture; colour only"
-                log.warning(msg)
-                warnings.append(msg)
-                size = 0
+        size, warning = _texture_side(o.name, options.texture_size, n_faces)
+        if warning is not None:
+            log.warning(warning)
+            warnings.append(warning)
         if size == 0:
             colour = mean if mean is not None else np.asarray(o.color[:3]) * 255
             objects.append(replace(o, color=(*(colour / 255.0).tolist(), 1.0)))
@@ -141,57 +247,14 @@ def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> S
         if (size, n_faces) not in layouts:  # the completion meshes share a face count
             layouts[size, n_faces] = _texel_barycentrics(size, cell, grid, n_faces)
         face, bary = layouts[size, n_faces]
-        rot, trans = o.world_from_object[:3, :3], o.world_from_object[:3, 3]
-        tri_world = g.vertices[g.faces] @ rot.T + trans  # F x 3 x 3
-        face_normals = g.face_normals @ rot.T
-        # Facing the eye and lying in front of the camera are affine in the point, so a face
-        # none of whose corners passes a test has no texel that does: skip those texels.
-        corner_facing = np.einsum("fd,fkd->fk", face_normals, eye - tri_world) > 0
-        corner_depth = tri_world @ camera_from_world[2, :3] + camera_from_world[2, 3]
-        maybe = corner_facing.any(axis=1) & (corner_depth > 1e-6).any(axis=1)
-        sub = np.flatnonzero(maybe[face])
-        f_sub = face[sub]
-        points = np.einsum("tk,tkd->td", bary[sub], tri_world[f_sub])
-        to_eye = eye - points
-        facing = (face_normals[f_sub] * to_eye).sum(axis=1) > 0
-        pc = points @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
-        in_front = pc[:, 2] > 1e-6
-        uv = np.full((len(points), 2), -1.0)
-        uv[in_front] = (pc[in_front, :2] / pc[in_front, 2:3]) * [cam.fx, cam.fy] + [cam.cx, cam.cy]
-        pix = np.floor(uv * scale).astype(int)
-        inside = in_front & (pix[:, 0] >= 0) & (pix[:, 0] < w_img) & (pix[:, 1] >= 0) & (pix[:, 1] < h_img)
-        candidate = facing & inside
-        if mask is not None:
-            candidate[candidate] = mask[pix[candidate, 1], pix[candidate, 0]]
-        seen = np.zeros(len(points), bool)
-        idx = np.flatnonzero(candidate)
-        if len(idx):
-            dist = np.linalg.norm(to_eye[idx], axis=1)
-            dirs = -to_eye[idx] / dist[:, None]
-            rays = np.concatenate([np.broadcast_to(eye, dirs.shape), dirs], axis=1).astype(np.float32)
-            t_hit = rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-            seen[idx] = t_hit >= dist - (2e-3 + 2e-3 * dist)
-        sampled = photo[pix[seen, 1], pix[seen, 0]].astype(float)
+        texel_ids, sampled = _sample_photo(view, rc, o, g, face, bary, mask)
         if mean is None:
             mean = sampled.mean(axis=0) if len(sampled) else np.asarray(o.color[:3]) * 255
         texels = np.broadcast_to(mean, (size * size, 3)).copy()
-        texels[sub[seen]] = sampled
+        texels[texel_ids] = sampled
         texture = np.clip(np.round(texels), 0, 255).astype(np.uint8).reshape(size, size, 3)
-
-        # UVs in the OBJ/trimesh convention: origin bottom-left, v up (image row 0 is v = 1).
-        uvs = corners.reshape(-1, 2) / size
-        uvs[:, 1] = 1.0 - uvs[:, 1]
-        from PIL import Image
-
-        textured = trimesh.Trimesh(
-            vertices=g.vertices[g.faces].reshape(-1, 3),
-            faces=np.arange(3 * n_faces).reshape(n_faces, 3),
-            visual=trimesh.visual.TextureVisuals(uv=uvs, image=Image.fromarray(texture)),
-            process=False,
-        )
-        objects.append(
-            replace(o, mesh=textured, texture=texture, color=(*(mean / 255.0).tolist(), 1.0))
-        )
+        objects.append(replace(o, mesh=_textured(g, corners, size, texture), texture=texture,
+                               color=(*(mean / 255.0).tolist(), 1.0)))
     out = scene.with_objects(objects)
     for w in warnings:
         out = out.with_warning(w)

@@ -38,9 +38,24 @@ from cast_sim.scene import Scene
 
 log = logging.getLogger(__name__)
 
+# ----------------------------------------------------------------------------- constants
 _CACHE_VERSION = "coacd-v6"
+"""Part of every cache key: bumped whenever the parts computed for the same mesh change."""
 DECOMPOSE_STEP = "convex decomposition"
 """The step name :func:`decompose_meshes` counts objects under (see :mod:`cast_sim.progress`)."""
+HULL_SNAP_DECIMALS = 5
+"""Points are snapped to this many decimals of a metre (10 um) when qhull's hull of the raw
+points does not close (near-coincident marching-cubes vertices)."""
+FLAT_TOL = 1e-4
+"""Hull vertices within this distance (m) of a common plane form a flat side (a base, a top)."""
+FLAT_ANGLE_DEG = 10.0
+"""A hull face joins a flat side only when its normal is within this angle of the side's."""
+FLAT_MIN_AREA = 0.02
+"""Sides with less than this fraction of the hull's area are not kept whole."""
+FLAT_SEEDS = 8
+"""Outline vertices of each flat side that the vertex cap keeps first."""
+LEVEL_TOL = 3e-4
+"""Vertices within this distance (m) of an object's lowest (highest) height form its base (top)."""
 
 
 
@@ -73,8 +88,8 @@ def _hull(points: np.ndarray) -> trimesh.Trimesh | None:
     h = _hull_once(points)
     if h is None and len(points) >= 4:
         # Near-coincident points (marching-cubes vertices a few nm apart) can make qhull
-        # return facets that do not close; snapping to 10 um merges them and keeps the shape.
-        h = _hull_once(np.unique(np.round(points, 5), axis=0))
+        # return facets that do not close; snapping them merges them and keeps the shape.
+        h = _hull_once(np.unique(np.round(points, HULL_SNAP_DECIMALS), axis=0))
     return h
 
 
@@ -99,17 +114,6 @@ def _farthest_points(points: np.ndarray, k: int) -> np.ndarray:
         d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
     return points[chosen]
 
-
-FLAT_TOL = 1e-4
-"""Hull vertices within this distance (m) of a common plane form a flat side (a base, a top)."""
-FLAT_ANGLE_DEG = 10.0
-"""A hull face joins a flat side only when its normal is within this angle of the side's."""
-FLAT_MIN_AREA = 0.02
-"""Sides with less than this fraction of the hull's area are not kept whole."""
-FLAT_SEEDS = 8
-"""Outline vertices of each flat side that the vertex cap keeps first."""
-LEVEL_TOL = 3e-4
-"""Vertices within this distance (m) of an object's lowest (highest) height form its base (top)."""
 
 
 def flat_sides(hull: trimesh.Trimesh) -> list[np.ndarray]:
@@ -527,6 +531,114 @@ def _run_one(
     return status, payload, seconds
 
 
+@dataclass(frozen=True)
+class _Job:
+    """One mesh queued for CoACD."""
+
+    index: int
+    mesh: trimesh.Trimesh
+    """The mesh CoACD cuts (simplified to ``decimate_faces``)."""
+    params: dict[str, Any]
+    volume_ratio: float
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """What every step of one :func:`decompose_meshes` call shares."""
+
+    coacd: CoacdOptions
+    geoms: list[trimesh.Trimesh]
+    keys: list[str]
+    names: list[str]
+    cache_root: Path
+    use_cache: bool
+    say: Callable[[str], None]
+
+    def cache_path(self, i: int) -> Path:
+        return self.cache_root / f"{self.keys[i]}.npz"
+
+
+def _without_coacd(batch: _Batch, i: int) -> Decomposition | _Job:
+    """Mesh ``i``'s parts from the cache or, nearly convex, its capped hull; else its CoACD job.
+
+    Raises:
+        ExportError: The mesh is flat or degenerate.
+    """
+    g, coacd = batch.geoms[i], batch.coacd
+    t0 = time.monotonic()
+    if batch.use_cache and (hit := _cache_read(batch.cache_path(i))) is not None:
+        batch.say(f"{batch.names[i]}: {len(hit.parts)} part(s) from cache")
+        return hit
+    hull = capped_hull(g.vertices, coacd.max_hull_vertices)
+    if hull is None:
+        raise ExportError(
+            f"{batch.names[i]}: mesh is flat or degenerate (expected a solid with a convex hull "
+            "of non-zero volume)"
+        )
+    volume_ratio = g.volume / g.convex_hull.volume if g.is_volume else 0.0
+    if volume_ratio > coacd.convex_volume_ratio:
+        d = Decomposition(parts=(hull,), method="convex", seconds=time.monotonic() - t0)
+        if batch.use_cache:
+            _cache_write(batch.cache_path(i), d)
+        batch.say(f"{batch.names[i]}: nearly convex (volume ratio {volume_ratio:.3f}), 1 part")
+        return d
+    small = simplified(g, coacd.decimate_faces)
+    return _Job(i, small, _worker_params(small, coacd), volume_ratio)
+
+
+def _from_coacd(batch: _Batch, idx: int, status: str, payload: Any, seconds: float) -> Decomposition:
+    """Mesh ``idx``'s decomposition from its worker's answer: CoACD's parts capped, or (when
+    CoACD failed or left nothing with volume) the capped convex hull with a warning."""
+    coacd = batch.coacd
+    parts: list[trimesh.Trimesh] = []
+    if status == "ok":
+        parts = cap_parts([trimesh.Trimesh(v, f, process=True) for v, f in payload], coacd,
+                          batch.geoms[idx])
+        if not parts:
+            status, payload = "error", "CoACD returned no part with volume"
+    if status == "ok":
+        d = Decomposition(parts=tuple(parts), method="coacd", seconds=seconds)
+        if batch.use_cache:
+            _cache_write(batch.cache_path(idx), d)
+        batch.say(f"{batch.names[idx]}: CoACD {len(parts)} part(s) in {seconds:.1f} s")
+        return d
+    hull = capped_hull(batch.geoms[idx].vertices, coacd.max_hull_vertices)
+    assert hull is not None  # checked before queueing
+    msg = f"{batch.names[idx]}: CoACD {status} ({payload}); using the convex hull as collision"
+    log.warning(msg)
+    batch.say(msg)
+    return Decomposition(parts=(hull,), method="hull-fallback", seconds=seconds, warning=msg)
+
+
+def _run_coacd(
+    batch: _Batch, todo: list[_Job], n_parallel: int, threads: int,
+    on_wait: Callable[[], None] | None, on_done: Callable[[int, str, Any, float], None],
+) -> None:
+    """CoACD on every job, in order, in ``n_parallel`` worker processes of ``threads`` OpenMP
+    threads each; ``on_done`` is called as each one finishes.
+
+    An interrupt kills the live workers and drops the queued jobs before it propagates.
+    """
+    # Threads only wait on the worker processes; CoACD runs in the processes.
+    workers = _Workers()
+    pool = ThreadPoolExecutor(max_workers=n_parallel)
+    try:
+        futures = {
+            pool.submit(_run_one, job.mesh, job.params, batch.coacd.timeout_s, threads, workers):
+                job.index
+            for job in todo
+        }
+        if on_wait is not None:
+            on_wait()
+        for fut in as_completed(futures):
+            on_done(futures[fut], *fut.result())
+    except BaseException:
+        workers.stop()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+
+
 def decompose_meshes(
     meshes: Sequence[trimesh.Trimesh],
     coacd: CoacdOptions = CoacdOptions(),
@@ -559,81 +671,32 @@ def decompose_meshes(
     names = list(names) if names is not None else [f"mesh_{i}" for i in range(len(meshes))]
     cache_root = (Path(cache_dir) if cache_dir is not None else ExportOptions().resolved_cache_dir()) / "coacd"
     n_workers = jobs if jobs > 0 else max(1, os.cpu_count() or 1)
-    say = progress or (lambda _msg: None)
+    geoms = [geometry_only(m) for m in meshes]
+    batch = _Batch(coacd=coacd, geoms=geoms, keys=[_cache_key(g, coacd) for g in geoms],
+                   names=names, cache_root=cache_root, use_cache=use_cache,
+                   say=progress or (lambda _msg: None))
 
     results: list[Decomposition | None] = [None] * len(meshes)
-    geoms = [geometry_only(m) for m in meshes]
-    keys = [_cache_key(g, coacd) for g in geoms]
-    todo: list[tuple[int, trimesh.Trimesh, dict[str, Any], float]] = []
-    for i, g in enumerate(geoms):
-        t0 = time.monotonic()
-        if use_cache and (hit := _cache_read(cache_root / f"{keys[i]}.npz")) is not None:
-            results[i] = hit
-            say(f"{names[i]}: {len(hit.parts)} part(s) from cache")
-            continue
-        hull = capped_hull(g.vertices, coacd.max_hull_vertices)
-        if hull is None:
-            raise ExportError(
-                f"{names[i]}: mesh is flat or degenerate (expected a solid with a convex hull "
-                "of non-zero volume)"
-            )
-        volume_ratio = g.volume / g.convex_hull.volume if g.is_volume else 0.0
-        if volume_ratio > coacd.convex_volume_ratio:
-            d = Decomposition(parts=(hull,), method="convex", seconds=time.monotonic() - t0)
-            results[i] = d
-            if use_cache:
-                _cache_write(cache_root / f"{keys[i]}.npz", d)
-            say(f"{names[i]}: nearly convex (volume ratio {volume_ratio:.3f}), 1 part")
-            continue
-        small = simplified(g, coacd.decimate_faces)
-        todo.append((i, small, _worker_params(small, coacd), volume_ratio))
+    todo: list[_Job] = []
+    for i in range(len(geoms)):
+        done = _without_coacd(batch, i)
+        if isinstance(done, _Job):
+            todo.append(done)
+        else:
+            results[i] = done
 
     def on_done(idx: int, status: str, payload: Any, seconds: float) -> None:
-        parts: list[trimesh.Trimesh] = []
-        if status == "ok":
-            parts = cap_parts([trimesh.Trimesh(v, f, process=True) for v, f in payload], coacd, geoms[idx])
-            if not parts:
-                status, payload = "error", "CoACD returned no part with volume"
-        if status == "ok":
-            d = Decomposition(parts=tuple(parts), method="coacd", seconds=seconds)
-            if use_cache:
-                _cache_write(cache_root / f"{keys[idx]}.npz", d)
-            say(f"{names[idx]}: CoACD {len(parts)} part(s) in {seconds:.1f} s")
-        else:
-            hull = capped_hull(geoms[idx].vertices, coacd.max_hull_vertices)
-            assert hull is not None  # checked before queueing
-            msg = f"{names[idx]}: CoACD {status} ({payload}); using the convex hull as collision"
-            log.warning(msg)
-            d = Decomposition(parts=(hull,), method="hull-fallback", seconds=seconds, warning=msg)
-            say(msg)
-        results[idx] = d
+        results[idx] = _from_coacd(batch, idx, status, payload, seconds)
         report_count(progress, DECOMPOSE_STEP, sum(r is not None for r in results), len(results))
 
     if todo:
         # The most concave meshes need the most cuts: start them first so that the last worker
         # to finish is not one that started late on a long job.
-        todo.sort(key=lambda job: job[3])
+        todo.sort(key=lambda job: job.volume_ratio)
         n_parallel = min(n_workers, len(todo))
-        threads = max(1, n_workers // n_parallel)
-        say(f"CoACD: {len(todo)} mesh(es) in {n_parallel} worker process(es)")
+        batch.say(f"CoACD: {len(todo)} mesh(es) in {n_parallel} worker process(es)")
         report_count(progress, DECOMPOSE_STEP, len(results) - len(todo), len(results))
-        # Threads only wait on the worker processes; CoACD runs in the processes.
-        workers = _Workers()
-        pool = ThreadPoolExecutor(max_workers=n_parallel)
-        try:
-            futures = {
-                pool.submit(_run_one, g, params, coacd.timeout_s, threads, workers): idx
-                for idx, g, params, _ in todo
-            }
-            if on_wait is not None:
-                on_wait()
-            for fut in as_completed(futures):
-                on_done(futures[fut], *fut.result())
-        except BaseException:
-            workers.stop()
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
-        pool.shutdown(wait=True)
+        _run_coacd(batch, todo, n_parallel, max(1, n_workers // n_parallel), on_wait, on_done)
     return [r for r in results if r is not None]
 
 

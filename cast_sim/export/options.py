@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import numbers
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -11,6 +13,31 @@ from typing import Any
 from cast_sim.errors import InputError
 
 PREPROCESS_MODES = ("auto", "on", "off")
+"""The choices of :attr:`CoacdOptions.preprocess_mode`."""
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _check_int(owner: str, name: str, value: Any, ok: Callable[[Any], bool], expected: str) -> None:
+    """InputError ``<owner>.<name> must be <expected>, got <value>`` unless an integer passing
+    ``ok``."""
+    if not (_is_int(value) and ok(value)):
+        raise InputError(None, f"{owner}.{name} must be {expected} (an integer), got {value!r}")
+
+
+def _check_real(owner: str, name: str, value: Any, ok: Callable[[Any], bool], expected: str) -> None:
+    """InputError ``<owner>.<name> must be <expected>, got <value>`` unless a finite number
+    passing ``ok``."""
+    finite = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not (finite and ok(value)):
+        raise InputError(None, f"{owner}.{name} must be {expected} (a finite number), got {value!r}")
+
+
+def _check_bool(owner: str, name: str, value: object) -> None:
+    if not isinstance(value, bool):
+        raise InputError(None, f"{owner}.{name} must be True or False, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -23,10 +50,11 @@ class CoacdOptions:
     """At most this many convex parts per object. Extra parts from CoACD are merged greedily
     (see :func:`cast_sim.export.collision.cap_parts`); below the cap, the parts that stand off
     the surface are split until they are within ``refine_tolerance`` of it or the cap is
-    reached (see :func:`cast_sim.export.refine.refine_parts`). CoACD cuts a completed bowl
-    into 29-45 parts, whose floor stood 1.8 mm above the bowl's (CoACD's own fit at its
-    threshold); merged down to 24 parts, 2-6 mm, and the correction lifted the fruit lying
-    in the bowl onto them. Refined to 56-64 parts, 0.3-0.5 mm (median over the floor)."""
+    reached (see :func:`cast_sim.export.refine.refine_parts`). A hollow object needs the parts
+    below the cap: CoACD's parts of a bowl's floor stand above the bowl's surface by up to its
+    threshold, merging them raises the floor further, and whatever lies in the bowl then
+    rests on parts that are not there; refining them brings them within
+    ``refine_tolerance``."""
     refine_tolerance: float = 5e-4
     """Parts standing off the object's surface by more than this (m) are split while the part
     cap allows (0 = keep CoACD's parts as they are)."""
@@ -47,9 +75,9 @@ class CoacdOptions:
     """Maximum depth of CoACD's Monte-Carlo tree search."""
     decimate_faces: int = 1500
     """Meshes with more triangles are simplified to this many (quadric decimation) before
-    CoACD; 0 = never. CoACD's time grows with the triangle count, and a 4000-triangle
-    marching-cubes completion carries no shape a 1500-triangle one lacks (cutting it took
-    10.7 s instead of 3.4 s here, for the same parts within a millimetre)."""
+    CoACD; 0 = never, else at least 100. CoACD's time grows with the triangle count, and a
+    marching-cubes completion finer than this carries no shape that changes the parts by
+    more than a millimetre."""
     coacd_merge: bool = False
     """Let CoACD merge its parts down to ``max_hulls`` (concavity-driven: about a third of its
     time on a mug). False leaves the merge to cast-sim's cap (least added hull volume), which
@@ -58,38 +86,39 @@ class CoacdOptions:
     """Random seed; a fixed seed gives identical parts (and makes the cache meaningful)."""
     timeout_s: float = 120.0
     """Wall seconds one object's decomposition may take before its worker is killed and the convex
-    hull is used instead (with a warning). A concave 4000-face completion takes 5-15 s of CPU;
-    the margin is for a machine shared with other work (60 s was hit under load)."""
+    hull is used instead (with a warning). A concave completion takes seconds of CPU; the
+    margin is for a machine shared with other work, where wall time runs far beyond CPU time."""
     convex_volume_ratio: float = 0.95
-    """Skip CoACD when mesh volume / convex hull volume is above this: the object is nearly
-    convex and its (capped) hull is the collision shape."""
+    """Skip CoACD when mesh volume / convex hull volume is above this, in [0, 1]: the object is
+    nearly convex and its (capped) hull is the collision shape."""
 
     def __post_init__(self) -> None:
+        c = "CoacdOptions"
         if self.preprocess_mode not in PREPROCESS_MODES:
             raise InputError(
                 None,
-                f"coacd preprocess_mode {self.preprocess_mode!r} is not one of "
+                f"{c}.preprocess_mode {self.preprocess_mode!r} is not one of "
                 f"{', '.join(PREPROCESS_MODES)}",
             )
-        if not 0.0 < self.threshold <= 1.0:
-            raise InputError(None, f"coacd threshold must be in (0, 1], got {self.threshold}")
-        if self.max_hulls < 1:
-            raise InputError(None, f"max_hulls must be at least 1, got {self.max_hulls}")
-        if not (math.isfinite(self.refine_tolerance) and self.refine_tolerance >= 0):
-            raise InputError(
-                None, f"coacd refine_tolerance must be 0 (off) or positive, got {self.refine_tolerance}"
-            )
-        if self.max_hull_vertices < 4:
-            # MuJoCo 4.0.1 crashes on maxhullvert=3 and a 3-D hull needs 4 points anyway.
-            raise InputError(
-                None, f"max_hull_vertices must be at least 4, got {self.max_hull_vertices}"
-            )
-        if self.decimate_faces != 0 and self.decimate_faces < 100:
-            raise InputError(
-                None, f"decimate_faces must be 0 (off) or at least 100, got {self.decimate_faces}"
-            )
-        if not (math.isfinite(self.timeout_s) and self.timeout_s > 0):
-            raise InputError(None, f"coacd timeout_s must be positive, got {self.timeout_s}")
+        _check_real(c, "threshold", self.threshold, lambda v: 0.0 < v <= 1.0, "in (0, 1]")
+        _check_int(c, "max_hulls", self.max_hulls, lambda v: v >= 1, "at least 1")
+        _check_real(c, "refine_tolerance", self.refine_tolerance, lambda v: v >= 0,
+                    "0 (off) or positive")
+        # MuJoCo crashes on maxhullvert=3, and a 3-D hull needs 4 points anyway.
+        _check_int(c, "max_hull_vertices", self.max_hull_vertices, lambda v: v >= 4,
+                   "at least 4")
+        for name in ("preprocess_resolution", "resolution", "mcts_nodes", "mcts_iterations",
+                     "mcts_max_depth"):
+            value = getattr(self, name)
+            _check_int(c, name, value, lambda v: v >= 1, "at least 1")
+        _check_int(c, "decimate_faces", self.decimate_faces,
+                   lambda v: v == 0 or v >= 100,
+                   "0 (off) or at least 100")
+        _check_bool(c, "coacd_merge", self.coacd_merge)
+        _check_int(c, "seed", self.seed, lambda v: True, "an integer")
+        _check_real(c, "timeout_s", self.timeout_s, lambda v: v > 0, "positive")
+        _check_real(c, "convex_volume_ratio", self.convex_volume_ratio,
+                    lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
 
     def key(self) -> dict[str, Any]:
         """The parameters that change the parts (what the cache key is built from)."""
@@ -133,17 +162,20 @@ class ExportOptions:
     parts and mass properties always come from the full mesh."""
 
     def __post_init__(self) -> None:
-        if self.jobs < 0:
-            raise InputError(None, f"jobs must be 0 (all cores) or positive, got {self.jobs}")
-        if self.density is not None and not (math.isfinite(self.density) and self.density > 0):
-            raise InputError(None, f"density must be positive (kg/m^3), got {self.density}")
-        if not (math.isfinite(self.friction) and self.friction >= 0):
-            raise InputError(None, f"friction must be non-negative, got {self.friction}")
-        if self.texture_size < 0:
-            raise InputError(None, f"texture_size must be >= 0, got {self.texture_size}")
-        if not (math.isfinite(self.visual_tolerance) and self.visual_tolerance >= 0):
-            raise InputError(None, f"visual_tolerance must be 0 (off) or a positive number of "
-                                   f"metres, got {self.visual_tolerance}")
+        c = "ExportOptions"
+        if not isinstance(self.coacd, CoacdOptions):
+            raise InputError(None, f"{c}.coacd must be a CoacdOptions, got {self.coacd!r}")
+        _check_int(c, "jobs", self.jobs, lambda v: v >= 0, "0 (all cores) or positive")
+        if self.density is not None:
+            _check_real(c, "density", self.density, lambda v: v > 0, "positive (kg/m^3)")
+        _check_real(c, "friction", self.friction, lambda v: v >= 0, "non-negative")
+        _check_bool(c, "cache", self.cache)
+        _check_bool(c, "preview", self.preview)
+        _check_int(c, "texture_size", self.texture_size, lambda v: v >= 0,
+                   ">= 0 (0: no texture)")
+        _check_real(c, "floor_size", self.floor_size, lambda v: v > 0, "positive (metres)")
+        _check_real(c, "visual_tolerance", self.visual_tolerance, lambda v: v >= 0,
+                    "0 (off) or a positive number of metres")
 
     def resolved_cache_dir(self) -> Path:
         return Path(self.cache_dir) if self.cache_dir is not None else default_cache_dir()

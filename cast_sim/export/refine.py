@@ -1,10 +1,10 @@
 """Refining convex parts where they stand off the object's surface, up to the part cap.
 
 CoACD's threshold bounds a part's concavity relative to the object's size, so the hull of
-a bowl's floor cut together with the foot of its wall spans the hollow: its top stood
-1.2-1.8 mm above the floor, and a fruit lying in the bowl was lifted onto it. Lowering the
-threshold for the whole object doubles its parts everywhere (a plate: 24 to 66 parts, CoACD
-2.2 times slower). Here the parts that stand off the surface most are split again, one at a
+a bowl's floor cut together with the foot of its wall spans the hollow, above the floor by
+up to the threshold's share of the bowl's size, and whatever lies in the bowl rests on it.
+Lowering the threshold for the whole object multiplies its parts everywhere, and CoACD's
+time with them. Here the parts that stand off the surface most are split again, one at a
 time, until every part is within a tolerance of the surface or the part budget is spent.
 
 Stand-off is the distance of a part's surface outside the object's, counted where the part
@@ -70,7 +70,7 @@ class SurfaceQuery:
     """A closed surface's signed distance, closest points and dense samples (open3d BVH)."""
 
     def __init__(self, mesh: trimesh.Trimesh, seed: int = 0) -> None:
-        import open3d as o3d  # this process never imports coacd (it runs in _coacd_worker.py)
+        import open3d as o3d  # lazily, as every open3d user: docs/conventions.md, Imports
 
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),

@@ -109,7 +109,7 @@ class _Surface:
     """A mesh with its distance query and its probe points (every vertex plus seeded samples)."""
 
     def __init__(self, mesh: trimesh.Trimesh, samples: int) -> None:
-        import open3d as o3d  # imported here, like every open3d user of the export stage
+        import open3d as o3d  # lazily, as every open3d user: docs/conventions.md, Imports
 
         self._o3c = o3d.core
         self._scene = o3d.t.geometry.RaycastingScene()

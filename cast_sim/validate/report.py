@@ -6,6 +6,8 @@ benchmark harness imports it so that the project's report and the benchmark agre
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,19 +61,30 @@ class ValidateOptions:
 
         bad = [e for e in self.engines if e not in ENGINES]
         if bad or not self.engines:
-            raise ValidationError(f"engines {', '.join(self.engines) or '(none)'}: expected one "
-                                  f"or more of {', '.join(ENGINES)}")
+            raise ValidationError(f"ValidateOptions.engines {', '.join(self.engines) or '(none)'}: "
+                                  f"expected one or more of {', '.join(ENGINES)}")
         for name, low in (("seconds", 0.0), ("translation_tol", 0.0), ("rotation_tol_deg", 0.0),
                           ("rest_speed", 0.0), ("log_every", 0.0)):
             value = getattr(self, name)
-            if not (np.isfinite(value) and value > low):
-                raise InputError(None, f"validate {name} = {value}: expected a finite number > {low:g}")
-        if not (np.isfinite(self.pybullet_margin) and self.pybullet_margin >= 0):
-            raise InputError(None, f"validate pybullet_margin = {self.pybullet_margin}: expected "
-                                   "a finite number >= 0 (metres)")
+            if not (_is_real(value) and value > low):
+                raise InputError(None, f"ValidateOptions.{name} = {value}: expected a finite "
+                                       f"number > {low:g}")
+        if not (_is_real(self.pybullet_margin) and self.pybullet_margin >= 0):
+            raise InputError(None, f"ValidateOptions.pybullet_margin = {self.pybullet_margin}: "
+                                   "expected a finite number >= 0 (metres)")
+        for name in ("preview", "rerun_collision"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(None, f"ValidateOptions.{name} = {getattr(self, name)!r}: "
+                                       "expected True or False")
         if self.rerun is not None and Path(self.rerun).suffix != ".rrd":
             raise InputError(Path(self.rerun), "a Rerun recording must be named *.rrd (refusing "
                                                "to write a recording over another kind of file)")
+
+
+def _is_real(value: object) -> bool:
+    """A finite real number (not a bool)."""
+    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
+            and math.isfinite(float(value)))
 
 
 DEFAULT_OPTIONS = ValidateOptions()
