@@ -86,8 +86,8 @@ def test_generator_options_reject(field: str, value: object) -> None:
 
 
 @pytest.mark.parametrize(("field", "value"), [
-    ("detector", ""), ("segmenter", ""), ("prompt", "mug"), ("box_threshold", 1.5),
-    ("box_threshold", -0.1), ("text_threshold", math.nan), ("merge_iou", 2.0),
+    ("detector", ""), ("segmenter", ""), ("prompt", "mug"), ("box_threshold", math.inf),
+    ("box_threshold", -0.1), ("text_threshold", math.nan), ("merge_iou", -0.5),
     ("box_margin", math.inf), ("min_area_px", -1), ("max_objects", 0), ("device", ""),
 ])
 def test_segment_model_options_reject(field: str, value: object) -> None:

@@ -269,12 +269,12 @@ class SegmentModelOptions:
     prompt: tuple[str, ...] = ()
     """Object names to look for (``("mug", "plate")``); Florence-2 needs none."""
     box_threshold: float = 0.2
-    """Minimum detection score, in [0, 1]."""
+    """Minimum detection score (>= 0; above 1 nothing passes)."""
     text_threshold: float = 0.25
-    """GroundingDINO: minimum score of the text tokens that name a box, in [0, 1]."""
+    """GroundingDINO: minimum score of the text tokens that name a box (>= 0)."""
     merge_iou: float = 0.6
     """Detections whose masks overlap more than this (IoU, or the smaller mask's covered
-    fraction) are one object; in [0, 1]."""
+    fraction) are one object (>= 0; above 1 nothing is merged)."""
     box_margin: float = 0.1
     """Mask pixels farther outside their prompting box than this fraction of the box's size
     are dropped (a box-prompted mask that bleeds into the table or a neighbour); negative
@@ -292,9 +292,10 @@ class SegmentModelOptions:
         _check_text(owner, "segmenter", self.segmenter, "SAM weights (a folder or Hugging Face id)")
         if not isinstance(self.prompt, tuple) or not all(isinstance(p, str) for p in self.prompt):
             raise _reject(owner, "prompt", self.prompt, "a tuple of object names")
-        _check_real(owner, "box_threshold", self.box_threshold, 0.0, 1.0)
-        _check_real(owner, "text_threshold", self.text_threshold, 0.0, 1.0)
-        _check_real(owner, "merge_iou", self.merge_iou, 0.0, 1.0)
+        # Scores and overlaps lie in [0, 1]: a threshold above 1 admits (merges) nothing.
+        _check_real(owner, "box_threshold", self.box_threshold, 0.0)
+        _check_real(owner, "text_threshold", self.text_threshold, 0.0)
+        _check_real(owner, "merge_iou", self.merge_iou, 0.0)
         _check_real(owner, "box_margin", self.box_margin, -math.inf)
         _check_int(owner, "min_area_px", self.min_area_px, 0)
         _check_int(owner, "max_objects", self.max_objects, 1)
