@@ -269,7 +269,7 @@ def test_snap_comes_down_on_whatever_is_under_it_first() -> None:
     for obstacles, floor in (((), 0.0), (("low",), 0.01)):
         bodies = {o.name: _Body(shapes[o.name], o.world_from_object.copy(), o.world_from_object.copy())
                   for o in (top, low)}
-        _snap("top", [PLANE], bodies, shapes, up, 0.0, None, list(obstacles))
+        _snap(bodies["top"], [PLANE], bodies, up, 0.0, list(obstacles))
         assert bodies["top"].pose0[2, 3] == pytest.approx(floor, abs=1e-4)
         assert np.allclose(bodies["top"].pose0[:2, 3], 0.0)
 

@@ -110,9 +110,11 @@ def test_both_directions_fold_into_contact() -> None:
 def test_merge_overrides_geometry_and_reports() -> None:
     geo = (Relation("a", "b"), Relation(PLANE, "a"))
     user = (Relation("b", "a", "support", "stack", "user"),)
-    merged, msgs = merge_relations(geo, user)
+    merged, overrides = merge_relations(geo, user)
     assert set(merged) == {Relation(PLANE, "a"), user[0]}
-    assert len(msgs) == 1 and "overrides" in msgs[0] and "a -> b" in msgs[0]
+    assert len(overrides) == 1 and overrides[0].relation == user[0] and overrides[0].replaced == geo[0]
+    msg = overrides[0].message
+    assert msg == "user relation b -> a (support/stack) overrides geometric a -> b (support/stack)"
     same, none = merge_relations(geo, (Relation("a", "b", source="vlm"),))
     assert none == [] and Relation("a", "b", source="vlm") in same
 

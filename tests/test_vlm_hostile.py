@@ -508,10 +508,12 @@ def test_credentials_in_the_url(scene: Scene, monkeypatch: pytest.MonkeyPatch) -
 def test_correction_record_has_the_redacted_url(scene: Scene, monkeypatch: pytest.MonkeyPatch) -> None:
     from cast_sim.correct import correct
     from cast_sim.correct.options import CorrectOptions
+    from cast_sim.correct.report import Corrected, CorrectionReport
 
     # The pose optimiser and the graph merge are not under test: stand-ins keep this fast.
+    report = CorrectionReport((), {}, (), 0, 0.0, (), {})
     optimize = types.ModuleType("cast_sim.correct.optimize")
-    optimize.correct = lambda scene, options, progress=None: scene  # type: ignore[attr-defined]
+    optimize.correct_poses = lambda scene, options, progress=None: Corrected(scene, report)  # type: ignore[attr-defined]
     relations = types.ModuleType("cast_sim.correct.relations")
     relations.merge_relations = lambda found, user: ((*found, *user), [])  # type: ignore[attr-defined]
     monkeypatch.setitem(sys.modules, "cast_sim.correct.optimize", optimize)

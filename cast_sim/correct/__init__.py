@@ -20,6 +20,7 @@ from cast_sim.scene import Scene
 
 __all__ = [
     "CorrectOptions",
+    "CorrectionReport",
     "RelationOptions",
     "correct",
     "fold_directions",
@@ -41,6 +42,7 @@ _LAZY = {
     "load_relations": "cast_sim.correct.relations",
     "merge_relations": "cast_sim.correct.relations",
     "format_table": "cast_sim.correct.report",
+    "CorrectionReport": "cast_sim.correct.report",
 }
 
 if TYPE_CHECKING:
@@ -57,37 +59,36 @@ log = logging.getLogger(__name__)
 
 
 def correct(scene: Scene, options: CorrectOptions = CorrectOptions(), progress: Progress | None = None) -> Scene:
-    """Correct the poses of ``scene`` (see :func:`cast_sim.correct.optimize.correct`).
+    """Correct the poses of ``scene`` (see :func:`cast_sim.correct.optimize.correct_poses`).
 
     When ``options.vlm`` is set, the VLM relations (source ``vlm``) are computed first and
     placed in the scene under any user relations; the optimiser then overlays them on the
     geometric graph. Endpoint failures and every VLM relation that overrides a geometric
     one are recorded as scene warnings.
     """
-    from cast_sim.correct.optimize import correct as _correct_poses
+    from cast_sim.correct.optimize import correct_poses
     from cast_sim.correct.relations import merge_relations
 
     vlm = options.vlm
     base = replace(options, vlm=None)
     if vlm is None:
-        return _correct_poses(scene, base, progress)
-    from cast_sim.backends.vlm import vlm_relations
+        return correct_poses(scene, base, progress).scene
+    from cast_sim.backends.vlm import redact_url, vlm_relations
+    from cast_sim.correct.report import VlmRecord
 
     if progress is not None:
         progress(0.0, f"asking {vlm.model} for the relation graph ({vlm.samples} samples)")  # type: ignore[attr-defined]
     found, warnings = vlm_relations(scene, vlm)  # type: ignore[arg-type]
     user = [r for r in scene.relations if r.source not in ("geometry", "vlm")]
     relations, _ = merge_relations(found, user)  # user relations win over the VLM's
-    out = _correct_poses(replace(scene, relations=relations), base, progress)
+    corrected = correct_poses(replace(scene, relations=relations), base, progress)
+    out = corrected.scene
     for w in warnings:
         out = out.with_warning(w)
-    for m in (out.correction or {}).get("messages", []):
-        if m.startswith("vlm relation"):
-            log.warning("correct: %s", m)
-            out = out.with_warning(m)
-    from cast_sim.backends.vlm import redact_url
-
-    correction = dict(out.correction or {})
-    correction["vlm"] = {"url": redact_url(vlm.url), "model": vlm.model,  # type: ignore[attr-defined]
-                         "samples": vlm.samples, "relations": len(found)}  # type: ignore[attr-defined]
-    return replace(out, correction=correction)
+    for o in corrected.overrides:
+        if o.relation.source == "vlm":
+            log.warning("correct: %s", o.message)
+            out = out.with_warning(o.message)
+    record = VlmRecord(url=redact_url(vlm.url), model=vlm.model,  # type: ignore[attr-defined]
+                       samples=vlm.samples, relations=len(found))  # type: ignore[attr-defined]
+    return replace(out, correction=replace(corrected.report, vlm=record).to_json())

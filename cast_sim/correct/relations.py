@@ -396,24 +396,42 @@ def load_relations(path: Path, scene: Scene) -> tuple[Relation, ...]:
     return fold_directions(out)
 
 
+@dataclass(frozen=True)
+class Override:
+    """A stated relation (the user's, the VLM's) replacing a different one of the same pair.
+
+    Attributes:
+        relation: The stated relation, which is kept.
+        replaced: The relation it replaces.
+    """
+
+    relation: Relation
+    replaced: Relation
+
+    @property
+    def message(self) -> str:
+        """The override in words (the correction report's ``messages``)."""
+        return f"{self.relation.source} relation {_describe(self.relation)} overrides geometric {_describe(self.replaced)}"
+
+
 def merge_relations(
     geometric: Iterable[Relation], other: Iterable[Relation]
-) -> tuple[tuple[Relation, ...], list[str]]:
+) -> tuple[tuple[Relation, ...], list[Override]]:
     """Overlay ``other`` (user or VLM relations) on the geometric ones.
 
     For every pair ``other`` mentions, its relation replaces the geometric one;
     each disagreement is reported.
 
     Returns:
-        ``(relations, messages)``: the merged relations (one per pair) and one
-        message per conflict.
+        ``(relations, overrides)``: the merged relations (one per pair) and one
+        :class:`Override` per conflict.
     """
     other = fold_directions(other)
-    overridden = {frozenset((r.parent, r.child)): r for r in other}
-    messages: list[str] = []
+    stated = {frozenset((r.parent, r.child)): r for r in other}
+    overrides: list[Override] = []
     kept: list[Relation] = []
     for g in geometric:
-        o = overridden.get(frozenset((g.parent, g.child)))
+        o = stated.get(frozenset((g.parent, g.child)))
         if o is None:
             kept.append(g)
             continue
@@ -421,12 +439,34 @@ def merge_relations(
             o.kind == "contact" or (o.parent, o.child) == (g.parent, g.child)
         )
         if not same:
-            messages.append(
-                f"{o.source} relation {_describe(o)} overrides geometric {_describe(g)}"
-            )
-    return fold_directions([*kept, *other]), messages
+            overrides.append(Override(o, g))
+    return fold_directions([*kept, *other]), overrides
 
 
 def _describe(r: Relation) -> str:
     arrow = "<->" if r.kind == "contact" else "->"
     return f"{r.parent} {arrow} {r.child} ({r.kind}/{r.detail})"
+
+
+def relation_distances(
+    rel: Relation, shapes: dict[str, ObjectShape], poses: dict[str, np.ndarray], scene: Scene
+) -> tuple[float, float]:
+    """``(penetration, gap)`` of a related pair in metres (each >= 0, at most one > 0).
+
+    Penetration is the deepest point (surface sample or edge point) of either object
+    inside the other; the gap is the smallest distance between the surfaces' samples
+    when they do not touch.
+    """
+    child = world_points(shapes[rel.child], poses[rel.child])
+    if rel.parent == PLANE:
+        d = child @ plane_normal(scene) - float(scene.support_plane.offset)
+        lowest = float(d.min())
+    else:
+        depth, _ = penetration(shapes[rel.parent], poses[rel.parent], shapes[rel.child], poses[rel.child])
+        if depth > 0.0:
+            return depth, 0.0
+        d_pc, _ = pair_distances(shapes[rel.parent], poses[rel.parent], child)
+        parent = world_points(shapes[rel.parent], poses[rel.parent])
+        d_cp, _ = pair_distances(shapes[rel.child], poses[rel.child], parent)
+        lowest = float(min(d_pc.min(), d_cp.min()))
+    return max(0.0, -lowest), max(0.0, lowest)
