@@ -12,7 +12,7 @@ simulators use as well as on the visual mesh.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -25,12 +25,31 @@ from cast_sim.scene import SceneObject
 Distance = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """World points (N x 3) -> (signed distance to the supports, negative inside; unit gradient)."""
 
+# ----------------------------------------------------------------------------- tuned constants
+
 TOUCH = 2e-5
 """Distance (m) within which a vertex counts as on the support."""
 
 BAND = 0.005
-"""Height (m, plus four times the largest shift) above an object's lowest point within which
-its vertices may be reshaped."""
+"""Height (m, plus ``BAND_SHIFTS`` times the largest shift) above an object's lowest point
+within which its vertices may be reshaped."""
+
+BAND_SHIFTS = 4.0
+"""See ``BAND``."""
+
+BASE_REACH = 1.5
+"""A base standing off its supports by ``gap`` comes down with its vertices within
+``BASE_REACH * gap`` of them (the lowest, within half the gap above the lowest)."""
+
+ONTO_STEPS = 3
+"""Newton steps moving a vertex along the normal onto the supports' surface."""
+
+MIN_UP_GRADIENT = 0.3
+"""Floor of the supports' gradient component along the normal in a Newton step: a steep face
+(a bowl's wall) cannot send a vertex far."""
+
+MIN_PART_VOLUME = 1e-12
+"""A reshaped convex part of less volume (m^3) is flattened away and dropped."""
 
 
 def _onto(world: np.ndarray, distance: Distance, up: np.ndarray, moving: np.ndarray) -> np.ndarray:
@@ -41,11 +60,11 @@ def _onto(world: np.ndarray, distance: Distance, up: np.ndarray, moving: np.ndar
     """
     out = world.copy()
     idx = np.flatnonzero(moving)
-    for _ in range(3):
+    for _ in range(ONTO_STEPS):
         if not len(idx):
             break
         d, g = distance(out[idx])
-        step = -d / np.maximum(g @ up, 0.3)
+        step = -d / np.maximum(g @ up, MIN_UP_GRADIENT)
         out[idx] += step[:, None] * up
         idx = idx[np.abs(d) > TOUCH]
     return out
@@ -79,31 +98,8 @@ def conform_underside(obj: SceneObject, world_from_object: np.ndarray, distance:
     r, t = world_from_object[:3, :3], world_from_object[:3, 3]
     geoms = [obj.mesh, *obj.collision]
     worlds = [np.asarray(g.vertices) @ r.T + t for g in geoms]
-    # Only what is near the bottom can rest on the supports: the distance of the rest (most of
-    # a visual mesh's vertices) is not computed. A side sunk into a support higher up is not
-    # the underside's; the pose's snap clears it.
-    bottom = min(float((w @ up).min()) for w in worlds)
-    dists = []
-    for w in worlds:
-        d = np.full(len(w), np.inf)
-        low = w @ up < bottom + BAND + 4.0 * max_shift
-        if low.any():
-            d[low] = distance(w[low])[0]
-        dists.append(d)
-    moving = []
-    # The visual mesh and the convex parts (together) each on their own: a bowl's parts may
-    # stand off the table where its visual mesh rests on it.
-    for group in ([0], list(range(1, len(geoms)))):
-        if not group:
-            continue
-        lowest = min(float(dists[i].min()) for i in group)
-        for i in group:
-            if lowest < -TOUCH:
-                moving.append(dists[i] < 0)
-            elif lowest > TOUCH and extend:
-                moving.append(dists[i] < 1.5 * lowest)
-            else:
-                moving.append(np.zeros(len(worlds[i]), bool))
+    dists = _low_distances(worlds, distance, up, max_shift)
+    moving = _moving(worlds, dists, extend)
     if not any(m.any() for m in moving):
         return None
     moved = [_onto(w, distance, up, m) if m.any() else w for w, m in zip(worlds, moving)]
@@ -127,20 +123,67 @@ def conform_underside(obj: SceneObject, world_from_object: np.ndarray, distance:
     flipped = np.einsum("ij,ij->i", mesh.face_normals, obj.mesh.face_normals) < 0.0
     if flipped.any() or (obj.mesh.is_volume and not mesh.is_volume):
         return None
-    parts = []
-    for part, verts, m in zip(obj.collision, local[1:], moving[1:]):
+    parts = _reshaped_parts(obj.collision, local[1:], moving[1:])
+    if obj.collision and not parts:
+        return None
+    return replace(obj, mesh=mesh, collision=tuple(parts)), signed
+
+
+def _low_distances(worlds: list[np.ndarray], distance: Distance, up: np.ndarray, max_shift: float) -> list[np.ndarray]:
+    """Distance to the supports of each geometry's vertices near the bottom (inf elsewhere).
+
+    Only what is near the bottom can rest on the supports: the distance of the rest (most of
+    a visual mesh's vertices) is not computed. A side sunk into a support higher up is not
+    the underside's; the pose's snap clears it.
+    """
+    bottom = min(float((w @ up).min()) for w in worlds)
+    dists = []
+    for w in worlds:
+        d = np.full(len(w), np.inf)
+        low = w @ up < bottom + BAND + BAND_SHIFTS * max_shift
+        if low.any():
+            d[low] = distance(w[low])[0]
+        dists.append(d)
+    return dists
+
+
+def _moving(worlds: list[np.ndarray], dists: list[np.ndarray], extend: bool) -> list[np.ndarray]:
+    """Which vertices of each geometry (visual mesh first) move onto the supports.
+
+    The visual mesh and the convex parts (together) each on their own: a bowl's parts may
+    stand off the table where its visual mesh rests on it. Inside the supports, every vertex
+    inside rises; standing off them (and ``extend``), the base comes down.
+    """
+    moving = []
+    for group in ([0], list(range(1, len(worlds)))):
+        if not group:
+            continue
+        lowest = min(float(dists[i].min()) for i in group)
+        for i in group:
+            if lowest < -TOUCH:
+                moving.append(dists[i] < 0)
+            elif lowest > TOUCH and extend:
+                moving.append(dists[i] < BASE_REACH * lowest)
+            else:
+                moving.append(np.zeros(len(worlds[i]), bool))
+    return moving
+
+
+def _reshaped_parts(parts: Sequence[trimesh.Trimesh], local: list[np.ndarray],
+                    moving: list[np.ndarray]) -> list[trimesh.Trimesh]:
+    """The convex parts over their moved vertices (object frame); parts flattened away are dropped."""
+    out = []
+    for part, verts, m in zip(parts, local, moving):
         if not m.any():
-            parts.append(part)
+            out.append(part)
             continue
         try:
             p = trimesh.convex.convex_hull(verts)
         except QhullError:
             continue  # flattened onto the support entirely: nothing of it is left above
-        if p.is_volume and p.volume > 1e-12:
-            parts.append(p)
-    if obj.collision and not parts:
-        return None
-    return replace(obj, mesh=mesh, collision=tuple(parts)), signed
+        if p.is_volume and p.volume > MIN_PART_VOLUME:
+            out.append(p)
+    return out
 
 
 def _over(com: np.ndarray, contact: np.ndarray, up: np.ndarray) -> bool:

@@ -176,7 +176,7 @@ def correct_poses(scene: Scene, options: CorrectOptions = CorrectOptions(),
     torch.manual_seed(options.seed)
     threads = torch.get_num_threads()
     # The tensors here are tiny (a few hundred points): intra-op threads only add
-    # synchronisation, which costs 10-30x on a loaded 2-core machine.
+    # synchronisation, which costs far more than the work on a loaded machine.
     torch.set_num_threads(1)
     try:
         return _correct_poses(scene, options, progress, t_start)
@@ -393,8 +393,8 @@ class _Adam:
 
     The second moment is shared by each 3-vector (a rotation, a translation), so a step
     follows the gradient's direction: per-coordinate Adam steps every coordinate by about
-    the learning rate whatever its share of the gradient, and two boxes pushed apart along
-    x also slid 2.7 mm along y on the sampling's slight asymmetry.
+    the learning rate whatever its share of the gradient, so two boxes pushed apart along
+    x would also slide along y on the sampling's slight asymmetry.
 
     ``torch.optim.Adam`` would not do this, and its first construction imports
     ``torch._dynamo``, which costs seconds (more than the whole correction) on a loaded machine.

@@ -27,6 +27,19 @@ from cast_sim.scene import PLANE, RELATION_DETAILS, RELATION_KINDS, Relation, Sc
 
 log = logging.getLogger(__name__)
 
+# ----------------------------------------------------------------------------- tuned constants
+
+SAME_HEIGHT = 1e-3
+"""Two objects each holding the other whose lowest points differ by less than this (m) stand
+at the same height: the clearer of their contact normals decides which is the parent."""
+
+HELD_PLANE_DIVISOR = 4.0
+"""An object a stack or container already holds from below rests on the plane too only when
+it comes within ``contact_tol`` / this of it."""
+
+BELOW_TOL = 1e-6
+"""A surface whose top is no more than this (m) above an object's lowest point is under it."""
+
 
 def plane_normal(scene: Scene) -> np.ndarray:
     """The support plane's unit normal (up)."""
@@ -202,80 +215,127 @@ def infer_relations(scene: Scene, options: RelationOptions = RelationOptions()) 
     return infer_relations_from_shapes(scene, shapes, options)[0]
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """The objects where their relations are inferred.
+
+    Attributes:
+        shapes: Shape per object.
+        poses: world_from_object per object.
+        pts: World sample points per object.
+        up: The support plane's unit normal.
+        tilted: Whether the object's nearest resting facet is tilted more than ``lean_tilt_deg``.
+        bottom: Height of the object's lowest point along ``up``.
+    """
+
+    shapes: dict[str, ObjectShape]
+    poses: dict[str, np.ndarray]
+    pts: dict[str, np.ndarray]
+    up: np.ndarray
+    tilted: dict[str, bool]
+    bottom: dict[str, float]
+
+
 def infer_relations_from_shapes(
     scene: Scene, shapes: dict[str, ObjectShape], options: RelationOptions
 ) -> tuple[tuple[Relation, ...], list[str]]:
-    """:func:`infer_relations` over prebuilt shapes; also returns warnings."""
+    """:func:`infer_relations` over prebuilt shapes; also returns warnings.
+
+    ``options.samples_per_object`` and ``options.seed`` are not read: the shapes are built.
+    """
     up = plane_normal(scene)
     offset = float(scene.support_plane.offset)
     poses = {o.name: o.world_from_object for o in scene.objects}
     pts = {n: world_points(s, poses[n]) for n, s in shapes.items()}
-    cos_stack = np.cos(np.radians(options.stack_angle_deg))
     tilted = {n: resting_facet(s, poses[n], up).tilt_deg > options.lean_tilt_deg for n, s in shapes.items()}
+    layout = _Layout(shapes, poses, pts, up, tilted, {n: float((p @ up).min()) for n, p in pts.items()})
     names = scene.names
-    bottom = {n: float((p @ up).min()) for n, p in pts.items()}
     rels: list[Relation] = []
     for ia, a in enumerate(names):
         for b in names[ia + 1 :]:
-            lo = np.maximum(pts[a].min(0), pts[b].min(0))
-            hi = np.minimum(pts[a].max(0), pts[b].max(0))
-            if np.any(lo - hi > options.contact_tol):
-                continue  # bounding boxes too far apart to touch
-            d_ab, g_ab = pair_distances(shapes[a], poses[a], pts[b])
-            d_ba, g_ba = pair_distances(shapes[b], poses[b], pts[a])
-            nearest = float(min(d_ab.min(), d_ba.min()))
-            if nearest > options.contact_tol:
-                continue
-            in_a = _fraction_inside_hull(shapes[a], poses[a], pts[b])
-            in_b = _fraction_inside_hull(shapes[b], poses[b], pts[a])
-            if in_a >= options.contained_fraction and in_a >= in_b:
-                rels.append(Relation(a, b, "support", "contained"))
-                continue
-            if in_b >= options.contained_fraction:
-                rels.append(Relation(b, a, "support", "contained"))
-                continue
-            # Which of the two tops the other rests on, from each side's surface under the other:
-            # a parent's outward normal faces up where its child touches it. Each side alone can
-            # be fooled: with a mug reconstructed 5 mm into its plate, the mug's normals at the
-            # plate's points were a mix of sideways, down (its bottom) and up (its inner floor),
-            # while the plate's normals under the mug pointed straight up.
-            a_up = _contact_up(g_ab, d_ab, up, options.contact_tol)  # a's surface where b touches it
-            b_up = _contact_up(g_ba, d_ba, up, options.contact_tol)
-            a_holds = a_up >= cos_stack or b_up <= -cos_stack
-            b_holds = b_up >= cos_stack or a_up <= -cos_stack
-            if a_holds and b_holds:
-                # Contradictory, as when one sank deep into the other (points nearer the far
-                # side): a parent stands lower than what it holds; else the clearer side decides.
-                lower = bottom[b] - bottom[a] if abs(bottom[b] - bottom[a]) > 1e-3 else a_up - b_up
-                a_holds, b_holds = lower >= 0.0, lower < 0.0
-            if a_holds:
-                rels.append(Relation(a, b, "support", "stack"))
-            elif b_holds:
-                rels.append(Relation(b, a, "support", "stack"))
-            elif tilted[b] and not tilted[a]:
-                rels.append(Relation(a, b, "support", "lean"))
-            elif tilted[a] and not tilted[b]:
-                rels.append(Relation(b, a, "support", "lean"))
-            elif nearest <= options.touch_tol:
-                rels.append(Relation(a, b, "contact", "edge"))
-
+            rel = _pair_relation(layout, a, b, options)
+            if rel is not None:
+                rels.append(rel)
     heights = {n: float((p @ up).min() - offset) for n, p in pts.items()}
+    rels += _plane_supports(names, rels, heights, options)
+    below, warnings = _supports_below(names, rels, layout, heights, options)
+    return fold_directions([*rels, *below]), warnings
+
+
+def _pair_relation(layout: _Layout, a: str, b: str, options: RelationOptions) -> Relation | None:
+    """The relation of two objects from their geometry (None: they do not touch)."""
+    shapes, poses, pts, up = layout.shapes, layout.poses, layout.pts, layout.up
+    lo = np.maximum(pts[a].min(0), pts[b].min(0))
+    hi = np.minimum(pts[a].max(0), pts[b].max(0))
+    if np.any(lo - hi > options.contact_tol):
+        return None  # bounding boxes too far apart to touch
+    d_ab, g_ab = pair_distances(shapes[a], poses[a], pts[b])
+    d_ba, g_ba = pair_distances(shapes[b], poses[b], pts[a])
+    nearest = float(min(d_ab.min(), d_ba.min()))
+    if nearest > options.contact_tol:
+        return None
+    in_a = _fraction_inside_hull(shapes[a], poses[a], pts[b])
+    in_b = _fraction_inside_hull(shapes[b], poses[b], pts[a])
+    if in_a >= options.contained_fraction and in_a >= in_b:
+        return Relation(a, b, "support", "contained")
+    if in_b >= options.contained_fraction:
+        return Relation(b, a, "support", "contained")
+    # Which of the two tops the other rests on, from each side's surface under the other:
+    # a parent's outward normal faces up where its child touches it. Each side alone can be
+    # fooled: where one object sank into the other, its normals at the other's points mix
+    # sideways, down (its bottom) and up (an inner floor), while the other's normals under
+    # it point up.
+    cos_stack = np.cos(np.radians(options.stack_angle_deg))
+    a_up = _contact_up(g_ab, d_ab, up, options.contact_tol)  # a's surface where b touches it
+    b_up = _contact_up(g_ba, d_ba, up, options.contact_tol)
+    a_holds = a_up >= cos_stack or b_up <= -cos_stack
+    b_holds = b_up >= cos_stack or a_up <= -cos_stack
+    if a_holds and b_holds:
+        # Contradictory, as when one sank deep into the other (points nearer the far
+        # side): a parent stands lower than what it holds; else the clearer side decides.
+        rise = layout.bottom[b] - layout.bottom[a]
+        lower = rise if abs(rise) > SAME_HEIGHT else a_up - b_up
+        a_holds, b_holds = lower >= 0.0, lower < 0.0
+    if a_holds:
+        return Relation(a, b, "support", "stack")
+    if b_holds:
+        return Relation(b, a, "support", "stack")
+    if layout.tilted[b] and not layout.tilted[a]:
+        return Relation(a, b, "support", "lean")
+    if layout.tilted[a] and not layout.tilted[b]:
+        return Relation(b, a, "support", "lean")
+    if nearest <= options.touch_tol:
+        return Relation(a, b, "contact", "edge")
+    return None
+
+
+def _plane_supports(names: Sequence[str], rels: Sequence[Relation], heights: dict[str, float],
+                    options: RelationOptions) -> list[Relation]:
+    """The plane's support of each object whose lowest point is near it."""
     held = {r.child for r in rels if r.kind == "support" and r.detail in ("stack", "contained")}
+    out: list[Relation] = []
     for n in names:
         # Something already holding it from below makes a near plane a coincidence
         # (a mug on a plate is within contact_tol of the table) unless it really touches.
-        tol = options.contact_tol / 4.0 if n in held else options.contact_tol
+        tol = options.contact_tol / HELD_PLANE_DIVISOR if n in held else options.contact_tol
         if heights[n] < tol:
-            rels.append(Relation(PLANE, n, "support", "stack"))
+            out.append(Relation(PLANE, n, "support", "stack"))
+    return out
 
+
+def _supports_below(names: Sequence[str], rels: Sequence[Relation], layout: _Layout, heights: dict[str, float],
+                    options: RelationOptions) -> tuple[list[Relation], list[str]]:
+    """A support for each object nothing supports: the nearest surface under it within
+    ``max_support_gap``; the others are left unsupported, with a warning."""
+    out: list[Relation] = []
     warnings: list[str] = []
     supported = {r.child for r in rels if r.kind == "support"}
     for n in names:
         if n in supported:
             continue
-        parent, gap = _nearest_below(n, names, pts, up, heights[n])
+        parent, gap = _nearest_below(n, names, layout.pts, layout.up, heights[n])
         if gap <= options.max_support_gap:
-            rels.append(Relation(parent, n, "support", "stack"))
+            out.append(Relation(parent, n, "support", "stack"))
         else:
             msg = (
                 f"correct: {n} has nothing below it within {options.max_support_gap * 1000:.0f} mm "
@@ -283,7 +343,7 @@ def infer_relations_from_shapes(
             )
             log.warning(msg)
             warnings.append(msg)
-    return fold_directions(rels), warnings
+    return out, warnings
 
 
 def _contact_up(normals: np.ndarray, d: np.ndarray, up: np.ndarray, tol: float) -> float:
@@ -312,7 +372,7 @@ def _nearest_below(
         if np.any(p.min(0)[:2] > hi[:2]) or np.any(p.max(0)[:2] < lo[:2]):
             continue
         top = float((p @ up).max())
-        if top <= bottom + 1e-6 and bottom - top < gap:
+        if top <= bottom + BELOW_TOL and bottom - top < gap:
             best, gap = other, bottom - top
     return best, gap
 

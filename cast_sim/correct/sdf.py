@@ -27,11 +27,26 @@ import trimesh
 
 from cast_sim.scene import SceneObject
 
+# ----------------------------------------------------------------------------- tuned constants
+
 _ON_SURFACE = 1e-7
 """Below this distance (m) the query is on the surface and the face normal is the gradient."""
 
 EDGE_SPACING = 0.002
 """Spacing (m) of the points laid along the collision parts' edges (see ``ObjectShape.edge_points``)."""
+
+SHARP_EDGE_DEG = 1.0
+"""Edges between faces meeting at less than this angle (the triangles of one hull face) are
+no edges of the solid: no edge points are laid along them."""
+
+OCCUPANCY_RAYS = 3
+"""Rays of the parity vote telling inside from outside a non-convex mesh (odd: no ties)."""
+
+BURIED_TOL = 1e-5
+"""A surface sample of one part deeper than this (m) inside another is not on the union's surface."""
+
+PART_BOX_PAD = 1e-9
+"""Padding (m) of each convex part's bounding box in the inside test."""
 
 
 class MeshSDF:
@@ -73,8 +88,8 @@ class MeshSDF:
             self._part_faces = list(zip(np.concatenate([[0], np.cumsum(counts)[:-1]]), np.cumsum(counts)))
             # Outside a part's bounding box a point is outside the part: only the parts
             # whose box holds it are tested (a bowl has 64 parts of up to 124 faces).
-            self._part_lo = np.array([p.vertices.min(0) for p in parts]) - 1e-9
-            self._part_hi = np.array([p.vertices.max(0) for p in parts]) + 1e-9
+            self._part_lo = np.array([p.vertices.min(0) for p in parts]) - PART_BOX_PAD
+            self._part_hi = np.array([p.vertices.max(0) for p in parts]) + PART_BOX_PAD
             self._lo, self._hi = self._part_lo.min(0), self._part_hi.max(0)
 
     def ray_distance(self, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
@@ -107,7 +122,7 @@ class MeshSDF:
                 inside = np.zeros(len(p), dtype=bool)
             else:
                 # Odd ray counts make the parity vote robust to rays grazing edges.
-                inside = scene.compute_occupancy(p32, nsamples=3).numpy() > 0.5
+                inside = scene.compute_occupancy(p32, nsamples=OCCUPANCY_RAYS).numpy() > 0.5
             sign = np.where(inside, -1.0, 1.0)
             d = sign * dist
             g = np.where(
@@ -236,7 +251,7 @@ def object_shape(obj: SceneObject, samples: int, seed: int = 0) -> ObjectShape:
     if len(parts) > 1:
         # Points of one part buried inside another are not on the union's surface.
         d, _ = sdf.query(surface)
-        keep = d > -1e-5
+        keep = d > -BURIED_TOL
         surface, normals = surface[keep], normals[keep]
     hull = trimesh.util.concatenate(parts).convex_hull if len(parts) > 1 else parts[0].convex_hull
     points = np.concatenate([surface, np.asarray(hull.vertices)])
@@ -262,7 +277,7 @@ def _edge_points(mesh: trimesh.Trimesh, spacing: float) -> np.ndarray:
     """The vertices of ``mesh`` and points at most ``spacing`` apart along its sharp edges."""
     v = np.asarray(mesh.vertices, dtype=float)
     # Edges between coplanar triangles of a hull face are no edges of the solid.
-    e = mesh.face_adjacency_edges[mesh.face_adjacency_angles > np.radians(1.0)]
+    e = mesh.face_adjacency_edges[mesh.face_adjacency_angles > np.radians(SHARP_EDGE_DEG)]
     a, b = v[e[:, 0]], v[e[:, 1]]
     pieces = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(int), 1)
     inner = pieces - 1  # points strictly between the two ends of each edge
