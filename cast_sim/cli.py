@@ -697,6 +697,7 @@ def correct_cmd(
 ) -> None:
     """Re-run the pose correction on an existing scene folder (re-exports its formats)."""
     from cast_sim.correct import CorrectOptions, correct
+    from cast_sim.correct.report import CorrectionReport
     from cast_sim.export import ExportOptions, export
     from cast_sim.scene import load
 
@@ -724,10 +725,10 @@ def correct_cmd(
     rows = Table(title="correction", title_justify="left")
     for col in ("parent", "child", "kind", "penetration before mm", "after mm", "gap before mm", "after mm"):
         rows.add_column(col)
-    for r in result.scene.correction.get("relations", []):
-        rows.add_row(safe(r.get("parent", "")), safe(r.get("child", "")), safe(r.get("kind", "")),
-                     *(f"{r.get(k, 0.0):.2f}" for k in ("penetration_mm_before", "penetration_mm_after",
-                                                        "gap_mm_before", "gap_mm_after")))
+    for r in CorrectionReport.from_json(result.scene.correction).relations:
+        rows.add_row(safe(r.parent), safe(r.child), safe(r.kind),
+                     *(f"{v:.2f}" for v in (r.penetration_mm_before, r.penetration_mm_after,
+                                            r.gap_mm_before, r.gap_mm_after)))
     out_console.print(rows)
 
 
