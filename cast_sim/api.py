@@ -14,18 +14,13 @@ import importlib
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
 from cast_sim.outdir import claim_output
+from cast_sim.progress import Progress, or_silent
 from cast_sim.scene import Scene
-
-Progress = Callable[[str], None]
-
-
-def _noop(_msg: str) -> None:
-    pass
 
 
 def reconstruct_photo(
@@ -144,7 +139,7 @@ def build_scene_folder(
     """
     from cast_sim.export import FORMATS, ExportOptions, export
 
-    say = progress or _noop
+    say = or_silent(progress)
     tmp = Path(folder)
     export_options = export_options or ExportOptions()
     formats = tuple(formats or FORMATS)
@@ -216,7 +211,7 @@ def _collision_and_correction(
         say("correcting poses")
         # The correction reports (fraction, message); the pipeline shows the message.
         scene = correct_stage(
-            scene, correct_options or CorrectOptions(), progress=lambda _f, msg: say(msg)
+            scene, correct_options or CorrectOptions(), progress=say
         )
     return scene, t_collision
 

@@ -796,7 +796,7 @@ def correct_cmd(
     )
     scene = replace(scene, relations=tuple(r for r in scene.relations if r.source == "user"))
     scene = correct(scene, CorrectOptions(seed=seed, relations_file=relations),
-                    progress=lambda _f, msg: progress(msg))
+                    progress=progress)
     formats = tuple(f for f, key in (("mjcf", "mjcf"), ("urdf", "urdf"), ("usd", "usd")) if key in scene.files) or None
     # The folder is rebuilt from a copy of itself, so replacing it loses nothing: it needs no
     # marker (folders from older versions), only the protected-folder rules.

@@ -14,6 +14,15 @@ Progress = Callable[[str], None]
 """Called with one line as each step starts."""
 
 
+def _ignore(_message: str) -> None:
+    pass
+
+
+def or_silent(progress: Progress | None) -> Progress:
+    """``progress``, or a callable that ignores every line when there is none."""
+    return progress if progress is not None else _ignore
+
+
 def report_count(progress: Progress | None, step: str, done: int, total: int) -> None:
     """Tell ``progress`` that ``done`` of ``total`` items of ``step`` are finished, if it can
     show that (it has a ``count(step, done, total)`` method); otherwise do nothing."""

@@ -440,3 +440,29 @@ def test_a_post_under_a_flaring_rim_is_pushed_out_sideways() -> None:
     assert pen < 2e-4
     for o in out.objects:
         assert abs(lowest(o)) < 1e-4  # both still on the table
+
+
+def test_progress_is_the_stage_protocol() -> None:
+    """The correction tells progress one line per step, like every stage, and counts the
+    support levels for a display that can draw a bar."""
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.lines: list[str] = []
+            self.counts: list[tuple[str, int, int]] = []
+
+        def __call__(self, line: str) -> None:
+            self.lines.append(line)
+
+        def count(self, step: str, done: int, total: int) -> None:
+            self.counts.append((step, done, total))
+
+    a = obj("a", box((0.1, 0.1, 0.05)), pose((0, 0, 0.025)))
+    b = obj("b", box((0.06, 0.06, 0.04)), pose((0, 0, 0.072)))
+    rec = Recorder()
+    correct(scene(a, b), CorrectOptions(iterations=20), progress=rec)
+    assert rec.lines and all(isinstance(line, str) for line in rec.lines)
+    assert rec.lines[-1] == "correction done"
+    assert rec.counts and rec.counts[-1][1] == rec.counts[-1][2]
+    assert [c[1] for c in rec.counts] == list(range(1, rec.counts[-1][2] + 1))
+    correct(scene(a, b), CorrectOptions(iterations=20), progress=rec.lines.append)  # a plain callable

@@ -46,7 +46,7 @@ _LAZY = {
 }
 
 if TYPE_CHECKING:
-    from cast_sim.correct.optimize import Progress
+    from cast_sim.progress import Progress
 
 
 def __getattr__(name: str) -> Any:
@@ -77,7 +77,7 @@ def correct(scene: Scene, options: CorrectOptions = CorrectOptions(), progress: 
     from cast_sim.correct.report import VlmRecord
 
     if progress is not None:
-        progress(0.0, f"asking {vlm.model} for the relation graph ({vlm.samples} samples)")  # type: ignore[attr-defined]
+        progress(f"asking {vlm.model} for the relation graph ({vlm.samples} samples)")  # type: ignore[attr-defined]
     found, warnings = vlm_relations(scene, vlm)  # type: ignore[arg-type]
     user = [r for r in scene.relations if r.source not in ("geometry", "vlm")]
     relations, _ = merge_relations(found, user)  # user relations win over the VLM's

@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -81,6 +81,7 @@ from cast_sim.correct.report import (
 )
 from cast_sim.correct.sdf import ObjectShape, object_shape
 from cast_sim.errors import CorrectError
+from cast_sim.progress import Progress, report_count
 from cast_sim.scene import PLANE, Relation, Scene, SceneObject
 
 log = logging.getLogger(__name__)
@@ -144,8 +145,6 @@ CONFORM_MIN = 1e-4
 CONFORM_SINK_TOL = 1e-4
 """A reshaped object may come this much (m) nearer a neighbour it already sinks into (or touches)."""
 
-Progress = Callable[[float, str], None]
-"""Progress callback: ``(fraction done in [0, 1], message)``."""
 
 
 def correct_poses(scene: Scene, options: CorrectOptions = CorrectOptions(),
@@ -161,7 +160,8 @@ def correct_poses(scene: Scene, options: CorrectOptions = CorrectOptions(),
     Args:
         scene: The scene to correct.
         options: Optimiser options.
-        progress: Optional callback ``(fraction, message)``.
+        progress: Told each step as it starts (:mod:`cast_sim.progress`); a display that can
+            count is also told how many support levels are done.
 
     Returns:
         The scene with corrected ``world_from_object``, the relations used, the
@@ -230,7 +230,7 @@ def _correct_poses(scene: Scene, options: CorrectOptions, progress: Progress | N
     for w in warnings:
         out = out.with_warning(w)
     if progress is not None:
-        progress(1.0, "correction done")
+        progress("correction done")
     return Corrected(out.with_timing("correct", seconds), report, overrides)
 
 
@@ -609,7 +609,8 @@ def optimize_poses(
             in the result).
         relations: The relation graph to satisfy.
         options: Optimiser options.
-        progress: Optional callback ``(fraction, message)``.
+        progress: Told each step as it starts (:mod:`cast_sim.progress`); a display that can
+            count is also told how many support levels are done.
 
     Returns:
         The corrected poses, the final shapes, the objects whose underside was reshaped,
@@ -635,7 +636,8 @@ def optimize_poses(
         warnings += solved.warnings
         levels.append(solved.report)
         if progress is not None:
-            progress((index + 1) / problem.n_levels, f"corrected level {index} ({', '.join(level.movers)})")
+            progress(f"corrected level {index} ({', '.join(level.movers)})")
+            report_count(progress, "correcting support levels", index + 1, problem.n_levels)
     return Optimized(
         poses={n: b.pose0 for n, b in bodies.items()}, shapes={n: b.shape for n, b in bodies.items()},
         conformed=conformed, levels=tuple(levels), iterations=sum(lv.iterations for lv in levels),

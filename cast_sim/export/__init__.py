@@ -7,7 +7,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -24,6 +24,7 @@ from cast_sim.export.decompose import decompose_files
 from cast_sim.export.mass import compute_mass, density_for_label
 from cast_sim.export.options import CoacdOptions, ExportOptions
 from cast_sim.export.preview import write_preview
+from cast_sim.progress import Progress
 from cast_sim.scene import Scene, save
 
 log = logging.getLogger(__name__)
@@ -105,7 +106,7 @@ def export(
     out_dir: str | Path,
     formats: Sequence[str] = FORMATS,
     options: ExportOptions = ExportOptions(),
-    progress: Callable[[str], None] | None = None,
+    progress: Progress | None = None,
 ) -> ExportResult:
     """Write the scene folder: meshes, ``scene.json`` and the chosen simulator formats.
 

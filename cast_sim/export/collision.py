@@ -552,7 +552,7 @@ class _Batch:
     names: list[str]
     cache_root: Path
     use_cache: bool
-    say: Callable[[str], None]
+    say: Progress
 
     def cache_path(self, i: int) -> Path:
         return self.cache_root / f"{self.keys[i]}.npz"

@@ -13,7 +13,7 @@ name reaches outside ``DIR``. Same collision code, workers and cache as the scen
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +28,7 @@ from cast_sim.export.mjcf import _explicit_xml, full_inertia
 from cast_sim.export.options import ExportOptions
 from cast_sim.export.urdf import check_urdf, link_urdf
 from cast_sim.outdir import check_target, claim_output
+from cast_sim.progress import Progress
 from cast_sim.scene import SceneObject, slugify, write_visual
 
 DEFAULT_RGBA = (0.7, 0.7, 0.7, 1.0)
@@ -168,7 +169,7 @@ def decompose_files(
     meshes: Sequence[Path],
     out_dir: Path,
     options: ExportOptions | None = None,
-    progress: Callable[[str], None] | None = None,
+    progress: Progress | None = None,
     *,
     overwrite: bool = False,
     masses: MassSpec | None = None,

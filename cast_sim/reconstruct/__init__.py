@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -19,6 +18,7 @@ import trimesh
 
 from cast_sim import checks
 from cast_sim.errors import ReconstructError
+from cast_sim.progress import Progress, or_silent
 from cast_sim.reconstruct.inputs import Inputs, load_inputs
 from cast_sim.reconstruct.plane import (
     PlaneOptions,
@@ -35,7 +35,6 @@ __all__ = ["Inputs", "ObjectDraft", "Observation", "ReconstructOptions", "WorldF
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[str], None]
 
 OBJECT_BAND_M = (0.005, 0.4)
 """Without masks, the points this high above the support plane (metres, both ends
@@ -185,7 +184,7 @@ def reconstruct(
     Raises:
         ReconstructError: No support plane, or no object could be reconstructed.
     """
-    say = progress or (lambda _msg: None)
+    say = or_silent(progress)
     t0 = time.perf_counter()
     warnings = list(inputs.warnings)
     record = _sources_record(inputs)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cast_sim.errors import ValidationError
+from cast_sim.progress import Progress
 from cast_sim.scene import SCENE_FILE, Scene, load, save
 from cast_sim.validate.drake_settle import settle_drake
 from cast_sim.validate.motion import PoseCallback
@@ -99,7 +100,7 @@ def check_recording_path(scene_dir: str | Path, rerun: str | Path) -> None:
 def validate(
     scene_dir: str | Path,
     options: ValidateOptions = DEFAULT_OPTIONS,
-    progress: Callable[[str], None] | None = None,
+    progress: Progress | None = None,
 ) -> StabilityReport:
     """Settle an exported scene folder in each engine and score every object's stability.
 
@@ -119,7 +120,7 @@ def validate_scene(
     scene_dir: str | Path,
     scene: Scene,
     options: ValidateOptions = DEFAULT_OPTIONS,
-    progress: Callable[[str], None] | None = None,
+    progress: Progress | None = None,
     *,
     make_preview: bool = False,
     final_dir: Path | None = None,
@@ -224,7 +225,7 @@ class _Recording:
     def callback(self, engine: str) -> PoseCallback:
         return lambda t, poses: self.recording.record(engine, t, poses)
 
-    def close(self, finished: bool, say: Callable[[str], None]) -> None:
+    def close(self, finished: bool, say: Progress) -> None:
         """Close the file, even after an engine failed, so that what was recorded is readable."""
         if finished:
             self.recording.close()
@@ -241,7 +242,7 @@ class _Recording:
 
 def _settle_all(
     scene_dir: Path, scene: Scene, engines: tuple[str, ...], options: ValidateOptions,
-    recording: _Recording | None, say: Callable[[str], None],
+    recording: _Recording | None, say: Progress,
 ) -> dict[str, EngineReport]:
     """Settle the scene in each engine in turn (recorded when ``recording``), logging problems."""
     reports: dict[str, EngineReport] = {}
