@@ -1112,3 +1112,35 @@ def load(scene_dir: str | Path) -> Scene:
         return _scene_from_doc(doc, root)
     except _FieldError as e:
         raise SceneFormatError(f"{_show_path(path)}: {e}") from None
+
+
+OBJECT_FILE_FIELDS = ("mesh", "urdf", "texture")
+"""The fields of an ``objects`` entry that name one file of the folder (``collision`` names
+a list of them)."""
+
+
+def listed_files(scene_dir: str | Path) -> dict[str, str]:
+    """The files ``scene.json`` lists, by where it lists them, without reading any of them:
+    ``{"files.mjcf": "scene.xml", "objects.mug_0.mesh": "objects/mug_0/mesh.obj",
+    "objects.mug_0.collision[0]": ..., ...}``. Entries that are not non-empty strings are left
+    out; a present file is not checked (see :func:`load` for that).
+
+    Raises:
+        SceneFormatError: ``scene.json`` is missing, unreadable or not a JSON object.
+    """
+    path = Path(scene_dir) / SCENE_FILE
+    if not _is_file(path):
+        raise SceneFormatError(f"{_show_path(path)}: no scene.json here (expected a folder written by cast-sim)")
+    doc = _read_doc(path)
+    listed: dict[str, Any] = {}
+    files = doc.get("files")
+    if isinstance(files, dict):
+        listed.update({f"files.{key}": value for key, value in files.items()})
+    for k, o in enumerate(doc.get("objects") if isinstance(doc.get("objects"), list) else []):
+        if not isinstance(o, dict):
+            continue
+        name = o.get("name") if isinstance(o.get("name"), str) else str(k)
+        listed.update({f"objects.{name}.{key}": o.get(key) for key in OBJECT_FILE_FIELDS})
+        parts = o.get("collision") if isinstance(o.get("collision"), list) else []
+        listed.update({f"objects.{name}.collision[{i}]": p for i, p in enumerate(parts)})
+    return {where: p for where, p in listed.items() if isinstance(p, str) and p}

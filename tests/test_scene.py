@@ -148,3 +148,24 @@ def test_claimed_output_leaves_nothing_on_failure(tmp_path):
     # The ownership marker (written last) is the only file beside the work.
     assert sorted(p.name for p in target.iterdir()) == [".cast-sim", "second.txt"]
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+def test_listed_files_are_every_path_of_the_manifest(tmp_path):
+    """The one reader of which files a scene folder holds (resume, the recording): every path
+    scene.json names, by where it names it."""
+    from cast_sim.scene import listed_files
+
+    save(_scene(), tmp_path)
+    listed = listed_files(tmp_path)
+    doc = json.loads((tmp_path / "scene.json").read_text())
+    assert {listed[f"files.{k}"] for k in doc["files"]} == set(doc["files"].values())
+    assert listed["objects.box_0.mesh"] == doc["objects"][0]["mesh"]
+    parts = [v for k, v in listed.items() if k.startswith("objects.box_0.collision[")]
+    assert parts == doc["objects"][0]["collision"]
+    saved = [p for k, p in listed.items() if not k.endswith(".urdf")]  # urdf: written by export
+    assert saved and all((tmp_path / p).is_file() for p in saved)
+    (tmp_path / "scene.json").write_text("[1, 2]")
+    with pytest.raises(SceneFormatError, match="expected a JSON object"):
+        listed_files(tmp_path)
+    with pytest.raises(SceneFormatError, match="no scene.json"):
+        listed_files(tmp_path / "nowhere")

@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from cast_sim.batch.inputs import BatchItem
 from cast_sim.batch.options import BatchOptions
@@ -125,17 +125,14 @@ def _write_marker(out_dir: Path, input_hash: str, options_hash: str, row: Row) -
 def missing_files(out_dir: Path) -> list[str]:
     """Files ``out_dir/scene.json`` lists that are not in the folder (scene.json itself if it
     is missing or unreadable)."""
+    from cast_sim.errors import SceneFormatError
+    from cast_sim.scene import listed_files  # numpy and trimesh: only when resuming
+
     try:
-        doc = json.loads((out_dir / "scene.json").read_text())
-    except (OSError, ValueError):
+        listed = listed_files(out_dir)
+    except SceneFormatError:
         return ["scene.json"]
-    listed: list[Any] = []
-    if isinstance(doc, dict):
-        listed += list((doc.get("files") or {}).values()) if isinstance(doc.get("files"), dict) else []
-        for o in doc.get("objects") or []:
-            if isinstance(o, dict):
-                listed += [o.get("mesh"), o.get("urdf"), o.get("texture"), *(o.get("collision") or [])]
-    return [str(p) for p in listed if isinstance(p, str) and p and not (out_dir / p).is_file()]
+    return [p for p in listed.values() if not (out_dir / p).is_file()]
 
 
 def finished_row(item: BatchItem, out_root: Path, options_hash: str) -> Row | None:

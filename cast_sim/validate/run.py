@@ -18,9 +18,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from cast_sim.errors import ValidationError
+from cast_sim.errors import SceneFormatError, ValidationError
 from cast_sim.progress import Progress
-from cast_sim.scene import SCENE_FILE, Scene, load, save
+from cast_sim.scene import Scene, listed_files, load, save
 from cast_sim.validate.drake_settle import settle_drake
 from cast_sim.validate.motion import PoseCallback
 from cast_sim.validate.mujoco_settle import settle_mujoco
@@ -328,10 +328,10 @@ def _refresh_preview(scene_dir: Path, scene: Scene, mujoco_report: EngineReport)
 def _listed_recording(scene_dir: Path) -> Path | None:
     """The recording ``scene.json`` lists (``files["rerun"]``) when it is a file in the folder."""
     try:
-        listed = json.loads((scene_dir / SCENE_FILE).read_text(encoding="utf-8"))["files"]["rerun"]
-    except (OSError, ValueError, KeyError, TypeError):
+        listed = listed_files(scene_dir).get("files.rerun")
+    except SceneFormatError:
         return None
-    if not isinstance(listed, str):
+    if listed is None:
         return None
     path = scene_dir / listed
     try:
