@@ -39,7 +39,7 @@ _HOME = {
     "ExportOptions": "cast_sim.export.options",
     "CoacdOptions": "cast_sim.export.options",
     "ValidateOptions": "cast_sim.validate.report",
-    "BatchOptions": "cast_sim.batch.run",
+    "BatchOptions": "cast_sim.batch.options",
     "CastSimError": "cast_sim.errors",
 }
 """Where each top-level name is defined."""
