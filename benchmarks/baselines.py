@@ -41,7 +41,7 @@ def naive_scene(rgb: np.ndarray, depth: np.ndarray, masks: np.ndarray, intrinsic
     Raises:
         BaselineError: No masks, or no mask gave enough points for a hull.
     """
-    from cast_sim.reconstruct.plane import backproject as plane_backproject
+    from cast_sim.geometry import backproject as plane_backproject
     from cast_sim.reconstruct.plane import fit_support_plane, world_from_camera_for_plane
 
     k = intrinsics

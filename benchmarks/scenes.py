@@ -30,16 +30,13 @@ from shapely.ops import unary_union  # noqa: E402
 
 from benchmarks import shapes  # noqa: E402
 from cast_sim.errors import CastSimError  # noqa: E402
+from cast_sim.geometry import PIXEL_CENTER  # pixel (u, v) is centred at (u + 0.5, v + 0.5)
 
 log = logging.getLogger(__name__)
 
 # MuJoCo's camera looks along its -z axis with y up; OpenCV looks along +z with y down.
 # Right-multiplying a MuJoCo camera pose by this gives the OpenCV pose (same centre).
 MUJOCO_FROM_OPENCV_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
-
-PIXEL_CENTER = 0.5
-"""Centre of pixel (u, v) is (u + 0.5, v + 0.5), as ``cast_sim.reconstruct.plane.PIXEL_CENTER``."""
-
 
 class SceneGenerationError(CastSimError):
     """No valid scene could be generated for a seed within the allowed attempts."""
@@ -502,7 +499,7 @@ def intrinsics_from_fovy(width: int, height: int, fovy_deg: float) -> dict[str, 
     """Pinhole intrinsics of a MuJoCo camera (square pixels, centred principal point).
 
     cast-sim puts the centre of pixel ``(u, v)`` at ``(u + 0.5, v + 0.5)``
-    (``cast_sim.reconstruct.plane.PIXEL_CENTER``), so the image centre is ``width / 2``.
+    (``cast_sim.geometry.PIXEL_CENTER``), so the image centre is ``width / 2``.
     """
     fy = (height / 2.0) / np.tan(np.radians(fovy_deg) / 2.0)
     return {"fx": float(fy), "fy": float(fy), "cx": width / 2.0, "cy": height / 2.0,

@@ -25,6 +25,7 @@ import trimesh
 
 from cast_sim import __version__
 from cast_sim.errors import SceneFormatError
+from cast_sim.geometry import intrinsics_matrix
 from cast_sim.jsonfile import MAX_INT_DIGITS, JsonProblem, read_json
 
 # ----------------------------------------------------------------------------- limits
@@ -330,7 +331,7 @@ class Camera:
     @property
     def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the intrinsic matrix
         """The 3x3 intrinsic matrix."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        return intrinsics_matrix(self.fx, self.fy, self.cx, self.cy)
 
     @property
     def fovy_deg(self) -> float:

@@ -8,9 +8,9 @@ import synth
 import trimesh
 
 from cast_sim.errors import ReconstructError
+from cast_sim.geometry import backproject
 from cast_sim.reconstruct.plane import (
     PlaneOptions,
-    backproject,
     fit_support_plane,
     world_from_camera_for_plane,
 )

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from benchmarks.scenes import SceneOptions, generate_scene
-from cast_sim.reconstruct.plane import backproject, fit_support_plane, world_from_camera_for_plane
+from cast_sim.geometry import backproject
+from cast_sim.reconstruct.plane import fit_support_plane, world_from_camera_for_plane
 from cast_sim.reconstruct.segment import segment_rgbd
 
 

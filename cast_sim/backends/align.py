@@ -16,6 +16,7 @@ import numpy as np
 import trimesh
 
 from cast_sim.backends.options import AlignOptions
+from cast_sim.geometry import PIXEL_CENTER, Raycaster, pixel_rays
 
 
 @dataclass(frozen=True)
@@ -68,11 +69,8 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[
     return s, r, mu_d - s * r @ mu_s
 
 
-def _closest(scene: object, pts: np.ndarray) -> np.ndarray:
-    import open3d as o3d
-
-    ans = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))  # type: ignore[attr-defined]
-    return ans["points"].numpy().astype(np.float64)
+def _closest(scene: Raycaster, pts: np.ndarray) -> np.ndarray:
+    return scene.closest(pts)["points"].astype(np.float64)
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -80,7 +78,7 @@ def _rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _scaled_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: np.ndarray,
+def _scaled_icp(scene: Raycaster, visible: np.ndarray, s: float, r: np.ndarray, t: np.ndarray,
                 options: AlignOptions, iterations: int, trim: float) -> tuple[float, np.ndarray, np.ndarray, float]:
     prev = np.inf
     keep = max(3, round(trim * len(visible)))
@@ -106,18 +104,16 @@ def _rotvec(omega: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(omega).as_matrix()
 
 
-def _plane_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: np.ndarray,
+def _plane_icp(scene: Raycaster, visible: np.ndarray, s: float, r: np.ndarray, t: np.ndarray,
                options: AlignOptions, eye: np.ndarray | None = None,
                ) -> tuple[float, np.ndarray, np.ndarray, float]:
     """Scaled point-to-plane ICP: Gauss-Newton on the distances along the surface normals."""
-    import open3d as o3d
-
     centre = visible.mean(axis=0)
     for _ in range(options.plane_iterations):
         canon = (visible - t) @ r / s
-        ans = scene.compute_closest_points(o3d.core.Tensor(canon.astype(np.float32)))  # type: ignore[attr-defined]
-        q = s * ans["points"].numpy().astype(np.float64) @ r.T + t  # closest surface points, world
-        n = ans["primitive_normals"].numpy().astype(np.float64) @ r.T
+        ans = scene.closest(canon)
+        q = s * ans["points"].astype(np.float64) @ r.T + t  # closest surface points, world
+        n = ans["primitive_normals"].astype(np.float64) @ r.T
         n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
         arm = q - centre
         a = np.hstack([np.cross(arm, n), n, (arm * n).sum(axis=1, keepdims=True)])
@@ -135,7 +131,7 @@ def _plane_icp(scene: object, visible: np.ndarray, s: float, r: np.ndarray, t: n
     return s, r, t, err
 
 
-def _upright_icp(scene: object, visible: np.ndarray, s: float, yaw: float, t_xy: np.ndarray,
+def _upright_icp(scene: Raycaster, visible: np.ndarray, s: float, yaw: float, t_xy: np.ndarray,
                  bottom: float, rest_z: float, iterations: int, trim: float,
                  eye: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray, float]:
     """Upright scaled point-to-plane ICP: Gauss-Newton over (yaw, x, y, log scale).
@@ -147,8 +143,6 @@ def _upright_icp(scene: object, visible: np.ndarray, s: float, yaw: float, t_xy:
     the camera: it was seen, so it cannot lie on the inside of a thin wall (a mug's or a
     bowl's), where the closest point often is after a few millimetres of offset.
     """
-    import open3d as o3d
-
     keep = max(4, round(trim * len(visible)))
     t_xy = np.asarray(t_xy, float).copy()
     step_cap = np.array([np.radians(10.0), 0.01, 0.01, 0.1])  # yaw, x, y, log-scale per step
@@ -156,9 +150,9 @@ def _upright_icp(scene: object, visible: np.ndarray, s: float, yaw: float, t_xy:
         r = _rot_z(yaw)
         t = np.array([t_xy[0], t_xy[1], rest_z - s * bottom])
         canon = (visible - t) @ r / s
-        ans = scene.compute_closest_points(o3d.core.Tensor(canon.astype(np.float32)))  # type: ignore[attr-defined]
-        q = s * ans["points"].numpy().astype(np.float64) @ r.T + t
-        n = ans["primitive_normals"].numpy().astype(np.float64) @ r.T
+        ans = scene.closest(canon)
+        q = s * ans["points"].astype(np.float64) @ r.T + t
+        n = ans["primitive_normals"].astype(np.float64) @ r.T
         n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
         resid = ((q - visible) * n).sum(axis=1)
         order = np.argsort(np.abs(resid))
@@ -191,7 +185,7 @@ def _yaw_of(r: np.ndarray) -> float:
     return float(np.arctan2(r[1, 0], r[0, 0]))
 
 
-def _yaw_refine(mesh: trimesh.Trimesh, scene: object, visible: np.ndarray, s: float, r: np.ndarray,
+def _yaw_refine(mesh: trimesh.Trimesh, scene: Raycaster, visible: np.ndarray, s: float, r: np.ndarray,
                 t: np.ndarray, options: AlignOptions, camera: tuple[np.ndarray, np.ndarray],
                 mask: np.ndarray, extent: float, upright: tuple[float, float] | None = None,
                 ) -> tuple[float, np.ndarray, np.ndarray, float]:
@@ -230,18 +224,12 @@ def _yaw_refine(mesh: trimesh.Trimesh, scene: object, visible: np.ndarray, s: fl
 def silhouette_iou(mesh_world: trimesh.Trimesh, K: np.ndarray, world_from_camera: np.ndarray,
                    mask: np.ndarray) -> float:
     """IoU of the mesh's silhouette seen by the camera with ``mask`` (H x W bool)."""
-    import open3d as o3d
-
     h, w = mask.shape
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh_world.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh_world.faces, np.uint32)))
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-    dirs = dirs @ world_from_camera[:3, :3].T
+    u, v = np.meshgrid(np.arange(w) + PIXEL_CENTER, np.arange(h) + PIXEL_CENTER)
+    dirs = pixel_rays(u, v, K) @ world_from_camera[:3, :3].T
     origins = np.broadcast_to(world_from_camera[:3, 3], dirs.shape)
     rays = np.concatenate([origins, dirs], -1).astype(np.float32)
-    hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    hit = np.isfinite(Raycaster([mesh_world]).first_hit(rays))
     union = np.logical_or(hit, mask).sum()
     return float(np.logical_and(hit, mask).sum() / union) if union else 0.0
 
@@ -268,12 +256,8 @@ def align_to_points(
     Returns:
         The best :class:`Alignment` over all hypotheses.
     """
-    import open3d as o3d
-
     visible = np.asarray(visible, dtype=np.float64)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    scene = Raycaster([mesh])
     lo, hi = mesh.bounds
     vlo, vhi = visible.min(axis=0), visible.max(axis=0)
     # Objects on a table are usually seen over their whole height; horizontal extents

@@ -27,6 +27,7 @@ import numpy as np
 
 from cast_sim.backends import require
 from cast_sim.backends.options import OUTPUT_KINDS, DepthOptions
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import BackendError
 
 log = logging.getLogger(__name__)
@@ -149,7 +150,8 @@ def align_scale(
     warnings: list[str],
 ) -> tuple[float, str]:
     """The factor that makes relative depth ``z0`` metric (see the module docstring)."""
-    from cast_sim.reconstruct.plane import backproject, fit_support_plane
+    from cast_sim.geometry import backproject
+    from cast_sim.reconstruct.plane import fit_support_plane
 
     pts = backproject(z0, fx, fy, cx, cy)
     if options.object_size is not None:
@@ -172,8 +174,7 @@ def align_scale(
         height, how = options.assumed_camera_height, "assumed_camera_height"
         msg = (f"relative depth scaled by assuming the camera is {height:g} m above the support "
                "plane; give camera_height (or an object size) for a true scale")
-        log.warning(msg)
-        warnings.append(msg)
+        Diagnostics(log, warnings).warn(msg)
     exclude = masks > 0 if masks is not None else None
     try:
         plane = fit_support_plane(pts, exclude=exclude)

@@ -57,6 +57,7 @@ from cast_sim.backends.options import (  # noqa: F401 - the limits and redact_ur
     redact_url,
 )
 from cast_sim.backends.som import draw_marks
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.display import printable
 from cast_sim.jsonfile import MAX_DEPTH, parse_json
 from cast_sim.scene import Relation, Scene
@@ -694,10 +695,7 @@ def vlm_relations(scene: Scene, options: VlmOptions) -> tuple[tuple[Relation, ..
         :func:`cast_sim.correct.relations.merge_relations`.
     """
     warnings: list[str] = []
-
-    def warn(msg: str) -> None:
-        log.warning("%s", msg)
-        warnings.append(msg)
+    warn = Diagnostics(log, warnings).warn
 
     if scene.photo is None or scene.masks is None:
         warn("VLM relations skipped: the scene has no photo or masks; using the geometric graph")
@@ -837,10 +835,7 @@ def vlm_real_objects(
         every detection is kept and the reason is in ``warnings``.
     """
     warnings: list[str] = []
-
-    def warn(msg: str) -> None:
-        log.warning("%s", msg)
-        warnings.append(msg)
+    warn = Diagnostics(log, warnings).warn
 
     ids = [int(i) for i in np.unique(masks) if i != 0]
     if not ids:

@@ -17,9 +17,9 @@ from dataclasses import replace
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial import QhullError
 
-from cast_sim.correct.relations import plane_basis
+from cast_sim.geometry import contact_polygon
 from cast_sim.scene import SceneObject
 
 Distance = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -188,12 +188,5 @@ def _reshaped_parts(parts: Sequence[trimesh.Trimesh], local: list[np.ndarray],
 
 def _over(com: np.ndarray, contact: np.ndarray, up: np.ndarray) -> bool:
     """Whether ``com`` projects along ``up`` inside the convex hull of the ``contact`` points."""
-    basis = plane_basis(up)
-    flat = contact @ basis.T
-    if len(flat) < 3:
-        return False
-    try:
-        hull = ConvexHull(flat)
-    except QhullError:
-        return False
-    return bool(np.all(hull.equations[:, :2] @ (basis @ com) + hull.equations[:, 2] <= 0.0))
+    polygon = contact_polygon(contact, up)
+    return polygon is not None and polygon.margin(com) >= 0.0

@@ -61,7 +61,6 @@ from cast_sim.correct.relations import (
     merge_relations,
     pair_distances,
     penetration,
-    plane_basis,
     plane_normal,
     relation_distances,
     resting_facet,
@@ -80,7 +79,9 @@ from cast_sim.correct.report import (
     relation_key,
 )
 from cast_sim.correct.sdf import ObjectShape, object_shape
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import CorrectError
+from cast_sim.geometry import ContactPolygon, contact_polygon, plane_basis
 from cast_sim.scene import PLANE, Relation, Scene, SceneObject
 
 log = logging.getLogger(__name__)
@@ -671,6 +672,7 @@ def solve_level(problem: Problem, bodies: Bodies, level: Level) -> SolvedLevel:
     options = problem.options
     facts: list[tuple[str, dict[str, object]]] = []
     warnings: list[str] = []
+    diag = Diagnostics(log, warnings)
     neighbours = _neighbours(problem, bodies, level)
     flat = _flat_supports(problem, bodies, level.supports)
     facets, aligned = _start_level(problem, bodies, level, flat)
@@ -695,13 +697,11 @@ def solve_level(problem: Problem, bodies: Bodies, level: Level) -> SolvedLevel:
                 if abs(shift) > SNAP_WARN:
                     msg = (f"correct: {child} was snapped {shift * 1000:.1f} mm onto its support "
                            "(optimiser had not converged)")
-                    log.warning(msg)
-                    warnings.append(msg)
+                    diag.warn(msg)
     if options.separate:
         separated, snapped, stuck = _separate_level(problem, bodies, level, snapped)
         if stuck is not None:
-            log.warning(stuck)
-            warnings.append(stuck)
+            diag.warn(stuck)
         facts += [(n, {"separated_mm": round(shift * 1e3, 3)}) for n, shift in separated.items()]
     conformed: dict[str, SceneObject] = {}
     if options.conform_max > 0:
@@ -1043,19 +1043,9 @@ def _separate(problem: Problem, bodies: Bodies, movers: Sequence[str], pairs: li
     return {n: float(np.linalg.norm(v)) for n, v in shifted.items()}, sunk, stuck
 
 
-def _contact_polygon(
-    child_pts: np.ndarray, d: np.ndarray, normal: np.ndarray, band: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Half-planes ``A x <= b`` (2-D, in the support plane's basis) of the contact polygon."""
-    basis = plane_basis(normal)
-    near = child_pts[np.abs(d) < band] @ basis.T
-    if len(near) < 3:
-        return None
-    try:
-        hull = ConvexHull(near)
-    except QhullError:
-        return None
-    return basis, hull.equations[:, :2], -hull.equations[:, 2]
+def _contact_polygon(child_pts: np.ndarray, d: np.ndarray, normal: np.ndarray, band: float) -> ContactPolygon | None:
+    """The contact polygon of the points within ``band`` of the support (distances ``d``)."""
+    return contact_polygon(child_pts[np.abs(d) < band], normal)
 
 
 def _support_distance(problem: Problem, bodies: Bodies, child: str, pts: np.ndarray,
@@ -1082,7 +1072,7 @@ def _support_polygon(problem: Problem, bodies: Bodies, child: str, normal: np.nd
                             normal, problem.options.contact_band)
     if poly is None:
         return None
-    basis, a, b = (torch.as_tensor(np.ascontiguousarray(x)) for x in poly)
+    basis, a, b = (torch.as_tensor(np.ascontiguousarray(x)) for x in (poly.basis, poly.a, poly.b))
     return basis, a, b
 
 
@@ -1325,8 +1315,6 @@ def _stability(problem: Problem, bodies: Bodies, child: str, normal: np.ndarray,
     inside = None
     margin = None
     if poly is not None:
-        basis, a, b = poly
-        com = pose[:3, :3] @ body.shape.com + pose[:3, 3]
-        margin = float(-(a @ (basis @ com) - b).max())
+        margin = poly.margin(pose[:3, :3] @ body.shape.com + pose[:3, 3])
         inside = margin >= 0.0
     return Stability(round(facet.tilt_deg, 3), inside, None if margin is None else round(margin * 1e3, 3))

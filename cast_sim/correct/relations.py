@@ -21,6 +21,7 @@ import numpy as np
 
 from cast_sim.correct.options import RelationOptions
 from cast_sim.correct.sdf import ObjectShape, object_shape
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import InputError
 from cast_sim.jsonfile import JsonProblem, read_json
 from cast_sim.scene import PLANE, RELATION_DETAILS, RELATION_KINDS, Relation, Scene
@@ -96,14 +97,6 @@ def world_points_all(shape: ObjectShape, world_from_object: np.ndarray) -> np.nd
     """The shape's surface samples and edge points in the world frame."""
     pts = np.concatenate([shape.points, shape.edge_points])
     return pts @ world_from_object[:3, :3].T + world_from_object[:3, 3]
-
-
-def plane_basis(normal: np.ndarray) -> np.ndarray:
-    """Two orthonormal rows spanning the plane perpendicular to the unit ``normal``."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(normal, a)
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(normal, e1)])
 
 
 def world_bounds(shape: ObjectShape, world_from_object: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -329,6 +322,7 @@ def _supports_below(names: Sequence[str], rels: Sequence[Relation], layout: _Lay
     ``max_support_gap``; the others are left unsupported, with a warning."""
     out: list[Relation] = []
     warnings: list[str] = []
+    diag = Diagnostics(log, warnings)
     supported = {r.child for r in rels if r.kind == "support"}
     for n in names:
         if n in supported:
@@ -341,8 +335,7 @@ def _supports_below(names: Sequence[str], rels: Sequence[Relation], layout: _Lay
                 f"correct: {n} has nothing below it within {options.max_support_gap * 1000:.0f} mm "
                 f"(nearest: {parent} at {gap * 1000:.0f} mm); left unsupported"
             )
-            log.warning(msg)
-            warnings.append(msg)
+            diag.warn(msg)
     return out, warnings
 
 

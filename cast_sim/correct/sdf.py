@@ -1,6 +1,6 @@
 """Signed distance to watertight meshes, differentiable for torch.
 
-Choice: exact queries with open3d's :class:`RaycastingScene` (closest point on the
+Choice: exact queries with open3d's ``RaycastingScene`` (:class:`cast_sim.geometry.Raycaster`) (closest point on the
 surface + ray-parity occupancy) wrapped in a custom :class:`torch.autograd.Function`,
 rather than a precomputed grid. The shapes corrected here have thin walls (a mug's
 6 mm wall, a plate's rim) and the targets are millimetric (< 1 mm penetration,
@@ -21,10 +21,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 import torch
 import trimesh
 
+from cast_sim.geometry import Raycaster
 from cast_sim.scene import SceneObject
 
 # ----------------------------------------------------------------------------- tuned constants
@@ -68,16 +68,11 @@ class MeshSDF:
             raise ValueError("MeshSDF needs at least one mesh")
         self.convex = convex
         groups = [list(parts)] if convex else [[p] for p in parts]
-        self._scenes: list[o3d.t.geometry.RaycastingScene] = []
+        self._scenes: list[Raycaster] = []
         self._normals: list[np.ndarray] = []
         for group in groups:
             merged = trimesh.util.concatenate(group) if len(group) > 1 else group[0]
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(
-                o3d.core.Tensor(np.asarray(merged.vertices, dtype=np.float32)),
-                o3d.core.Tensor(np.asarray(merged.faces, dtype=np.uint32)),
-            )
-            self._scenes.append(scene)
+            self._scenes.append(Raycaster([merged]))
             self._normals.append(np.asarray(merged.face_normals, dtype=np.float64))
         if convex:
             self._plane_n = np.concatenate([p.face_normals for p in parts]).astype(np.float64)
@@ -94,9 +89,7 @@ class MeshSDF:
 
     def ray_distance(self, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """How far each ray from ``origins`` along the unit ``direction`` travels to the surface (inf: never)."""
-        rays = np.concatenate([origins, np.broadcast_to(direction, origins.shape)], axis=1)
-        t = o3d.core.Tensor(rays.astype(np.float32))
-        return np.min([scene.cast_rays(t)["t_hit"].numpy() for scene in self._scenes], axis=0).astype(np.float64)
+        return self.first_hit(origins, np.broadcast_to(direction, origins.shape))
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances and their gradients (outward unit normals) at ``points``.
@@ -109,20 +102,19 @@ class MeshSDF:
             N x 3 gradient of the distance with respect to the points.
         """
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-        p32 = o3d.core.Tensor(p.astype(np.float32))
         best_d = np.full(len(p), np.inf)
         best_g = np.zeros((len(p), 3))
         for scene, normals in zip(self._scenes, self._normals):
-            closest = scene.compute_closest_points(p32)
-            c = closest["points"].numpy().astype(np.float64)
-            prim = closest["primitive_ids"].numpy().astype(np.int64)
+            closest = scene.closest(p)
+            c = closest["points"].astype(np.float64)
+            prim = closest["primitive_ids"].astype(np.int64)
             diff = p - c
             dist = np.linalg.norm(diff, axis=1)
             if self.convex:
                 inside = np.zeros(len(p), dtype=bool)
             else:
                 # Odd ray counts make the parity vote robust to rays grazing edges.
-                inside = scene.compute_occupancy(p32, nsamples=OCCUPANCY_RAYS).numpy() > 0.5
+                inside = scene.occupancy(p, nsamples=OCCUPANCY_RAYS) > 0.5
             sign = np.where(inside, -1.0, 1.0)
             d = sign * dist
             g = np.where(
@@ -165,10 +157,10 @@ class MeshSDF:
             origins: N x 3 ray origins in the meshes' frame.
             directions: N x 3 unit ray directions in the meshes' frame.
         """
-        rays = o3d.core.Tensor(np.concatenate([origins, directions], axis=1).astype(np.float32))
+        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
         hit = np.full(len(origins), np.inf)
         for scene in self._scenes:
-            hit = np.minimum(hit, scene.cast_rays(rays)["t_hit"].numpy().astype(np.float64))
+            hit = np.minimum(hit, scene.first_hit(rays).astype(np.float64))
         return hit
 
     def distance(self, points: torch.Tensor) -> torch.Tensor:
@@ -187,13 +179,6 @@ class _SignedDistance(torch.autograd.Function):
     def backward(ctx, grad_out: torch.Tensor) -> tuple[torch.Tensor, None]:  # type: ignore[override]
         (g,) = ctx.saved_tensors
         return grad_out[:, None] * g, None
-
-
-def plane_distance(points: torch.Tensor, normal: Sequence[float], offset: float) -> torch.Tensor:
-    """Signed distance of world points to the support plane ``normal . x = offset`` (up = positive)."""
-    n = torch.as_tensor(np.asarray(normal, dtype=np.float64), dtype=points.dtype)
-    n = n / torch.linalg.norm(n)
-    return points @ n - offset
 
 
 @dataclass(frozen=True)

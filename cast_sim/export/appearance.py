@@ -16,8 +16,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 import trimesh
 
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.export.collision import geometry_only
 from cast_sim.export.options import ExportOptions
+from cast_sim.geometry import PIXEL_CENTER, Raycaster
 from cast_sim.scene import Scene, SceneObject
 
 log = logging.getLogger(__name__)
@@ -63,7 +65,7 @@ def _texel_barycentrics(size: int, cell: float, grid: int, n_faces: int) -> tupl
     Clamping makes gutter texels copy the nearest chart point, which dilates the charts.
     """
     ys, xs = np.mgrid[0:size, 0:size]
-    px = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
+    px = np.stack([xs.ravel() + PIXEL_CENTER, ys.ravel() + PIXEL_CENTER], axis=1)
     col = np.minimum((px[:, 0] // cell).astype(int), grid - 1)
     row = np.minimum((px[:, 1] // cell).astype(int), grid - 1)
     local = px - np.stack([col, row], axis=1) * cell
@@ -95,18 +97,10 @@ def _mean_colour(photo: np.ndarray, mask: np.ndarray | None, fallback: np.ndarra
     return fallback
 
 
-def _raycaster(scene: Scene, geoms: list[trimesh.Trimesh]):
-    """An open3d ray-casting scene of every object's surface, world frame."""
-    import open3d as o3d  # lazily, as every open3d user: docs/conventions.md, Imports
-
-    rc = o3d.t.geometry.RaycastingScene()
-    for o, g in zip(scene.objects, geoms, strict=True):
-        wm = g.copy().apply_transform(o.world_from_object)
-        rc.add_triangles(
-            o3d.core.Tensor(np.asarray(wm.vertices, np.float32)),
-            o3d.core.Tensor(np.asarray(wm.faces, np.uint32)),
-        )
-    return rc
+def _raycaster(scene: Scene, geoms: list[trimesh.Trimesh]) -> Raycaster:
+    """A ray caster of every object's surface, world frame."""
+    return Raycaster([g.copy().apply_transform(o.world_from_object)
+                      for o, g in zip(scene.objects, geoms, strict=True)])
 
 
 def _texture_side(name: str, requested: int, n_faces: int) -> tuple[int, str | None]:
@@ -147,7 +141,7 @@ def _view(scene: Scene) -> _View:
 
 
 def _sample_photo(
-    view: _View, rc, o: SceneObject, g: trimesh.Trimesh, face: np.ndarray, bary: np.ndarray,
+    view: _View, rc: Raycaster, o: SceneObject, g: trimesh.Trimesh, face: np.ndarray, bary: np.ndarray,
     mask: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The texels the camera sees of ``o`` (indices into the atlas) and their photo colours.
@@ -155,8 +149,6 @@ def _sample_photo(
     A texel is seen when its point faces the eye, lies in front of the camera, projects into
     the photo (and the object's mask) and is the first surface the ray from the eye meets.
     """
-    import open3d as o3d  # lazily, as every open3d user: docs/conventions.md, Imports
-
     photo, eye, camera_from_world = view.photo, view.eye, view.camera_from_world
     h_img, w_img = photo.shape[:2]
     rot, trans = o.world_from_object[:3, :3], o.world_from_object[:3, 3]
@@ -187,7 +179,7 @@ def _sample_photo(
         dist = np.linalg.norm(to_eye[idx], axis=1)
         dirs = -to_eye[idx] / dist[:, None]
         rays = np.concatenate([np.broadcast_to(eye, dirs.shape), dirs], axis=1).astype(np.float32)
-        t_hit = rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        t_hit = rc.first_hit(rays)
         seen[idx] = t_hit >= dist - (SEEN_SLACK + SEEN_SLACK_PER_M * dist)
     sampled = photo[pix[seen, 1], pix[seen, 0]].astype(float)
     return sub[seen], sampled
@@ -229,6 +221,7 @@ def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> S
 
     objects: list[SceneObject] = []
     warnings: list[str] = []
+    diag = Diagnostics(log, warnings)
     layouts: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
     for o, g in zip(scene.objects, geoms, strict=True):
         mask = _object_mask(scene, o)
@@ -236,8 +229,7 @@ def bake_appearance(scene: Scene, options: ExportOptions = ExportOptions()) -> S
         n_faces = len(g.faces)
         size, warning = _texture_side(o.name, options.texture_size, n_faces)
         if warning is not None:
-            log.warning(warning)
-            warnings.append(warning)
+            diag.warn(warning)
         if size == 0:
             colour = mean if mean is not None else np.asarray(o.color[:3]) * 255
             objects.append(replace(o, color=(*(colour / 255.0).tolist(), 1.0)))

@@ -15,6 +15,7 @@ from dataclasses import replace
 import numpy as np
 import trimesh
 
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import ExportError
 from cast_sim.export.collision import geometry_only
 from cast_sim.export.options import ExportOptions
@@ -116,13 +117,13 @@ def compute_mass(scene: Scene, options: ExportOptions = ExportOptions()) -> Scen
     """
     objects: list[SceneObject] = []
     warnings: list[str] = []
+    diag = Diagnostics(log, warnings)
     for o in scene.objects:
         density = options.density if options.density is not None else density_for_label(o.label)
         mass, com, inertia, warning = mass_properties(o.mesh, density)
         if warning:
             msg = f"{o.name}: {warning}"
-            log.warning(msg)
-            warnings.append(msg)
+            diag.warn(msg)
         objects.append(
             replace(
                 o, density=density, mass=mass, center_of_mass=com, inertia=inertia,

@@ -37,6 +37,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless default; only effective be
 import numpy as np
 
 from cast_sim.export.mjcf import MJCF_FILE, quat_wxyz
+from cast_sim.geometry import PIXEL_CENTER
 from cast_sim.scene import Camera, Scene
 
 log = logging.getLogger(__name__)
@@ -234,9 +235,8 @@ def render_to_photo(ids: np.ndarray, camera: Camera, render_K: np.ndarray) -> np
     """
     height, width = ids.shape
     photo = photo_intrinsics(camera, width, height)
-    # Pixel j's centre is at j + 0.5 (cast_sim.reconstruct.plane.PIXEL_CENTER).
-    x = ((np.arange(width) + 0.5) - photo[0, 2]) / photo[0, 0]
-    y = ((np.arange(height) + 0.5) - photo[1, 2]) / photo[1, 1]
+    x = ((np.arange(width) + PIXEL_CENTER) - photo[0, 2]) / photo[0, 0]
+    y = ((np.arange(height) + PIXEL_CENTER) - photo[1, 2]) / photo[1, 1]
     cols = np.floor(x * render_K[0, 0] + render_K[0, 2]).astype(int)
     rows = np.floor(y * render_K[1, 1] + render_K[1, 2]).astype(int)
     inside = (rows[:, None] >= 0) & (rows[:, None] < height) & (cols[None] >= 0) & (cols[None] < width)
@@ -246,8 +246,8 @@ def render_to_photo(ids: np.ndarray, camera: Camera, render_K: np.ndarray) -> np
 
 def resample_masks(masks: np.ndarray, width: int, height: int) -> np.ndarray:
     """Instance masks (H x W ids) at ``width`` x ``height``, nearest pixel centre."""
-    rows = np.minimum(((np.arange(height) + 0.5) * masks.shape[0] / height).astype(int), masks.shape[0] - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * masks.shape[1] / width).astype(int), masks.shape[1] - 1)
+    rows = np.minimum(((np.arange(height) + PIXEL_CENTER) * masks.shape[0] / height).astype(int), masks.shape[0] - 1)
+    cols = np.minimum(((np.arange(width) + PIXEL_CENTER) * masks.shape[1] / width).astype(int), masks.shape[1] - 1)
     return masks[rows[:, None], cols[None]]
 
 

@@ -29,6 +29,8 @@ from functools import cached_property
 import numpy as np
 import trimesh
 
+from cast_sim.geometry import Raycaster
+
 MIN_PART_VOLUME = 1e-10
 """Convex parts smaller than this (m^3) are slivers and are dropped (MuJoCo rejects them)."""
 SAMPLE_SPACING = 2e-3
@@ -70,12 +72,7 @@ class SurfaceQuery:
     """A closed surface's signed distance, closest points and dense samples (open3d BVH)."""
 
     def __init__(self, mesh: trimesh.Trimesh, seed: int = 0) -> None:
-        import open3d as o3d  # lazily, as every open3d user: docs/conventions.md, Imports
-
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                                  o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-        self._o3d = o3d
+        self._raycaster = Raycaster([mesh])
         self._mesh = mesh
         self._seed = seed
 
@@ -89,8 +86,7 @@ class SurfaceQuery:
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (m, positive outside)."""
-        t = self._o3d.core.Tensor(np.asarray(points, np.float32))
-        return self._scene.compute_signed_distance(t).numpy().astype(float)
+        return self._raycaster.signed_distance(points).astype(float)
 
     def section(self, origin: np.ndarray, normal: np.ndarray) -> np.ndarray:
         """Points where the surface crosses the plane (the ends of its section's segments)."""
@@ -99,10 +95,9 @@ class SurfaceQuery:
 
     def foot(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The closest surface point to ``point`` and the outward normal there."""
-        t = self._o3d.core.Tensor(np.asarray(point, np.float32).reshape(1, 3))
-        ans = self._scene.compute_closest_points(t)
-        face = int(ans["primitive_ids"].numpy()[0])
-        return ans["points"].numpy()[0].astype(float), np.asarray(self._mesh.face_normals[face], float)
+        ans = self._raycaster.closest(np.asarray(point, np.float32).reshape(1, 3))
+        face = int(ans["primitive_ids"][0])
+        return ans["points"][0].astype(float), np.asarray(self._mesh.face_normals[face], float)
 
 
 def _hull_samples(triangles: np.ndarray, normals: np.ndarray,

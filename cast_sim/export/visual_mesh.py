@@ -23,6 +23,7 @@ import numpy as np
 import trimesh
 
 from cast_sim.errors import ExportError
+from cast_sim.geometry import Raycaster
 
 # ----------------------------------------------------------------------------- constants
 MAX_DEVIATION = 5e-4
@@ -109,20 +110,12 @@ class _Surface:
     """A mesh with its distance query and its probe points (every vertex plus seeded samples)."""
 
     def __init__(self, mesh: trimesh.Trimesh, samples: int) -> None:
-        import open3d as o3d  # lazily, as every open3d user: docs/conventions.md, Imports
-
-        self._o3c = o3d.core
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(
-            o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-            o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
-        )
+        self._raycaster = Raycaster([mesh])
         points, _ = trimesh.sample.sample_surface(mesh, samples, seed=_SEED)
         self.probes = np.concatenate([np.asarray(mesh.vertices, float), np.asarray(points, float)])
 
     def distance(self, points: np.ndarray) -> np.ndarray:
-        query = self._o3c.Tensor(np.asarray(points, np.float32))
-        return self._scene.compute_distance(query).numpy().astype(float)
+        return self._raycaster.distance(points).astype(float)
 
 
 def _deviation(a: _Surface, b: _Surface) -> float:

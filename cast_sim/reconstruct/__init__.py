@@ -18,11 +18,12 @@ import numpy as np
 import trimesh
 
 from cast_sim import checks
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import ReconstructError
+from cast_sim.geometry import backproject, intrinsics_matrix
 from cast_sim.reconstruct.inputs import Inputs, load_inputs
 from cast_sim.reconstruct.plane import (
     PlaneOptions,
-    backproject,
     fit_support_plane,
     world_from_camera_for_plane,
 )
@@ -125,7 +126,7 @@ class Observation:
     @property
     def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the intrinsic matrix
         """The 3x3 intrinsic matrix."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        return intrinsics_matrix(self.fx, self.fy, self.cx, self.cy)
 
 
 @dataclass(frozen=True)
@@ -187,36 +188,32 @@ def reconstruct(
     """
     say = progress or (lambda _msg: None)
     t0 = time.perf_counter()
-    warnings = list(inputs.warnings)
+    diag = Diagnostics(log, list(inputs.warnings))
     record = _sources_record(inputs)
     obs = _given_observation(inputs)
-    _warn_unused_models(obs, options, warnings)
-    obs = _masks_from_model(obs, options, warnings, record, say)
-    obs = _with_depth(obs, options, warnings, record, say)
+    _warn_unused_models(obs, options, diag)
+    obs = _masks_from_model(obs, options, diag, record, say)
+    obs = _with_depth(obs, options, diag, record, say)
     frame = _world_frame(obs, options.plane, say)
-    obs = _masks_from_geometry(obs, frame, options, warnings, record, say)
-    kept = _objects_with_depth(obs, options, warnings)
-    drafts = _draft_objects(obs, frame, kept, options, warnings, record, say)
+    obs = _masks_from_geometry(obs, frame, options, diag, record, say)
+    kept = _objects_with_depth(obs, options, diag)
+    drafts = _draft_objects(obs, frame, kept, options, diag, record, say)
     if options.completion.exclusive:
-        drafts = _exclusive(drafts, obs, frame, options.completion, say, warnings)
-    objects = _scene_objects(drafts, obs.photo, options, warnings)
+        drafts = _exclusive(drafts, obs, frame, options.completion, say, diag)
+    objects = _scene_objects(drafts, obs.photo, options, diag)
     if not objects:
         raise ReconstructError("no object could be completed into a solid mesh")
     assert obs.masks is not None and obs.depth is not None
     scene = Scene(
         camera=frame.camera, objects=tuple(objects), photo=obs.photo,
         masks=obs.masks.astype(np.uint16), depth=obs.depth.astype(np.float32),
-        inputs=record, warnings=tuple(warnings),
+        inputs=record, warnings=diag.messages,
     )
     return scene.with_timing("reconstruct", time.perf_counter() - t0)
 
 
 # ------------------------------------------------------------------------ the observation
 
-
-def _warn(warnings: list[str], msg: str) -> None:
-    log.warning(msg)
-    warnings.append(msg)
 
 
 def _sources_record(inputs: Inputs) -> dict:
@@ -240,16 +237,16 @@ def _given_observation(inputs: Inputs) -> Observation:
     )
 
 
-def _warn_unused_models(obs: Observation, options: ReconstructOptions, warnings: list[str]) -> None:
+def _warn_unused_models(obs: Observation, options: ReconstructOptions, diag: Diagnostics) -> None:
     """A model asked for what the input already has is not run: say so."""
     for given, model, what in ((obs.depth, options.depth_model, "depth model"),
                                (obs.masks, options.segment_model, "segmentation model")):
         if given is not None and model is not None:
-            _warn(warnings, f"the {what} is not used: the input already has its "
-                            f"{'depth' if what[0] == 'd' else 'masks'}")
+            diag.warn(f"the {what} is not used: the input already has its "
+                      f"{'depth' if what[0] == 'd' else 'masks'}")
 
 
-def _masks_from_model(obs: Observation, options: ReconstructOptions, warnings: list[str], record: dict,
+def _masks_from_model(obs: Observation, options: ReconstructOptions, diag: Diagnostics, record: dict,
                       say: Progress) -> Observation:
     """Masks and labels from the open-vocabulary model, when asked for and none are given."""
     if obs.masks is not None or options.segment_model is None:
@@ -259,25 +256,25 @@ def _masks_from_model(obs: Observation, options: ReconstructOptions, warnings: l
     say("segmenting the photo with the open-vocabulary model")
     seg = segment_photo(obs.photo, options.segment_model)  # type: ignore[arg-type]
     masks, labels = seg.masks, {**seg.labels, **obs.labels}
-    warnings.extend(seg.warnings)
+    diag.extend(seg.warnings)
     record.update(seg.record())
     if options.vlm_filter is not None:
-        masks, labels = _vlm_filter(obs.photo, masks, labels, options, warnings, record, say)
+        masks, labels = _vlm_filter(obs.photo, masks, labels, options, diag, record, say)
     return replace(obs, masks=masks, labels=labels)
 
 
-def _with_depth(obs: Observation, options: ReconstructOptions, warnings: list[str], record: dict,
+def _with_depth(obs: Observation, options: ReconstructOptions, diag: Diagnostics, record: dict,
                 say: Progress) -> Observation:
     """The observation with its depth: the given one, else a depth model's, else the photo-only estimate's."""
     if obs.depth is not None:
         record["depth_source"] = "file"
         return obs
     if options.depth_model is not None:
-        return _depth_from_model(obs, options, warnings, record, say)
-    return _depth_from_photo(obs, options, warnings, record, say)
+        return _depth_from_model(obs, options, diag, record, say)
+    return _depth_from_photo(obs, options, diag, record, say)
 
 
-def _depth_from_model(obs: Observation, options: ReconstructOptions, warnings: list[str], record: dict,
+def _depth_from_model(obs: Observation, options: ReconstructOptions, diag: Diagnostics, record: dict,
                       say: Progress) -> Observation:
     from cast_sim.backends.depth import DepthOptions, estimate_depth
 
@@ -289,7 +286,7 @@ def _depth_from_model(obs: Observation, options: ReconstructOptions, warnings: l
     if est.backend.startswith("moge"):  # MoGe estimates the intrinsics along with the depth
         obs = replace(obs, fx=est.fx, fy=est.fy, cx=est.cx, cy=est.cy, intrinsics_source="moge")
     for w in est.warnings:
-        warnings.append(f"depth model: {w}")
+        diag.record(f"depth model: {w}")
     record.update(est.record())
     record["intrinsics_source"] = obs.intrinsics_source
     if not np.isfinite(est.depth).any():
@@ -297,7 +294,7 @@ def _depth_from_model(obs: Observation, options: ReconstructOptions, warnings: l
     return replace(obs, depth=est.depth)
 
 
-def _depth_from_photo(obs: Observation, options: ReconstructOptions, warnings: list[str], record: dict,
+def _depth_from_photo(obs: Observation, options: ReconstructOptions, diag: Diagnostics, record: dict,
                       say: Progress) -> Observation:
     """Depth, intrinsics and (when none are given) masks from the photo-only estimator."""
     from cast_sim.reconstruct.photo_only import PhotoOnlyOptions, estimate_from_photo
@@ -309,7 +306,7 @@ def _depth_from_photo(obs: Observation, options: ReconstructOptions, warnings: l
         labels=obs.labels,
         options=options.photo_only or PhotoOnlyOptions(),  # type: ignore[arg-type]
     )
-    warnings.extend(est.warnings)
+    diag.extend(est.warnings)
     record.update({"depth_source": "estimated", "intrinsics_source": est.intrinsics_source,
                    "depth_estimate": est.assumptions})
     return replace(obs, fx=est.fx, fy=est.fy, cx=est.cx, cy=est.cy, intrinsics_source=est.intrinsics_source,
@@ -342,7 +339,7 @@ def _world_frame(obs: Observation, options: PlaneOptions, say: Progress) -> Worl
 
 
 def _masks_from_geometry(obs: Observation, frame: WorldFrame, options: ReconstructOptions,
-                         warnings: list[str], record: dict, say: Progress) -> Observation:
+                         diag: Diagnostics, record: dict, say: Progress) -> Observation:
     """Masks of what stands on the support plane, when no step has given any."""
     if obs.masks is not None:
         record.setdefault("masks_source", "file")
@@ -350,10 +347,10 @@ def _masks_from_geometry(obs: Observation, frame: WorldFrame, options: Reconstru
     say("segmenting the objects on the support plane")
     seg = segment_rgbd(frame.points_world, obs.photo, options=options.segment)
     masks, labels = seg.masks, obs.labels
-    warnings.extend(seg.warnings)
+    diag.extend(seg.warnings)
     record["masks_source"] = "segmented"
     if options.vlm_filter is not None:
-        masks, labels = _vlm_filter(obs.photo, masks, labels, options, warnings, record, say)
+        masks, labels = _vlm_filter(obs.photo, masks, labels, options, diag, record, say)
     return replace(obs, masks=masks, labels=labels)
 
 
@@ -362,7 +359,7 @@ def _vlm_filter(
     masks: np.ndarray,
     labels: dict[int, str],
     options: ReconstructOptions,
-    warnings: list[str],
+    diag: Diagnostics,
     record: dict,
     say: Progress,
 ) -> tuple[np.ndarray, dict[int, str]]:
@@ -372,7 +369,7 @@ def _vlm_filter(
     say("asking the VLM which detections are real objects")
     ids = [int(i) for i in np.unique(masks) if i != 0]
     keep, msgs = vlm_real_objects(photo, masks, labels, options.vlm_filter)  # type: ignore[arg-type]
-    warnings.extend(msgs)
+    diag.extend(msgs)
     dropped = sorted(set(ids) - keep)
     record["vlm_filter"] = {"model": options.vlm_filter.model,  # type: ignore[attr-defined]
                             "samples": options.vlm_filter.samples,  # type: ignore[attr-defined]
@@ -388,7 +385,7 @@ def _vlm_filter(
 
 
 def _objects_with_depth(obs: Observation, options: ReconstructOptions,
-                        warnings: list[str]) -> list[tuple[int, np.ndarray]]:
+                        diag: Diagnostics) -> list[tuple[int, np.ndarray]]:
     """(mask id, its pixels) of every object with enough depth points under its mask."""
     assert obs.masks is not None and obs.depth is not None
     ids = [int(i) for i in np.unique(obs.masks) if i != 0]
@@ -402,7 +399,7 @@ def _objects_with_depth(obs: Observation, options: ReconstructOptions,
         m = obs.masks == mask_id
         n = int((m & valid).sum())
         if n < options.min_object_points:
-            _warn(warnings, f"object {mask_id}: only {n} depth points under its mask; dropped")
+            diag.warn(f"object {mask_id}: only {n} depth points under its mask; dropped")
             continue
         kept.append((mask_id, m))
     if not kept:
@@ -422,7 +419,7 @@ def _unique_names(labels: list[str]) -> list[str]:
 
 
 def _draft_objects(obs: Observation, frame: WorldFrame, kept: list[tuple[int, np.ndarray]],
-                   options: ReconstructOptions, warnings: list[str], record: dict,
+                   options: ReconstructOptions, diag: Diagnostics, record: dict,
                    say: Progress) -> list[ObjectDraft]:
     """A world mesh of every kept object: the generator's when one is asked for, else the completion's.
 
@@ -440,7 +437,7 @@ def _draft_objects(obs: Observation, frame: WorldFrame, kept: list[tuple[int, np
         if generator is not None:
             say(f"generating {name} with {generator.name} ({i + 1}/{len(kept)})")
             mesh_world, method = _generate(generator, name, label, obs.photo, m, frame.points_world[m & valid],
-                                           frame, options, warnings, record)
+                                           frame, options, diag, record)
             visible_points = int((m & valid).sum())
         if mesh_world is None:
             say(f"completing {name} ({i + 1}/{len(kept)})")
@@ -448,9 +445,9 @@ def _draft_objects(obs: Observation, frame: WorldFrame, kept: list[tuple[int, np
                 comp = complete_object(mask_id, obs.masks, obs.depth, frame.camera.K, frame.world_from_camera,
                                        options.completion)
             except ReconstructError as e:
-                _warn(warnings, f"{name}: not completed ({e}); dropped")
+                diag.warn(f"{name}: not completed ({e}); dropped")
                 continue
-            warnings.extend(f"{name}: {w}" for w in comp.warnings)
+            diag.extend(f"{name}: {w}" for w in comp.warnings)
             mesh_world, method, visible_points = comp.mesh_world, comp.method, comp.visible_points
         drafts.append(ObjectDraft(mask_id=mask_id, mask=m, label=label, name=name, mesh_world=mesh_world,
                                   method=method, visible_points=visible_points))
@@ -470,7 +467,7 @@ def _load_generator(options: ReconstructOptions, record: dict, say: Progress) ->
 
 
 def _generate(generator: object, name: str, label: str, photo: np.ndarray, mask: np.ndarray,
-              visible: np.ndarray, frame: WorldFrame, options: ReconstructOptions, warnings: list[str],
+              visible: np.ndarray, frame: WorldFrame, options: ReconstructOptions, diag: Diagnostics,
               record: dict) -> tuple[trimesh.Trimesh | None, str]:
     """The generator's mesh of one object aligned in the world, or None (warned) when it failed."""
     from cast_sim.backends.generators import crop_input, generate_object
@@ -482,9 +479,9 @@ def _generate(generator: object, name: str, label: str, photo: np.ndarray, mask:
         gen = generate_object(generator, item, frame.camera.K, frame.world_from_camera, mask,
                               gopts)  # type: ignore[arg-type]
     except BackendError as e:
-        _warn(warnings, f"{name}: {e}; falling back to shape completion")
+        diag.warn(f"{name}: {e}; falling back to shape completion")
         return None, ""
-    warnings.extend(f"{name}: {w}" for w in gen.warnings)
+    diag.extend(f"{name}: {w}" for w in gen.warnings)
     a = gen.alignment
     record["generator"]["objects"][name] = {
         "scale": round(a.scale, 6), "chamfer_mm": round(a.chamfer * 1e3, 3),
@@ -509,7 +506,7 @@ def _overlapping_carved(draft: ObjectDraft, carved: dict[int, trimesh.Trimesh]) 
 
 
 def _exclusive(drafts: list[ObjectDraft], obs: Observation, frame: WorldFrame, options: CompletionOptions,
-               say: Progress, warnings: list[str]) -> list[ObjectDraft]:
+               say: Progress, diag: Diagnostics) -> list[ObjectDraft]:
     """Complete again, against the others, each carved object whose mesh overlaps another's.
 
     Each object is completed alone, so two can fill the same hidden space; the second
@@ -528,7 +525,7 @@ def _exclusive(drafts: list[ObjectDraft], obs: Observation, frame: WorldFrame, o
             comp = complete_object(draft.mask_id, obs.masks, obs.depth, frame.camera.K,  # type: ignore[arg-type]
                                    frame.world_from_camera, options, neighbours=overlapping)
         except ReconstructError as e:
-            _warn(warnings, f"{draft.name}: completion against its neighbours failed ({e}); kept the first one")
+            diag.warn(f"{draft.name}: completion against its neighbours failed ({e}); kept the first one")
             out.append(draft)
             continue
         out.append(replace(draft, mesh_world=comp.mesh_world, method=comp.method,
@@ -542,7 +539,7 @@ def _mean_colour(photo: np.ndarray, mask: np.ndarray) -> tuple[float, float, flo
 
 
 def _scene_objects(drafts: list[ObjectDraft], photo: np.ndarray, options: ReconstructOptions,
-                   warnings: list[str]) -> list[SceneObject]:
+                   diag: Diagnostics) -> list[SceneObject]:
     """The drafts as SceneObjects in their object frames; meshes too thin to simulate are dropped (warned)."""
     objects: list[SceneObject] = []
     for d in drafts:
@@ -550,8 +547,8 @@ def _scene_objects(drafts: list[ObjectDraft], photo: np.ndarray, options: Recons
         extent = mesh_world.extents if len(mesh_world.vertices) else np.zeros(3)
         if (not mesh_world.is_watertight or extent.min() < options.min_thickness
                 or abs(mesh_world.volume) < options.min_thickness**3):
-            _warn(warnings, f"{d.name}: completed mesh is too thin to simulate (extents "
-                            f"{', '.join(f'{e * 1000:.1f}' for e in extent)} mm); dropped")
+            diag.warn(f"{d.name}: completed mesh is too thin to simulate (extents "
+                      f"{', '.join(f'{e * 1000:.1f}' for e in extent)} mm); dropped")
             continue
         lo, hi = mesh_world.bounds
         # Object frame: bottom centre of the bounding box, axes parallel to the world's.

@@ -30,7 +30,9 @@ from typing import IO, Any
 import numpy as np
 from PIL import ExifTags, Image, ImageOps
 
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import InputError
+from cast_sim.geometry import PIXEL_CENTER
 from cast_sim.jsonfile import JsonProblem, read_json
 
 log = logging.getLogger(__name__)
@@ -182,12 +184,8 @@ def load_inputs(
             implausible, or inconsistent with the others (the message names the file
             and the problem).
     """
-    warnings_: list[str] = []
-
-    def warn(message: str) -> None:
-        log.warning(message)
-        warnings_.append(message)
-
+    diag = Diagnostics(log)
+    warn = diag.warn
     limit = _check_max_pixels(max_pixels)
     photo_path = Path(photo)
     rgb, exif_focal = _load_photo(photo_path, warn, limit)
@@ -201,7 +199,7 @@ def load_inputs(
     return Inputs(
         photo=rgb, photo_path=photo_path, depth=depth_m, depth_path=depth_path,
         fx=fx, fy=fy, cx=cx, cy=cy, intrinsics_source=source,
-        masks=label_image, masks_path=masks_path, labels=label_map, warnings=tuple(warnings_),
+        masks=label_image, masks_path=masks_path, labels=label_map, warnings=diag.messages,
     )
 
 
@@ -711,8 +709,8 @@ def _read_exr(path: Path, max_pixels: int) -> np.ndarray:
 def _resize_nearest(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     # Nearest neighbour never averages a valid depth with a NaN or across an edge.
     h, w = shape
-    rows = np.minimum(((np.arange(h) + 0.5) * a.shape[0] / h).astype(np.int64), a.shape[0] - 1)
-    cols = np.minimum(((np.arange(w) + 0.5) * a.shape[1] / w).astype(np.int64), a.shape[1] - 1)
+    rows = np.minimum(((np.arange(h) + PIXEL_CENTER) * a.shape[0] / h).astype(np.int64), a.shape[0] - 1)
+    cols = np.minimum(((np.arange(w) + PIXEL_CENTER) * a.shape[1] / w).astype(np.int64), a.shape[1] - 1)
     return np.ascontiguousarray(a[rows[:, None], cols[None, :]])
 
 

@@ -18,10 +18,6 @@ from cast_sim.errors import ReconstructError
 
 log = logging.getLogger(__name__)
 
-PIXEL_CENTER = 0.5
-"""Pixel (i, j) is sampled at continuous image coordinates (j + 0.5, i + 0.5), the
-convention of MuJoCo's renderer and of tests/synth.py (principal point W/2, H/2)."""
-
 # Tuned constants of the support-plane fit.
 MIN_POINTS = 10
 """Fewest valid depth points a plane is fitted to."""
@@ -38,33 +34,6 @@ NOISE_SIGMAS = 3.0
 """The inlier band is this many noise sigmas (clipped, see ``PlaneOptions.max_threshold_factor``)."""
 MAD_TO_SIGMA = 1.4826
 """Median absolute deviation -> standard deviation of a normal distribution."""
-
-
-def backproject(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """Camera-frame points of every pixel of a depth map.
-
-    Args:
-        depth: H x W metres along the camera z axis; NaN (or non-positive) = missing.
-        fx: Focal length along x, pixels.
-        fy: Focal length along y, pixels.
-        cx: Principal point x, pixels.
-        cy: Principal point y, pixels.
-
-    Returns:
-        H x W x 3 float64 points in the OpenCV camera frame (x right, y down, z
-        forward), NaN where the depth is missing. Pixel centres are at
-        ``index + PIXEL_CENTER``.
-    """
-    z = np.asarray(depth, dtype=np.float64)
-    if z.ndim != 2:
-        raise ValueError(f"depth must be H x W, got shape {z.shape}")
-    z = np.where(np.isfinite(z) & (z > 0), z, np.nan)
-    h, w = z.shape
-    u = np.arange(w, dtype=np.float64) + PIXEL_CENTER
-    v = np.arange(h, dtype=np.float64) + PIXEL_CENTER
-    x = (u[None, :] - cx) / fx * z
-    y = (v[:, None] - cy) / fy * z
-    return np.stack([x, y, z], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -150,7 +119,7 @@ def fit_support_plane(
 
     Args:
         points_camera: H x W x 3 camera-frame points (NaN = missing), e.g. from
-            :func:`backproject`.
+            :func:`cast_sim.geometry.backproject`.
         exclude: Optional H x W bool of pixels that are not support (object masks);
             they are also the object points the support must lie below.
         options: See :class:`PlaneOptions`.

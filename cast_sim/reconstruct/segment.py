@@ -39,6 +39,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cast_sim import checks
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -170,12 +171,12 @@ def segment_rgbd(
     """
     points, photo, valid = _check_inputs(points_world, photo, valid)
     h, w = points.shape[:2]
-    warnings: list[str] = []
+    diag = Diagnostics(log)
     ok = valid & np.isfinite(points).all(axis=2)
     above = ok & (points[..., 2] > options.plane_clearance)
     if not above.any():
-        _warn(warnings, "no depth points above the support plane: no object segmented")
-        return Segmentation(np.zeros((h, w), np.uint16), tuple(warnings))
+        diag.warn("no depth points above the support plane: no object segmented")
+        return Segmentation(np.zeros((h, w), np.uint16), diag.messages)
 
     pts = np.where(ok[..., None], points, np.nan)
     spacing = _neighbour_spacing(pts, above)
@@ -207,8 +208,8 @@ def segment_rgbd(
     for k, idx in enumerate(segments, start=1):
         labels[idx] = k
     labels = _clean(ctx, labels.reshape(h, w))
-    masks = _filter_and_order(ctx, labels, warnings)
-    return Segmentation(masks, tuple(warnings))
+    masks = _filter_and_order(ctx, labels, diag)
+    return Segmentation(masks, diag.messages)
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -233,11 +234,6 @@ def _check_inputs(
     if valid.shape != points.shape[:2]:
         raise InputError(None, f"valid must be H x W {points.shape[:2]}, got {valid.shape}")
     return points, np.ascontiguousarray(photo[..., :3]), valid
-
-
-def _warn(warnings: list[str], msg: str) -> None:
-    log.warning(msg)
-    warnings.append(msg)
 
 
 # ------------------------------------------------------------------------ image features
@@ -698,7 +694,7 @@ def _shows_plane(ctx: _Context, region: np.ndarray) -> bool:
     return bool(z.size and (z <= ctx.options.plane_clearance).mean() > 0.5)
 
 
-def _filter_and_order(ctx: _Context, labels: np.ndarray, warnings: list[str]) -> np.ndarray:
+def _filter_and_order(ctx: _Context, labels: np.ndarray, diag: Diagnostics) -> np.ndarray:
     opts = ctx.options
     h, w = ctx.shape
     kept: list[tuple[float, float, np.ndarray]] = []
@@ -716,23 +712,23 @@ def _filter_and_order(ctx: _Context, labels: np.ndarray, warnings: list[str]) ->
         vs, ucol = np.nonzero(m)
         where = f"around pixel (u={int(ucol.mean())}, v={int(vs.mean())})"
         if n < opts.min_pixels:
-            _warn(warnings, f"dropped a cluster of {n} pixels {where}: fewer than "
-                            f"min_pixels={opts.min_pixels}, too small to simulate")
+            diag.warn(f"dropped a cluster of {n} pixels {where}: fewer than "
+                      f"min_pixels={opts.min_pixels}, too small to simulate")
             continue
         ext = _extent(pix) if len(pix) else np.zeros(3)
         size_cm = "x".join(f"{100 * e:.1f}" for e in ext)
         if ext.max() < opts.min_extent:
-            _warn(warnings, f"dropped a cluster of {n} pixels {where}: {size_cm} cm, smaller "
-                            f"than min_extent={100 * opts.min_extent:.1f} cm in every direction")
+            diag.warn(f"dropped a cluster of {n} pixels {where}: {size_cm} cm, smaller "
+                      f"than min_extent={100 * opts.min_extent:.1f} cm in every direction")
             continue
         if ext[:2].max() > opts.max_extent:
-            _warn(warnings, f"dropped a cluster of {n} pixels {where}: {size_cm} cm, wider "
-                            f"than max_extent={100 * opts.max_extent:.0f} cm (background?)")
+            diag.warn(f"dropped a cluster of {n} pixels {where}: {size_cm} cm, wider "
+                      f"than max_extent={100 * opts.max_extent:.0f} cm (background?)")
             continue
         kept.append((float(ucol.mean()), float(vs.mean()), m))
     if crumbs:
-        _warn(warnings, f"dropped {len(crumbs)} fragment(s) of {min(crumbs)}-{max(crumbs)} "
-                        f"pixels (< min_pixels/10 = {opts.min_pixels // 10})")
+        diag.warn(f"dropped {len(crumbs)} fragment(s) of {min(crumbs)}-{max(crumbs)} "
+                  f"pixels (< min_pixels/10 = {opts.min_pixels // 10})")
     masks = np.zeros((h, w), np.uint16)
     for new_id, (_, _, m) in enumerate(sorted(kept, key=lambda t: (t[0], t[1])), start=1):
         masks[m] = new_id

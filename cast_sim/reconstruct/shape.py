@@ -34,9 +34,10 @@ from skimage.morphology import convex_hull_image
 
 from cast_sim import checks
 from cast_sim.decimate import decimate_watertight
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import InputError, ReconstructError
+from cast_sim.geometry import backproject_pixels
 from cast_sim.reconstruct.voxels import (
-    PIXEL_CENTER,
     Grid,
     clean,
     column_field,
@@ -208,13 +209,11 @@ def complete_object(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.nd
     if occupied.sum() < MIN_VOXELS:
         raise ReconstructError(f"object {mask_id}: completion left fewer than {MIN_VOXELS} voxels "
                                f"(voxel {view.grid.voxel * 1000:.1f} mm); is the mask right?")
-    warnings: list[str] = []
+    diag = Diagnostics(log)
     mesh = _finish(to_mesh(_occupancy_field(view, occupied), view.grid), view.grid.origin[2], view.grid.voxel,
-                   options.max_faces, warnings)
-    if warnings:
-        warnings = [f"object {mask_id}: {w}" for w in warnings]
+                   options.max_faces, diag)
     return Completion(mesh_world=mesh, method=method, visible_points=len(view.points), score=float(score),
-                      warnings=tuple(warnings))
+                      warnings=tuple(f"object {mask_id}: {w}" for w in diag.messages))
 
 
 def _object_view(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,  # noqa: N803
@@ -387,10 +386,7 @@ def _above_hidden_tops(view: _View) -> np.ndarray:
 
 def _lift(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
     rows, cols = np.nonzero(pixels)
-    z = depth[rows, cols].astype(np.float64)
-    x = (cols + PIXEL_CENTER - K[0, 2]) / K[0, 0] * z
-    y = (rows + PIXEL_CENTER - K[1, 2]) / K[1, 1] * z
-    cam = np.stack([x, y, z], axis=1)
+    cam = backproject_pixels(rows, cols, depth[rows, cols].astype(np.float64), K)
     return cam @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
 
 
@@ -880,7 +876,7 @@ def _score(view: _View, occupied: np.ndarray, raw: np.ndarray | None, rng: np.ra
 
 
 def _finish(mesh: trimesh.Trimesh, support: float, voxel: float, max_faces: int,
-            warnings: list[str]) -> trimesh.Trimesh:
+            diag: Diagnostics) -> trimesh.Trimesh:
     """Smooth lightly, simplify to ``max_faces`` if that keeps it watertight, sit it flat on its support."""
     if not mesh.is_watertight:
         raise ReconstructError("marching cubes produced a mesh that is not watertight")
@@ -895,8 +891,7 @@ def _finish(mesh: trimesh.Trimesh, support: float, voxel: float, max_faces: int,
         else:
             msg = (f"simplification to {max_faces} faces broke watertightness; "
                    f"kept the unsimplified mesh ({len(mesh.faces)} faces)")
-            log.warning(msg)
-            warnings.append(msg)
+            diag.warn(msg)
     v = mesh.vertices.copy()
     v[:, 2] = np.maximum(v[:, 2], support)  # smoothing may push the bottom a hair below its support
     # The carving fills every column down to the support, so the base is flat; the iso-surface

@@ -14,10 +14,7 @@ import trimesh
 from scipy import ndimage
 
 from cast_sim.errors import ReconstructError
-
-PIXEL_CENTER = 0.5
-"""Pixel (i, j) is sampled at image coordinates (j + 0.5, i + 0.5), the convention
-of ``cast_sim.reconstruct.plane`` and tests/synth.py."""
+from cast_sim.geometry import PIXEL_CENTER, Raycaster
 
 # Tuned constants of the voxel helpers.
 MIN_Z_CAM = 1e-9
@@ -218,11 +215,6 @@ def to_mesh(field: np.ndarray, grid: Grid, smooth_sigma: float = 0.5) -> trimesh
 
 def inside(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     """Which points lie inside a watertight mesh (open3d ray parity; fast for many points)."""
-    import open3d as o3d
-
     if not len(points):
         return np.zeros(0, bool)
-    rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                     o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-    return rc.compute_occupancy(o3d.core.Tensor(np.asarray(points, np.float32))).numpy() > 0
+    return Raycaster([mesh]).occupancy(points) > 0

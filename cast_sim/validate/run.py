@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import ValidationError
 from cast_sim.scene import SCENE_FILE, Scene, load, save
 from cast_sim.validate.drake_settle import settle_drake
@@ -299,8 +300,7 @@ def _preview_settled(
         return True
     if make_preview and not had_preview:
         message = "preview skipped: MuJoCo offscreen rendering unavailable"
-        log.warning(message)
-        warnings.append(message)
+        Diagnostics(log, warnings).warn(message)
     return False
 
 

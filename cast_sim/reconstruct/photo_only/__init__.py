@@ -15,7 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cast_sim import checks
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import InputError
+from cast_sim.geometry import intrinsics_matrix
 from cast_sim.reconstruct.photo_only.intrinsics import (
     DEFAULT_FOV_DEG,
     detect_segments,
@@ -130,7 +132,7 @@ class _Intrinsics:
 
     @property
     def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the intrinsic matrix
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        return intrinsics_matrix(self.fx, self.fy, self.cx, self.cy)
 
 
 @dataclass(frozen=True)
@@ -171,12 +173,8 @@ def estimate_from_photo(
         InputError: The photo is not an H x W x 3 uint8 image.
     """
     _check(photo)
-    warnings: list[str] = []
-
-    def warn(msg: str) -> None:
-        log.warning(msg)
-        warnings.append(msg)
-
+    diag = Diagnostics(log)
+    warn = diag.warn
     rng = np.random.default_rng(options.seed)
     segments = detect_segments(photo)
     vps = find_vanishing_points(segments, rng)
@@ -184,9 +182,9 @@ def estimate_from_photo(
     seg = segment_objects_on_support(photo, min_pixels=options.min_pixels, seed=options.seed)
     intr, pose = _support_pose(vps, seg.masks, photo.shape[1], intr, options, warn)
     pitch, roll = pitch_roll_deg(pose.n_up)
-    warnings.extend(seg.warnings)
+    diag.extend(seg.warnings)
     geo, height, height_source = _scaled_metrology(seg, intr.K, pose.n_up, options, labels, warn)
-    warnings.extend(geo.warnings)
+    diag.extend(geo.warnings)
     assumptions = {
         "depth": "estimated",
         "method": "single_view_metrology",
@@ -205,7 +203,7 @@ def estimate_from_photo(
     return PhotoEstimate(
         fx=float(intr.fx), fy=float(intr.fy), cx=float(intr.cx), cy=float(intr.cy), intrinsics_source=intr.source,
         masks=seg.masks, depth=geo.depth, pitch_deg=pitch, roll_deg=roll, camera_height=float(height),
-        assumptions=assumptions, warnings=tuple(warnings),
+        assumptions=assumptions, warnings=diag.messages,
     )
 
 

@@ -17,11 +17,12 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 import trimesh
 from scipy import ndimage
 from skimage.measure import points_in_poly
 
+from cast_sim.diagnostics import Diagnostics
+from cast_sim.geometry import PIXEL_CENTER, Raycaster, pixel_rays
 from cast_sim.reconstruct.photo_only.silhouette import fit_best_prism
 
 log = logging.getLogger(__name__)
@@ -116,8 +117,7 @@ def camera_from_plane(n_up: np.ndarray, camera_height: float) -> np.ndarray:
 
 def _rays(u: np.ndarray, v: np.ndarray, K: np.ndarray, plane_from_cam: np.ndarray) -> np.ndarray:  # noqa: N803
     """Ray directions in the plane frame for pixels (u, v), scaled so that camera z = 1."""
-    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
-    return d @ plane_from_cam[:3, :3].T
+    return pixel_rays(u, v, K) @ plane_from_cam[:3, :3].T
 
 
 def _hit_height(dirs: np.ndarray, origin: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray]:
@@ -140,7 +140,7 @@ def _bottom_contacts(m: np.ndarray, masks: np.ndarray, support: np.ndarray,
     if len(cols) >= 5 and vertical_vp is not None:
         smooth = ndimage.uniform_filter1d(rows.astype(float), 5, mode="nearest")
         tangent = np.column_stack([np.ones(len(cols)), np.gradient(smooth)])
-        pts = np.column_stack([cols + 0.5, smooth + 1.0])
+        pts = np.column_stack([cols + PIXEL_CENTER, smooth + 1.0])  # the bottom edge of the lowest pixel
         to_vp = vertical_vp[None, :2] - pts * vertical_vp[2]
         cos = np.abs((tangent * to_vp).sum(1)) / (np.linalg.norm(tangent, axis=1)
                                                    * np.maximum(np.linalg.norm(to_vp, axis=1), 1e-12))
@@ -354,7 +354,7 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
     Returns:
         The :class:`Metrology`.
     """
-    warnings: list[str] = []
+    diag = Diagnostics(log)
     cam_from_plane = camera_from_plane(n_up, camera_height)
     survey = _Survey(masks=masks, K=K, cam_from_plane=cam_from_plane, plane_from_cam=np.linalg.inv(cam_from_plane),
                      camera_height=camera_height, min_height=min_height, min_height_ratio=min_height_ratio)
@@ -362,18 +362,17 @@ def synthesise_depth(masks: np.ndarray, support: np.ndarray, K: np.ndarray,  # n
     ids = [int(i) for i in np.unique(masks) if i != 0]
     vertical_vp = K @ n_up  # homogeneous image point of the vertical direction
     contacts = {i: _Contacts(*_bottom_contacts(masks == i, masks, support, vertical_vp)) for i in ids}
-    done = _estimate_objects(survey, ids, contacts, warnings)
+    done = _estimate_objects(survey, ids, contacts, diag)
     for i, est in done.items():
         vs, us, t = _front_surface_depth(survey, est, masks == i)
         depth[vs, us] = t.astype(np.float32)
     for i in ids:
         if i not in done:
             msg = f"photo-only: object {i} has no visible contact with a surface; no depth for it"
-            log.warning(msg)
-            warnings.append(msg)
+            diag.warn(msg)
     objects = tuple(done[i] for i in sorted(done))
     return Metrology(depth=depth, objects=objects, camera_from_plane=cam_from_plane,
-                     warnings=tuple(warnings))
+                     warnings=diag.messages)
 
 
 def _table_depth(survey: _Survey, support: np.ndarray) -> np.ndarray:
@@ -384,7 +383,7 @@ def _table_depth(survey: _Survey, support: np.ndarray) -> np.ndarray:
     """
     masks = survey.masks
     h, w = masks.shape
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    u, v = np.meshgrid(np.arange(w) + PIXEL_CENTER, np.arange(h) + PIXEL_CENTER)
     dirs = _rays(u, v, survey.K, survey.plane_from_cam)
     _, t_plane = _hit_height(dirs, survey.origin, 0.0)
     depth = np.full((h, w), np.nan, np.float32)
@@ -397,7 +396,7 @@ def _table_depth(survey: _Survey, support: np.ndarray) -> np.ndarray:
 
 
 def _estimate_objects(survey: _Survey, ids: list[int], contacts: dict[int, _Contacts],
-                      warnings: list[str]) -> dict[int, ObjectEstimate]:
+                      diag: Diagnostics) -> dict[int, ObjectEstimate]:
     """Every object's estimate: those standing on the table first, then those standing on them (a cup on a saucer)."""
     done: dict[int, ObjectEstimate] = {}
     pending = list(ids)
@@ -409,13 +408,13 @@ def _estimate_objects(survey: _Survey, ids: list[int], contacts: dict[int, _Cont
             parent = int(np.bincount(on_objects).argmax()) if len(on_objects) > (below == 0).sum() else 0
             if parent and parent not in done and parent in pending:
                 continue  # its supporter first
-            est = _estimate_object(survey, i, contacts[i], parent if parent in done else 0, done, warnings)
+            est = _estimate_object(survey, i, contacts[i], parent if parent in done else 0, done, diag)
             if est is not None:
                 done[i] = est
             progressed.append(i)
         if not progressed:  # a cycle of "stands on": break it by putting the first on the table
             i = pending[0]
-            est = _estimate_object(survey, i, contacts[i], 0, done, warnings)
+            est = _estimate_object(survey, i, contacts[i], 0, done, diag)
             if est is not None:
                 done[i] = est
             progressed.append(i)
@@ -429,14 +428,10 @@ def _front_surface_depth(survey: _Survey, est: ObjectEstimate,
     K, plane_from_cam, origin = survey.K, survey.plane_from_cam, survey.origin  # noqa: N806
     solid = _solid(est.shape, est.footprint, est.base_z, est.height)
     solid.apply_transform(survey.cam_from_plane)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(solid.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(solid.faces, np.uint32)))
     vs, us = np.nonzero(m)
-    d_cam = np.stack([(us + 0.5 - K[0, 2]) / K[0, 0], (vs + 0.5 - K[1, 2]) / K[1, 1],
-                      np.ones(len(us))], -1)
+    d_cam = pixel_rays(us + PIXEL_CENTER, vs + PIXEL_CENTER, K)
     rays = np.concatenate([np.zeros_like(d_cam), d_cam], -1).astype(np.float32)
-    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()  # d_cam has z = 1: t is depth
+    t = Raycaster([solid]).first_hit(rays)  # d_cam has z = 1: t is depth
     miss = ~np.isfinite(t)
     if miss.any():
         # Mask pixels outside the prior solid (a handle, a lid): a vertical plane through
@@ -457,12 +452,8 @@ def _front_surface_depth(survey: _Survey, est: ObjectEstimate,
     return vs, us, t
 
 
-def _warn(warnings: list[str], msg: str) -> None:
-    log.warning(msg)
-    warnings.append(msg)
 
-
-def _contact_columns(mask_id: int, contacts: _Contacts, parent: int, warnings: list[str]) -> np.ndarray | None:
+def _contact_columns(mask_id: int, contacts: _Contacts, parent: int, diag: Diagnostics) -> np.ndarray | None:
     """Which of the object's columns touch what it stands on (``parent``, 0 = the table); None if too few."""
     below = contacts.below
     sel = below == parent
@@ -471,14 +462,14 @@ def _contact_columns(mask_id: int, contacts: _Contacts, parent: int, warnings: l
     if sel.sum() < MIN_CONTACTS and not parent and len(contacts.cols) >= MIN_CONTACTS:
         # Nothing recognisable below it (a dark shadow of another colour, glare): its lowest
         # pixels are still the best guess of where it stands.
-        _warn(warnings, f"photo-only: object {mask_id} shows no clear contact with the support; "
-                        "assuming its lowest pixels touch the table")
+        diag.warn(f"photo-only: object {mask_id} shows no clear contact with the support; "
+                  "assuming its lowest pixels touch the table")
         sel = np.ones(len(contacts.cols), bool)
     if sel.sum() < MIN_CONTACTS:
         return None
     if not parent and (below > 0).sum() > sel.sum():
-        _warn(warnings, f"photo-only: object {mask_id}'s bottom is hidden behind another object; "
-                        "its distance is a guess")
+        diag.warn(f"photo-only: object {mask_id}'s bottom is hidden behind another object; "
+                  "its distance is a guess")
     return sel
 
 
@@ -503,18 +494,18 @@ def _stands_on_parent(survey: _Survey, contacts: _Contacts, parent: ObjectEstima
 
 
 def _estimate_object(survey: _Survey, mask_id: int, contacts: _Contacts, parent: int,
-                     done: dict[int, ObjectEstimate], warnings: list[str]) -> ObjectEstimate | None:
+                     done: dict[int, ObjectEstimate], diag: Diagnostics) -> ObjectEstimate | None:
     """One object's footprint, shape and height from its contacts with what it stands on (``parent``, 0 = table)."""
     origin = survey.origin
     base_z = done[parent].base_z + done[parent].height if parent else 0.0
-    sel = _contact_columns(mask_id, contacts, parent, warnings)
+    sel = _contact_columns(mask_id, contacts, parent, diag)
     if sel is None:
         return None
-    d = _rays(contacts.cols[sel] + 0.5, contacts.rows[sel] + 1.0, survey.K, survey.plane_from_cam)
+    d = _rays(contacts.cols[sel] + PIXEL_CENTER, contacts.rows[sel] + 1.0, survey.K, survey.plane_from_cam)
     pts, t = _hit_height(d, origin, base_z)
     if parent and not _stands_on_parent(survey, contacts, done[parent], parent, pts, t):
-        _warn(warnings, f"photo-only: object {mask_id}'s bottom is hidden behind object {parent}; "
-                        "its distance is a guess (it is placed just behind it)")
+        diag.warn(f"photo-only: object {mask_id}'s bottom is hidden behind object {parent}; "
+                  "its distance is a guess (it is placed just behind it)")
         base_z = 0.0
         pts, t = _hit_height(d, origin, base_z)
         parent = 0
@@ -528,7 +519,7 @@ def _estimate_object(survey: _Survey, mask_id: int, contacts: _Contacts, parent:
     m = survey.masks == mask_id
     top = _visible_top(m, mask_id, survey.masks)
     if top <= 0:
-        _warn(warnings, f"photo-only: object {mask_id} is cut by the top of the photo; its height is a lower bound")
+        diag.warn(f"photo-only: object {mask_id} is cut by the top of the photo; its height is a lower bound")
     height = _solve_height(shape, outline, base_z, top, survey.K, survey.cam_from_plane, survey.camera_height)
     fit = fit_best_prism(_initial_prisms(shape, outline, height, q, view), base_z, m,
                          (survey.masks > 0) & ~m, survey.K, survey.cam_from_plane)
@@ -538,8 +529,8 @@ def _estimate_object(survey: _Survey, mask_id: int, contacts: _Contacts, parent:
     if clamped:
         # A flared rim (a plate, a bowl) overhangs its foot: the lowest silhouette pixel is the
         # rim, so the footprint lands too far back and the solved height collapses to ~0.
-        _warn(warnings, f"photo-only: object {mask_id} measured {height * 1000:.1f} mm tall; "
-                        f"raised to the plausible minimum {floor * 1000:.1f} mm for its footprint")
+        diag.warn(f"photo-only: object {mask_id} measured {height * 1000:.1f} mm tall; "
+                  f"raised to the plausible minimum {floor * 1000:.1f} mm for its footprint")
         height = floor
     return ObjectEstimate(mask_id=mask_id, shape=shape, footprint=outline, base_z=base_z,
                           height=height, supported_by=parent, contact_points=int(ok.sum()),

@@ -26,6 +26,8 @@ from scipy import ndimage
 from skimage.feature import peak_local_max
 from skimage.segmentation import felzenszwalb, watershed
 
+from cast_sim.diagnostics import Diagnostics
+
 log = logging.getLogger(__name__)
 
 _GMM_COMPONENTS = 3
@@ -500,7 +502,7 @@ def segment_objects_on_support(photo: np.ndarray, min_pixels: int = 300, seed: i
     """
     h, w = photo.shape[:2]
     rng = np.random.default_rng(seed)
-    warnings: list[str] = []
+    diag = Diagnostics(log)
     feat, chroma, intensity = _features(photo)
     seed_mask = _seed_region(h, w)
     texture, exclude = None, None
@@ -523,8 +525,7 @@ def segment_objects_on_support(photo: np.ndarray, min_pixels: int = 300, seed: i
     objects = [o for k, o in enumerate(objects) if k not in shadows]
     if not objects:
         msg = "photo-only segmentation found no object on the support surface"
-        log.warning(msg)
-        warnings.append(msg)
+        diag.warn(msg)
     # Stable ids: left to right by centroid.
     objects.sort(key=lambda m: float(np.nonzero(m)[1].mean()))
     masks = np.zeros((h, w), np.uint16)
@@ -537,7 +538,7 @@ def segment_objects_on_support(photo: np.ndarray, min_pixels: int = 300, seed: i
     support = support | (shadow & ~cand) | cast
     support = (cv2.dilate(support.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0) & (masks == 0)
     return SupportSegmentation(masks=masks, support=support, textured=texture is not None,
-                               warnings=tuple(warnings))
+                               warnings=diag.messages)
 
 
 def _texture(photo: np.ndarray, seed_mask: np.ndarray,
