@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import SceneFormatError, ValidationError
 from cast_sim.progress import Progress
 from cast_sim.scene import Scene, listed_files, load, save
@@ -300,8 +301,7 @@ def _preview_settled(
         return True
     if make_preview and not had_preview:
         message = "preview skipped: MuJoCo offscreen rendering unavailable"
-        log.warning(message)
-        warnings.append(message)
+        Diagnostics(log, warnings).warn(message)
     return False
 
 
