@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from collections.abc import Iterable
 from typing import Any
 
@@ -89,10 +90,20 @@ def choices(owner: str, name: str, values: Iterable[Any], valid: Iterable[Any]) 
                           f"made of {', '.join(map(repr, allowed))} (unknown: {bad})")
 
 
-def text(owner: str, name: str, value: Any) -> None:
-    """``value`` is a non-empty string."""
-    if not isinstance(value, str) or not value:
-        raise OptionError(owner, name, value, "a non-empty string")
+def boolean(owner: str, name: str, value: Any) -> None:
+    """``value`` is ``True`` or ``False`` (not 0, 1 or another truthy value)."""
+    if not isinstance(value, bool):
+        raise OptionError(owner, name, value, "True or False")
+
+
+def text(owner: str, name: str, value: Any, what: str = "a non-empty string", *,
+         blank: bool = True, path: bool = False) -> None:
+    """``value`` is a non-empty string; with ``blank=False`` not only white space either,
+    with ``path=True`` an ``os.PathLike`` is taken as its string (a weights folder)."""
+    if path and isinstance(value, os.PathLike):
+        value = os.fspath(value)
+    if not isinstance(value, str) or not (value if blank else value.strip()):
+        raise OptionError(owner, name, value, what)
 
 
 def instance(owner: str, name: str, value: Any, cls: type | tuple[type, ...], what: str = "") -> None:

@@ -55,6 +55,25 @@ def test_integer_choice_text_instance() -> None:
         checks.instance("Opts", "path", 3, (type(None).__class__, str), what="a Path or str")
 
 
+def test_boolean_takes_only_true_or_false() -> None:
+    checks.boolean("Opts", "flag", True)
+    checks.boolean("Opts", "flag", False)
+    for bad in (0, 1, "yes", None, 1.0):
+        with pytest.raises(OptionError, match=r"Opts\.flag must be True or False, got "):
+            checks.boolean("Opts", "flag", bad)
+
+
+def test_text_blank_and_paths() -> None:
+    from pathlib import Path
+
+    checks.text("Opts", "name", " ")  # white space is text unless blank=False
+    with pytest.raises(OptionError, match=r"Opts\.name must be a weights folder, got ' '"):
+        checks.text("Opts", "name", " ", "a weights folder", blank=False)
+    checks.text("Opts", "name", Path("weights"), path=True)
+    with pytest.raises(OptionError, match="a non-empty string"):
+        checks.text("Opts", "name", Path("weights"))
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.floats(allow_nan=True, allow_infinity=True), st.floats(-10, 10), st.floats(-10, 10))
 def test_a_value_passes_exactly_when_finite_and_in_range(x, a, b) -> None:
