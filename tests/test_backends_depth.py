@@ -99,7 +99,7 @@ def test_missing_weights_is_backend_error(tmp_path: Path, monkeypatch: pytest.Mo
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(BackendError, match="cannot load depth model"):
         estimate_depth(_photo(), str(tmp_path / "nothing"), F, F, W / 2, H / 2)
-    with pytest.raises(InputError, match="DepthOptions.output = 'weird': expected one of"):
+    with pytest.raises(InputError, match="DepthOptions.output must be one of"):
         estimate_depth(_photo(), "x", F, F, W / 2, H / 2, DepthOptions(output="weird"))
 
 

@@ -34,6 +34,7 @@ from cast_sim.backends.vlm import (
     vlm_real_objects,
     vlm_relations,
 )
+from cast_sim.cli import _option_message
 from cast_sim.errors import InputError
 from cast_sim.scene import Relation, Scene
 
@@ -581,15 +582,21 @@ def test_bad_urls_are_refused(url: str) -> None:
     with pytest.raises(InputError) as info:
         VlmOptions(url=url, model="m")
     msg = str(info.value)
-    assert msg.startswith(f"--vlm-url {url!r}: expected an http:// or https:// URL"), msg
+    assert msg.startswith("VlmOptions.url must be an http:// or https:// URL"), msg
+    assert msg.endswith(f"got {url!r}"), msg
+    said = _option_message(info.value, {"seed": 0})  # as the CLI says it
+    assert said.startswith(f"--vlm-url {url}: expected an http:// or https:// URL"), said
 
 
 def test_bad_url_message_is_redacted() -> None:
     with pytest.raises(InputError) as info:
         VlmOptions(url="http://user:secret@h:99999/v1?key=abc", model="m")
     msg = str(info.value)
-    assert "--vlm-url 'http://***@h:99999/v1?key=***'" in msg and "1-65535" in msg
+    assert msg.endswith("got 'http://***@h:99999/v1?key=***'") and "1-65535" in msg, msg
     assert "secret" not in msg and "abc" not in msg
+    said = _option_message(info.value, {"seed": 0})
+    assert said.startswith("--vlm-url http://***@h:99999/v1?key=***: expected") and "1-65535" in said
+    assert "secret" not in said and "abc" not in said
 
 
 @pytest.mark.parametrize(("field", "value", "flag"), [
@@ -607,7 +614,10 @@ def test_bad_options_are_refused(field: str, value: object, flag: str) -> None:
     kw: dict[str, object] = {"url": "http://127.0.0.1:8000/v1", "model": "m", field: value}
     with pytest.raises(InputError) as info:
         VlmOptions(**kw)  # type: ignore[arg-type]
-    assert str(info.value).startswith(f"{flag} {value!r}: expected"), str(info.value)
+    msg = str(info.value)
+    assert msg.startswith(f"VlmOptions.{field} must be ") and msg.endswith(f"got {value!r}"), msg
+    said = _option_message(info.value, {"seed": 0})  # as the CLI says it: with the flag, if any
+    assert said.startswith(f"{flag} {value}: expected" if flag.startswith("--") else f"{flag} must be "), said
 
 
 @pytest.mark.parametrize("url", [

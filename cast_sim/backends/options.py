@@ -1,23 +1,22 @@
 """Options of the learned backends, with no heavy import (no torch, open3d or model library).
 
 The CLI and the reconstruction build these before any backend runs; each checks its fields
-on construction and raises :class:`~cast_sim.errors.InputError` naming the field, the valid
-range or choices, and the value given. The backends themselves (:mod:`.align`, :mod:`.depth`,
-:mod:`.generators`, :mod:`.segment`, :mod:`.vlm`) import them from here and re-export them.
+on construction with :mod:`cast_sim.checks` and raises :class:`~cast_sim.checks.OptionError`
+naming the field, the valid range or choices, and the value given. The backends themselves
+(:mod:`.align`, :mod:`.depth`, :mod:`.generators`, :mod:`.segment`, :mod:`.vlm`) import them
+from here and re-export them.
 """
 
 from __future__ import annotations
 
-import math
-import numbers
-import os
 import re
 import unicodedata
 import urllib.parse
 from dataclasses import dataclass, field
 
+from cast_sim import checks
+from cast_sim.checks import OptionError
 from cast_sim.display import printable
-from cast_sim.errors import InputError
 
 # ----------------------------------------------------------------------------- constants
 OUTPUT_KINDS = ("auto", "metric", "disparity", "depth")
@@ -28,53 +27,19 @@ MAX_TIMEOUT_S = 86400.0
 """Largest :attr:`VlmOptions.timeout_s`, seconds (one day): larger values are typing mistakes."""
 MAX_SAMPLES = 100
 """Largest VLM ensemble size (:attr:`VlmOptions.samples`)."""
+MIN_CAMERA_HEIGHT_M = 0.05
+MAX_CAMERA_HEIGHT_M = 20.0
+"""Camera heights above the support accepted from the user (:attr:`DepthOptions.camera_height`,
+``PhotoOnlyOptions.camera_height``), metres, both ends included: a camera lower than 5 cm or
+higher than 20 m above a tabletop is a typing mistake."""
+DEVICE = "a torch device name (cpu, cuda, auto)"
+"""What a ``device`` field must be (any name torch accepts)."""
 _DEFAULT_PORTS = {"http": 80, "https": 443}
 """The URL schemes a VLM server is reached by, and their default ports."""
 _AUTHORITY = re.compile(r"(?P<pre>(?:[A-Za-z][A-Za-z0-9+.\-]*:)?/*)(?P<auth>[^/]*)")
 
 
-# ----------------------------------------------------------------------------- checks
-def _is_int(value: object) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_real(value: object) -> bool:
-    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
-            and math.isfinite(float(value)))
-
-
-def _reject(owner: str, name: str, value: object, expected: str) -> InputError:
-    return InputError(None, f"{owner}.{name} = {value!r}: expected {expected}")
-
-
-def _check_int(owner: str, name: str, value: object, low: int) -> None:
-    if not _is_int(value) or value < low:  # type: ignore[operator]
-        raise _reject(owner, name, value, f"an integer >= {low}")
-
-
-def _check_real(owner: str, name: str, value: object, low: float, high: float = math.inf,
-                low_open: bool = False) -> None:
-    ok = _is_real(value) and (value > low if low_open else value >= low) and value <= high  # type: ignore[operator]
-    if not ok:
-        bracket = "(" if low_open else "["
-        upper = "" if high == math.inf else f", {high:g}]"
-        expected = (f"a finite number in {bracket}{low:g}{upper}" if upper
-                    else f"a finite number {'>' if low_open else '>='} {low:g}")
-        raise _reject(owner, name, value, expected)
-
-
-def _check_choice(owner: str, name: str, value: object, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise _reject(owner, name, value, f"one of {', '.join(choices)}")
-
-
-def _check_text(owner: str, name: str, value: object, what: str) -> None:
-    if isinstance(value, os.PathLike):
-        value = os.fspath(value)
-    if not isinstance(value, str) or not value.strip():
-        raise _reject(owner, name, value, what)
-
-
+# ----------------------------------------------------------------------------- URLs
 def _redact_param(param: str) -> str:
     name, eq, value = param.partition("=")
     if eq:
@@ -106,14 +71,15 @@ def redact_url(url: str) -> str:
 
 
 def _check_url(url: object) -> None:
-    """Raise InputError unless ``url`` is an http(s) URL with a host and a valid port."""
+    """OptionError (``VlmOptions.url``, the URL redacted) unless ``url`` is an http(s) URL
+    with a host and a valid port."""
     if not isinstance(url, str):
-        raise InputError(None, f"--vlm-url {url!r}: expected a URL string")
+        raise OptionError("VlmOptions", "url", url, "a URL string")
     shown = redact_url(url)
 
-    def bad(why: str) -> InputError:
-        return InputError(None, f"--vlm-url {shown!r}: expected an http:// or https:// URL with a "
-                                f"host, such as http://127.0.0.1:8000/v1 ({why})")
+    def bad(why: str) -> OptionError:
+        return OptionError("VlmOptions", "url", shown, "an http:// or https:// URL with a host, "
+                                                       f"such as http://127.0.0.1:8000/v1 ({why})")
 
     if any(c.isspace() or unicodedata.category(c).startswith("C") for c in url):
         raise bad("it holds spaces or control characters")
@@ -176,17 +142,16 @@ class AlignOptions:
 
     def __post_init__(self) -> None:
         owner = "AlignOptions"
-        _check_int(owner, "yaw_hypotheses", self.yaw_hypotheses, 1)
-        _check_int(owner, "icp_iterations", self.icp_iterations, 0)
-        _check_int(owner, "refine_best", self.refine_best, 1)
-        _check_int(owner, "refine_iterations", self.refine_iterations, 0)
-        _check_real(owner, "trim_fraction", self.trim_fraction, 0.0, 1.0, low_open=True)
-        _check_real(owner, "tolerance", self.tolerance, 0.0)
-        _check_int(owner, "plane_iterations", self.plane_iterations, 0)
-        _check_real(owner, "yaw_refine_deg", self.yaw_refine_deg, 0.0, 180.0)
-        _check_real(owner, "silhouette_weight", self.silhouette_weight, 0.0)
-        if not isinstance(self.upright, bool):
-            raise _reject(owner, "upright", self.upright, "True or False")
+        checks.integer(owner, "yaw_hypotheses", self.yaw_hypotheses, 1)
+        checks.integer(owner, "icp_iterations", self.icp_iterations, 0)
+        checks.integer(owner, "refine_best", self.refine_best, 1)
+        checks.integer(owner, "refine_iterations", self.refine_iterations, 0)
+        checks.number(owner, "trim_fraction", self.trim_fraction, 0, 1, lo_open=True)
+        checks.number(owner, "tolerance", self.tolerance, 0)
+        checks.integer(owner, "plane_iterations", self.plane_iterations, 0, note="0 = off")
+        checks.number(owner, "yaw_refine_deg", self.yaw_refine_deg, 0, 180, note="0 = off")
+        checks.number(owner, "silhouette_weight", self.silhouette_weight, 0)
+        checks.boolean(owner, "upright", self.upright)
 
 
 @dataclass(frozen=True)
@@ -200,7 +165,8 @@ class DepthOptions:
     metres, anything else -> disparity), ``metric`` (metres), ``disparity`` (relative
     inverse depth) or ``depth`` (relative depth)."""
     camera_height: float | None = None
-    """Height of the camera above the support plane, metres (> 0), to scale relative output."""
+    """Height of the camera above the support plane, metres (in [:data:`MIN_CAMERA_HEIGHT_M`,
+    :data:`MAX_CAMERA_HEIGHT_M`]), to scale relative output."""
     object_size: float | None = None
     """Largest extent of a known object, metres (> 0), to scale relative output (needs masks)."""
     object_mask_id: int | None = None
@@ -215,17 +181,19 @@ class DepthOptions:
 
     def __post_init__(self) -> None:
         owner = "DepthOptions"
-        _check_choice(owner, "backend", self.backend, DEPTH_BACKENDS)
-        _check_choice(owner, "output", self.output, OUTPUT_KINDS)
+        checks.choice(owner, "backend", self.backend, DEPTH_BACKENDS)
+        checks.choice(owner, "output", self.output, OUTPUT_KINDS)
         if self.camera_height is not None:
-            _check_real(owner, "camera_height", self.camera_height, 0.0, low_open=True)
+            checks.number(owner, "camera_height", self.camera_height, MIN_CAMERA_HEIGHT_M,
+                          MAX_CAMERA_HEIGHT_M, note="metres")
         if self.object_size is not None:
-            _check_real(owner, "object_size", self.object_size, 0.0, low_open=True)
+            checks.number(owner, "object_size", self.object_size, 0, lo_open=True, note="metres")
         if self.object_mask_id is not None:
-            _check_int(owner, "object_mask_id", self.object_mask_id, 0)
-        _check_real(owner, "assumed_camera_height", self.assumed_camera_height, 0.0, low_open=True)
-        _check_text(owner, "device", self.device, "a torch device name (cpu, cuda, auto)")
-        _check_real(owner, "max_relative_range", self.max_relative_range, 0.0, low_open=True)
+            checks.integer(owner, "object_mask_id", self.object_mask_id, 0)
+        checks.number(owner, "assumed_camera_height", self.assumed_camera_height, 0, lo_open=True,
+                      note="metres")
+        checks.text(owner, "device", self.device, DEVICE, blank=False, path=True)
+        checks.number(owner, "max_relative_range", self.max_relative_range, 0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -247,15 +215,14 @@ class GeneratorOptions:
 
     def __post_init__(self) -> None:
         owner = "GeneratorOptions"
-        _check_text(owner, "name", self.name, "a generator's registry name")
+        checks.text(owner, "name", self.name, "a generator's registry name", blank=False, path=True)
         if self.weights is not None:
-            _check_text(owner, "weights", self.weights, "a weights folder or Hugging Face id")
-        _check_text(owner, "device", self.device, "a torch device name (cpu, cuda, auto)")
-        if not _is_int(self.seed):
-            raise _reject(owner, "seed", self.seed, "an integer")
-        _check_real(owner, "margin", self.margin, 0.0)
-        if not isinstance(self.align, AlignOptions):
-            raise _reject(owner, "align", self.align, "an AlignOptions")
+            checks.text(owner, "weights", self.weights, "a weights folder or Hugging Face id",
+                        blank=False, path=True)
+        checks.text(owner, "device", self.device, DEVICE, blank=False, path=True)
+        checks.integer(owner, "seed", self.seed)
+        checks.number(owner, "margin", self.margin, 0, note="a fraction of the box size")
+        checks.instance(owner, "align", self.align, AlignOptions, "an AlignOptions")
 
 
 @dataclass(frozen=True)
@@ -269,7 +236,7 @@ class SegmentModelOptions:
     prompt: tuple[str, ...] = ()
     """Object names to look for (``("mug", "plate")``); Florence-2 needs none."""
     box_threshold: float = 0.2
-    """Minimum detection score (>= 0; above 1 nothing passes)."""
+    """A box passes with a detection score above this, in [0, 1] (0: every scored box, 1: none)."""
     text_threshold: float = 0.25
     """GroundingDINO: minimum score of the text tokens that name a box (>= 0)."""
     merge_iou: float = 0.6
@@ -288,23 +255,28 @@ class SegmentModelOptions:
 
     def __post_init__(self) -> None:
         owner = "SegmentModelOptions"
-        _check_text(owner, "detector", self.detector, "detector weights (a folder or Hugging Face id)")
-        _check_text(owner, "segmenter", self.segmenter, "SAM weights (a folder or Hugging Face id)")
+        checks.text(owner, "detector", self.detector, "detector weights (a folder or Hugging Face id)",
+                    blank=False, path=True)
+        checks.text(owner, "segmenter", self.segmenter, "SAM weights (a folder or Hugging Face id)",
+                    blank=False, path=True)
         if not isinstance(self.prompt, tuple) or not all(isinstance(p, str) for p in self.prompt):
-            raise _reject(owner, "prompt", self.prompt, "a tuple of object names")
-        # Scores and overlaps lie in [0, 1]: a threshold above 1 admits (merges) nothing.
-        _check_real(owner, "box_threshold", self.box_threshold, 0.0)
-        _check_real(owner, "text_threshold", self.text_threshold, 0.0)
-        _check_real(owner, "merge_iou", self.merge_iou, 0.0)
-        _check_real(owner, "box_margin", self.box_margin, -math.inf)
-        _check_int(owner, "min_area_px", self.min_area_px, 0)
-        _check_int(owner, "max_objects", self.max_objects, 1)
-        _check_text(owner, "device", self.device, "a torch device name (cpu, cuda, auto)")
+            raise OptionError(owner, "prompt", self.prompt, "a tuple of object names")
+        # Scores lie in [0, 1] and a box passes with a score above the threshold: 0 admits
+        # every box the detector scores at all, 1 admits none.
+        checks.number(owner, "box_threshold", self.box_threshold, 0, 1)
+        # A prompt token names a box from this score up: above 1 nothing is named. Overlaps lie
+        # in [0, 1] and merge above the threshold: above 1 nothing is merged.
+        checks.number(owner, "text_threshold", self.text_threshold, 0)
+        checks.number(owner, "merge_iou", self.merge_iou, 0)
+        checks.number(owner, "box_margin", self.box_margin, note="negative = off")
+        checks.integer(owner, "min_area_px", self.min_area_px, 0)
+        checks.integer(owner, "max_objects", self.max_objects, 1)
+        checks.text(owner, "device", self.device, DEVICE, blank=False, path=True)
 
 
 @dataclass(frozen=True)
 class VlmOptions:
-    """How the VLM relation graph is queried. Checked on construction (:class:`InputError`)."""
+    """How the VLM relation graph is queried. Checked on construction (:class:`OptionError`)."""
 
     url: str
     """Base URL of an OpenAI-compatible API (``.../v1``) or the full ``.../chat/completions``
@@ -331,24 +303,17 @@ class VlmOptions:
     """Upper bound on the answer length (>= 1)."""
 
     def __post_init__(self) -> None:
+        owner = "VlmOptions"
         _check_url(self.url)
         if not isinstance(self.model, str) or not self.model.strip() or printable(self.model) != self.model:
-            raise InputError(None, f"--vlm-model {self.model!r}: expected the name of a model the "
-                                   "server serves (non-empty, no control characters)")
-        if not _is_int(self.samples) or not 1 <= self.samples <= MAX_SAMPLES:
-            raise InputError(None, f"--vlm-samples {self.samples!r}: expected an integer in "
-                                   f"1-{MAX_SAMPLES} (5 recommended)")
-        if not _is_real(self.timeout_s) or not 0 < self.timeout_s <= MAX_TIMEOUT_S:
-            raise InputError(None, f"--vlm-timeout {self.timeout_s!r}: expected seconds > 0 and at "
-                                   f"most {MAX_TIMEOUT_S:g}")
-        if not _is_int(self.seed):
-            raise InputError(None, f"--seed {self.seed!r}: expected an integer")
+            raise OptionError(owner, "model", self.model, "the name of a model the server serves "
+                                                         "(non-empty, no control characters)")
+        checks.integer(owner, "samples", self.samples, 1, MAX_SAMPLES, note="5 recommended")
+        checks.number(owner, "timeout_s", self.timeout_s, 0, MAX_TIMEOUT_S, lo_open=True,
+                      note="seconds")
+        checks.integer(owner, "seed", self.seed)
         if not isinstance(self.api_key_env, str) or not re.fullmatch(r"[^\x00=]+", self.api_key_env):
-            raise InputError(None, f"VlmOptions.api_key_env {self.api_key_env!r}: expected the name "
-                                   "of an environment variable")
-        if not _is_real(self.temperature) or self.temperature < 0:
-            raise InputError(None, f"VlmOptions.temperature {self.temperature!r}: expected a finite "
-                                   "number >= 0")
-        if not _is_int(self.max_tokens) or self.max_tokens < 1:
-            raise InputError(None, f"VlmOptions.max_tokens {self.max_tokens!r}: expected an "
-                                   "integer >= 1")
+            raise OptionError(owner, "api_key_env", self.api_key_env,
+                              "the name of an environment variable")
+        checks.number(owner, "temperature", self.temperature, 0)
+        checks.integer(owner, "max_tokens", self.max_tokens, 1)

@@ -52,8 +52,6 @@ from cast_sim.backends.options import (  # noqa: F401 - the limits and redact_ur
     MAX_SAMPLES,
     MAX_TIMEOUT_S,
     VlmOptions,
-    _is_int,
-    _is_real,
     redact_url,
 )
 from cast_sim.backends.som import draw_marks

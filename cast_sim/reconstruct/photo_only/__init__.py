@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cast_sim import checks
+from cast_sim.backends.options import MAX_CAMERA_HEIGHT_M, MIN_CAMERA_HEIGHT_M
 from cast_sim.errors import InputError
 from cast_sim.reconstruct.photo_only.intrinsics import (
     DEFAULT_FOV_DEG,
@@ -43,7 +44,9 @@ class PhotoOnlyOptions:
 
     camera_height: float = 0.45
     """Camera height above the support surface, metres, when nothing better is known
-    (0.45 m: a photo of a tabletop taken from a standing or sitting position)."""
+    (0.45 m: a photo of a tabletop taken from a standing or sitting position), in
+    [:data:`~cast_sim.backends.options.MIN_CAMERA_HEIGHT_M`,
+    :data:`~cast_sim.backends.options.MAX_CAMERA_HEIGHT_M`]."""
     object_sizes: dict[str, float] = field(default_factory=dict)
     """``--object-size NAME=METRES``: a label or mask id -> its height in metres. The first
     that matches an object fixes the scale (the camera height is derived from it)."""
@@ -69,9 +72,9 @@ class PhotoOnlyOptions:
 
     def __post_init__(self) -> None:
         owner = "PhotoOnlyOptions"
-        checks.number(owner, "camera_height", self.camera_height, 0.0, lo_open=True)
-        if not isinstance(self.object_sizes, dict):
-            raise InputError(None, f"{owner}.object_sizes must be a dict NAME -> metres, got {self.object_sizes!r}")
+        checks.number(owner, "camera_height", self.camera_height, MIN_CAMERA_HEIGHT_M,
+                      MAX_CAMERA_HEIGHT_M, note="metres")
+        checks.instance(owner, "object_sizes", self.object_sizes, dict, "a dict NAME -> metres")
         for key, size in self.object_sizes.items():
             checks.text(owner, "object_sizes key", key)
             checks.number(owner, f"object_sizes[{key!r}]", size, 0.0, lo_open=True)
