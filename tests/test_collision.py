@@ -351,10 +351,10 @@ def test_refining_leaves_parts_that_follow_the_surface() -> None:
 
 
 @pytest.mark.parametrize(("field", "value", "message"), [
-    ("threshold", 0.0, "threshold must be in"),
-    ("max_hulls", 0, "max_hulls must be at least 1"),
-    ("refine_tolerance", -1e-3, "refine_tolerance must be 0"),
-    ("max_hull_vertices", 3, "max_hull_vertices must be at least 4"),
+    ("threshold", 0.0, r"CoacdOptions\.threshold must be a finite number in \(0, 1\]"),
+    ("max_hulls", 0, r"CoacdOptions\.max_hulls must be an integer >= 1"),
+    ("refine_tolerance", -1e-3, r"CoacdOptions\.refine_tolerance must be a finite number >= 0"),
+    ("max_hull_vertices", 3, r"CoacdOptions\.max_hull_vertices must be an integer >= 4"),
 ])
 def test_bad_coacd_options_say_what_is_expected(field: str, value: float, message: str) -> None:
     from cast_sim.errors import InputError

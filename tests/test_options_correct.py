@@ -65,5 +65,5 @@ def test_the_defaults_and_the_edges_of_the_ranges_are_valid() -> None:
 
 def test_iterations_zero_is_refused_before_it_can_write_infinity() -> None:
     """A level's loss starts infinite and is lowered only by a step: one step at least."""
-    with pytest.raises(InputError, match=r"CorrectOptions\.iterations: expected an integer >= 1, got 0"):
+    with pytest.raises(InputError, match=r"CorrectOptions\.iterations must be an integer >= 1, got 0"):
         CorrectOptions(iterations=0)

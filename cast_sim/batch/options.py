@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
-import numbers
 import os
 from dataclasses import asdict, dataclass, is_dataclass, replace
 from typing import Any
 
-from cast_sim.errors import InputError
+from cast_sim import checks
+from cast_sim.checks import OptionError
 
 
 @dataclass(frozen=True)
@@ -55,37 +54,26 @@ class BatchOptions:
     such as one holding an input, never)."""
 
     def __post_init__(self) -> None:
-        if not _is_int(self.jobs) or self.jobs < 0:
-            raise InputError(None, f"BatchOptions.jobs must be 0 (all cores) or positive, got {self.jobs!r}")
-        if not _is_int(self.cpus_per_task) or self.cpus_per_task < 1:
-            raise InputError(None, f"BatchOptions.cpus_per_task must be at least 1, got {self.cpus_per_task!r}")
-        if not _is_int(self.max_retries) or self.max_retries < 0:
-            raise InputError(None, f"BatchOptions.max_retries must be >= 0, got {self.max_retries!r}")
-        if self.ray is not None and (not isinstance(self.ray, str) or not self.ray.strip()):
-            raise InputError(None, f"BatchOptions.ray must be 'local', 'auto' or a cluster address, "
-                                   f"got {self.ray!r}")
-        for name in ("force", "correct", "validate", "overwrite"):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(None, f"BatchOptions.{name} must be True or False, got "
-                                       f"{getattr(self, name)!r}")
-        if not _is_real(self.depth_scale) or self.depth_scale <= 0:
-            raise InputError(None, f"BatchOptions.depth_scale must be a positive number of metres "
-                                   f"per unit, got {self.depth_scale!r}")
-        self._check_fov()
-        if self.formats is not None and (not isinstance(self.formats, tuple) or not self.formats
-                                         or not all(isinstance(f, str) for f in self.formats)):
-            raise InputError(None, f"BatchOptions.formats must be None (all) or a non-empty tuple "
-                                   f"of format names, got {self.formats!r}")
-        if self.max_pixels is not None and (not _is_int(self.max_pixels) or self.max_pixels < 1):
-            raise InputError(None, f"BatchOptions.max_pixels must be None or a positive number of "
-                                   f"pixels, got {self.max_pixels!r}")
-
-    def _check_fov(self) -> None:
         from cast_sim.reconstruct.inputs import FOV_MAX_DEG, FOV_MIN_DEG
 
-        if self.fov is not None and not (_is_real(self.fov) and FOV_MIN_DEG < self.fov < FOV_MAX_DEG):
-            raise InputError(None, f"BatchOptions.fov must be None or degrees in "
-                                   f"({FOV_MIN_DEG:g}, {FOV_MAX_DEG:g}), got {self.fov!r}")
+        owner = "BatchOptions"
+        checks.integer(owner, "jobs", self.jobs, 0, note="0 = all cores")
+        checks.integer(owner, "cpus_per_task", self.cpus_per_task, 1)
+        checks.integer(owner, "max_retries", self.max_retries, 0)
+        if self.ray is not None:
+            checks.text(owner, "ray", self.ray, "'local', 'auto' or a cluster address", blank=False)
+        for name in ("force", "correct", "validate", "overwrite"):
+            checks.boolean(owner, name, getattr(self, name))
+        checks.number(owner, "depth_scale", self.depth_scale, 0, lo_open=True, note="metres per unit")
+        if self.fov is not None:
+            checks.number(owner, "fov", self.fov, FOV_MIN_DEG, FOV_MAX_DEG, lo_open=True,
+                          hi_open=True, note="degrees")
+        if self.formats is not None and (not isinstance(self.formats, tuple) or not self.formats
+                                         or not all(isinstance(f, str) for f in self.formats)):
+            raise OptionError(owner, "formats", self.formats,
+                              "None (all) or a non-empty tuple of format names")
+        if self.max_pixels is not None:
+            checks.integer(owner, "max_pixels", self.max_pixels, 1, note="pixels")
 
     def resolved_jobs(self) -> int:
         """Scenes at once: ``jobs``, or the cores divided by ``cpus_per_task``."""
@@ -117,15 +105,6 @@ class BatchOptions:
         }
         blob = json.dumps(key, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_real(value: object) -> bool:
-    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
-            and math.isfinite(float(value)))
 
 
 def _plain(obj: Any) -> Any:

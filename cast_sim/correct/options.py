@@ -2,54 +2,21 @@
 
 The CLI builds these before it knows whether the correction runs at all, so
 importing them must stay cheap (a bad input should fail in well under a second).
-Each class checks its fields in ``__post_init__``: a wrong value is refused with a
-message naming the field, the valid range and the value given.
+Each class checks its fields in ``__post_init__`` with :mod:`cast_sim.checks`: a wrong value
+is refused with an :class:`~cast_sim.checks.OptionError` naming the field, the valid range and
+the value given.
 """
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field
-from numbers import Integral, Real
 from pathlib import Path
-from typing import NoReturn
 
-from cast_sim.errors import InputError
+from cast_sim import checks
 
 MAX_SEED = 2**63 - 1
 """Largest seed: torch's generator takes 64-bit seeds, and an object's sampling seed adds its index."""
-
-
-def _reject(where: str, expected: str, value: object) -> NoReturn:
-    raise InputError(None, f"{where}: expected {expected}, got {value!r}")
-
-
-def _check_int(owner: str, name: str, value: object, low: int, high: int | None = None) -> None:
-    """``value`` is an integer (not a bool) in ``[low, high]``."""
-    ok = isinstance(value, Integral) and not isinstance(value, bool)
-    if not ok or value < low or (high is not None and value > high):  # type: ignore[operator]
-        span = f">= {low}" if high is None else f"in [{low}, {high}]"
-        _reject(f"{owner}.{name}", f"an integer {span}", value)
-
-
-def _check_real(owner: str, name: str, value: object, low: float, high: float | None = None,
-                low_open: bool = False) -> None:
-    """``value`` is a finite number (not a bool) in ``[low, high]`` (``(low, high]`` when ``low_open``)."""
-    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        ok = (value > low if low_open else value >= low) and (high is None or value <= high)  # type: ignore[operator]
-    if not ok:
-        if high is None:
-            span = f"> {low:g}" if low_open else f">= {low:g}"
-        else:
-            span = f"in {'(' if low_open else '['}{low:g}, {high:g}]"
-        _reject(f"{owner}.{name}", f"a finite number {span}", value)
-
-
-def _check_bool(owner: str, name: str, value: object) -> None:
-    if not isinstance(value, bool):
-        _reject(f"{owner}.{name}", "True or False", value)
 
 
 @dataclass(frozen=True)
@@ -93,13 +60,13 @@ class RelationOptions:
     def __post_init__(self) -> None:
         owner = "RelationOptions"
         for name in ("contact_tol", "touch_tol", "max_support_gap"):
-            _check_real(owner, name, getattr(self, name), 0.0)
+            checks.number(owner, name, getattr(self, name), 0)
         # A stack's normal is within this of up: beyond 90 deg "up" would take in "down".
-        _check_real(owner, "stack_angle_deg", self.stack_angle_deg, 0.0, 90.0)
-        _check_real(owner, "lean_tilt_deg", self.lean_tilt_deg, 0.0, 180.0)
-        _check_real(owner, "contained_fraction", self.contained_fraction, 0.0, 1.0, low_open=True)
-        _check_int(owner, "samples_per_object", self.samples_per_object, 1)
-        _check_int(owner, "seed", self.seed, 0, MAX_SEED)
+        checks.number(owner, "stack_angle_deg", self.stack_angle_deg, 0, 90)
+        checks.number(owner, "lean_tilt_deg", self.lean_tilt_deg, 0, 180)
+        checks.number(owner, "contained_fraction", self.contained_fraction, 0, 1, lo_open=True)
+        checks.integer(owner, "samples_per_object", self.samples_per_object, 1)
+        checks.integer(owner, "seed", self.seed, 0, MAX_SEED)
 
 
 @dataclass(frozen=True)
@@ -181,23 +148,24 @@ class CorrectOptions:
     def __post_init__(self) -> None:
         owner = "CorrectOptions"
         # At least one step per level: with none, a level's loss stays infinite.
-        _check_int(owner, "iterations", self.iterations, 1)
-        _check_int(owner, "patience", self.patience, 1)
-        _check_int(owner, "samples_per_object", self.samples_per_object, 1)
-        _check_int(owner, "seed", self.seed, 0, MAX_SEED)
-        _check_real(owner, "lr", self.lr, 0.0, low_open=True)
+        checks.integer(owner, "iterations", self.iterations, 1)
+        checks.integer(owner, "patience", self.patience, 1)
+        checks.integer(owner, "samples_per_object", self.samples_per_object, 1)
+        checks.integer(owner, "seed", self.seed, 0, MAX_SEED)
+        checks.number(owner, "lr", self.lr, 0, lo_open=True)
         # The step size decays to lr * lr_final: it may shrink, never grow, never vanish.
-        _check_real(owner, "lr_final", self.lr_final, 0.0, 1.0, low_open=True)
+        checks.number(owner, "lr_final", self.lr_final, 0, 1, lo_open=True)
         for name in ("contact_weight", "support_weight", "flat_weight", "prior_weight", "stability_weight",
                      "flat_sigma", "contact_band", "conform_max", "tol"):
-            _check_real(owner, name, getattr(self, name), 0.0)
+            checks.number(owner, name, getattr(self, name), 0)
         for name in ("flush_max_tilt_deg", "flush_min_tilt_deg"):  # a facet's tilt is in [0, 180] deg
-            _check_real(owner, name, getattr(self, name), 0.0, 180.0)
+            checks.number(owner, name, getattr(self, name), 0, 180)
         # How far an object tips before its centre of mass passes an edge is below 90 deg.
-        _check_real(owner, "flush_min_tip_deg", self.flush_min_tip_deg, 0.0, 90.0)
-        _check_bool(owner, "snap", self.snap)
-        _check_bool(owner, "separate", self.separate)
-        if self.relations_file is not None and not isinstance(self.relations_file, (str, os.PathLike)):
-            _reject(f"{owner}.relations_file", "a path or None", self.relations_file)
-        if not isinstance(self.relation_options, RelationOptions):
-            _reject(f"{owner}.relation_options", "a RelationOptions", self.relation_options)
+        checks.number(owner, "flush_min_tip_deg", self.flush_min_tip_deg, 0, 90)
+        checks.boolean(owner, "snap", self.snap)
+        checks.boolean(owner, "separate", self.separate)
+        if self.relations_file is not None:
+            checks.instance(owner, "relations_file", self.relations_file, (str, os.PathLike),
+                            "a path or None")
+        checks.instance(owner, "relation_options", self.relation_options, RelationOptions,
+                        "a RelationOptions")

@@ -2,42 +2,19 @@
 
 from __future__ import annotations
 
-import math
 import numbers
 import os
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cast_sim.errors import InputError
+from cast_sim import checks
+from cast_sim.checks import OptionError
 
 PREPROCESS_MODES = ("auto", "on", "off")
 """The choices of :attr:`CoacdOptions.preprocess_mode`."""
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _check_int(owner: str, name: str, value: Any, ok: Callable[[Any], bool], expected: str) -> None:
-    """InputError ``<owner>.<name> must be <expected>, got <value>`` unless an integer passing
-    ``ok``."""
-    if not (_is_int(value) and ok(value)):
-        raise InputError(None, f"{owner}.{name} must be {expected} (an integer), got {value!r}")
-
-
-def _check_real(owner: str, name: str, value: Any, ok: Callable[[Any], bool], expected: str) -> None:
-    """InputError ``<owner>.<name> must be <expected>, got <value>`` unless a finite number
-    passing ``ok``."""
-    finite = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-    if not (finite and ok(value)):
-        raise InputError(None, f"{owner}.{name} must be {expected} (a finite number), got {value!r}")
-
-
-def _check_bool(owner: str, name: str, value: object) -> None:
-    if not isinstance(value, bool):
-        raise InputError(None, f"{owner}.{name} must be True or False, got {value!r}")
+MIN_DECIMATE_FACES = 100
+"""Fewest triangles :attr:`CoacdOptions.decimate_faces` simplifies a mesh to (0 = never)."""
 
 
 @dataclass(frozen=True)
@@ -94,31 +71,24 @@ class CoacdOptions:
 
     def __post_init__(self) -> None:
         c = "CoacdOptions"
-        if self.preprocess_mode not in PREPROCESS_MODES:
-            raise InputError(
-                None,
-                f"{c}.preprocess_mode {self.preprocess_mode!r} is not one of "
-                f"{', '.join(PREPROCESS_MODES)}",
-            )
-        _check_real(c, "threshold", self.threshold, lambda v: 0.0 < v <= 1.0, "in (0, 1]")
-        _check_int(c, "max_hulls", self.max_hulls, lambda v: v >= 1, "at least 1")
-        _check_real(c, "refine_tolerance", self.refine_tolerance, lambda v: v >= 0,
-                    "0 (off) or positive")
+        checks.choice(c, "preprocess_mode", self.preprocess_mode, PREPROCESS_MODES)
+        checks.number(c, "threshold", self.threshold, 0, 1, lo_open=True)
+        checks.integer(c, "max_hulls", self.max_hulls, 1)
+        checks.number(c, "refine_tolerance", self.refine_tolerance, 0, note="metres, 0 = off")
         # MuJoCo crashes on maxhullvert=3, and a 3-D hull needs 4 points anyway.
-        _check_int(c, "max_hull_vertices", self.max_hull_vertices, lambda v: v >= 4,
-                   "at least 4")
+        checks.integer(c, "max_hull_vertices", self.max_hull_vertices, 4)
         for name in ("preprocess_resolution", "resolution", "mcts_nodes", "mcts_iterations",
                      "mcts_max_depth"):
-            value = getattr(self, name)
-            _check_int(c, name, value, lambda v: v >= 1, "at least 1")
-        _check_int(c, "decimate_faces", self.decimate_faces,
-                   lambda v: v == 0 or v >= 100,
-                   "0 (off) or at least 100")
-        _check_bool(c, "coacd_merge", self.coacd_merge)
-        _check_int(c, "seed", self.seed, lambda v: True, "an integer")
-        _check_real(c, "timeout_s", self.timeout_s, lambda v: v > 0, "positive")
-        _check_real(c, "convex_volume_ratio", self.convex_volume_ratio,
-                    lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+            checks.integer(c, name, getattr(self, name), 1)
+        v = self.decimate_faces
+        if not (isinstance(v, numbers.Integral) and not isinstance(v, bool)
+                and (v == 0 or v >= MIN_DECIMATE_FACES)):
+            raise OptionError(c, "decimate_faces", v,
+                              f"0 (never) or an integer >= {MIN_DECIMATE_FACES}")
+        checks.boolean(c, "coacd_merge", self.coacd_merge)
+        checks.integer(c, "seed", self.seed)
+        checks.number(c, "timeout_s", self.timeout_s, 0, lo_open=True, note="seconds")
+        checks.number(c, "convex_volume_ratio", self.convex_volume_ratio, 0, 1)
 
     def key(self) -> dict[str, Any]:
         """The parameters that change the parts (what the cache key is built from)."""
@@ -163,19 +133,17 @@ class ExportOptions:
 
     def __post_init__(self) -> None:
         c = "ExportOptions"
-        if not isinstance(self.coacd, CoacdOptions):
-            raise InputError(None, f"{c}.coacd must be a CoacdOptions, got {self.coacd!r}")
-        _check_int(c, "jobs", self.jobs, lambda v: v >= 0, "0 (all cores) or positive")
+        checks.instance(c, "coacd", self.coacd, CoacdOptions)
+        checks.integer(c, "jobs", self.jobs, 0, note="0 = all cores")
         if self.density is not None:
-            _check_real(c, "density", self.density, lambda v: v > 0, "positive (kg/m^3)")
-        _check_real(c, "friction", self.friction, lambda v: v >= 0, "non-negative")
-        _check_bool(c, "cache", self.cache)
-        _check_bool(c, "preview", self.preview)
-        _check_int(c, "texture_size", self.texture_size, lambda v: v >= 0,
-                   ">= 0 (0: no texture)")
-        _check_real(c, "floor_size", self.floor_size, lambda v: v > 0, "positive (metres)")
-        _check_real(c, "visual_tolerance", self.visual_tolerance, lambda v: v >= 0,
-                    "0 (off) or a positive number of metres")
+            checks.number(c, "density", self.density, 0, lo_open=True, note="kg/m^3")
+        # 0 is a frictionless contact: valid, if rarely wanted.
+        checks.number(c, "friction", self.friction, 0)
+        checks.boolean(c, "cache", self.cache)
+        checks.boolean(c, "preview", self.preview)
+        checks.integer(c, "texture_size", self.texture_size, 0, note="pixels, 0 = no texture")
+        checks.number(c, "floor_size", self.floor_size, 0, lo_open=True, note="metres")
+        checks.number(c, "visual_tolerance", self.visual_tolerance, 0, note="metres, 0 = off")
 
     def resolved_cache_dir(self) -> Path:
         return Path(self.cache_dir) if self.cache_dir is not None else default_cache_dir()

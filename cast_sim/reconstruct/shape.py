@@ -123,7 +123,7 @@ class CompletionOptions:
         if self.voxel_size is not None:
             checks.number(owner, "voxel_size", self.voxel_size, 0.0, lo_open=True)
         if isinstance(self.priors, str):
-            raise InputError(None, f"{owner}.priors must be a tuple of prior names, got {self.priors!r}")
+            raise checks.OptionError(owner, "priors", self.priors, "a tuple of prior names")
         checks.choices(owner, "priors", self.priors, PRIORS)
         checks.integer(owner, "max_faces", self.max_faces, 4)  # the fewest faces of a closed mesh
         checks.integer(owner, "seed", self.seed, 0)

@@ -6,14 +6,15 @@ benchmark harness imports it so that the project's report and the benchmark agre
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from rich.table import Table
+
+from cast_sim import checks
+from cast_sim.checks import OptionError
 
 ENGINES = ("mujoco", "pybullet", "drake")
 """The physics engines the validator can settle a scene in (Drake is an optional extra)."""
@@ -57,34 +58,17 @@ class ValidateOptions:
     rerun_collision: bool = True
 
     def __post_init__(self) -> None:
-        from cast_sim.errors import InputError, ValidationError
-
-        bad = [e for e in self.engines if e not in ENGINES]
-        if bad or not self.engines:
-            raise ValidationError(f"ValidateOptions.engines {', '.join(self.engines) or '(none)'}: "
-                                  f"expected one or more of {', '.join(ENGINES)}")
-        for name, low in (("seconds", 0.0), ("translation_tol", 0.0), ("rotation_tol_deg", 0.0),
-                          ("rest_speed", 0.0), ("log_every", 0.0)):
-            value = getattr(self, name)
-            if not (_is_real(value) and value > low):
-                raise InputError(None, f"ValidateOptions.{name} = {value}: expected a finite "
-                                       f"number > {low:g}")
-        if not (_is_real(self.pybullet_margin) and self.pybullet_margin >= 0):
-            raise InputError(None, f"ValidateOptions.pybullet_margin = {self.pybullet_margin}: "
-                                   "expected a finite number >= 0 (metres)")
+        owner = "ValidateOptions"
+        if not self.engines or any(e not in ENGINES for e in self.engines):
+            raise OptionError(owner, "engines", self.engines, f"one or more of {', '.join(ENGINES)}")
+        for name in ("seconds", "translation_tol", "rotation_tol_deg", "rest_speed", "log_every"):
+            checks.number(owner, name, getattr(self, name), 0, lo_open=True)
+        checks.number(owner, "pybullet_margin", self.pybullet_margin, 0, note="metres")
         for name in ("preview", "rerun_collision"):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(None, f"ValidateOptions.{name} = {getattr(self, name)!r}: "
-                                       "expected True or False")
+            checks.boolean(owner, name, getattr(self, name))
         if self.rerun is not None and Path(self.rerun).suffix != ".rrd":
-            raise InputError(Path(self.rerun), "a Rerun recording must be named *.rrd (refusing "
-                                               "to write a recording over another kind of file)")
-
-
-def _is_real(value: object) -> bool:
-    """A finite real number (not a bool)."""
-    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
-            and math.isfinite(float(value)))
+            raise OptionError(owner, "rerun", self.rerun, "a file named *.rrd (a Rerun recording is "
+                                                          "never written over another kind of file)")
 
 
 DEFAULT_OPTIONS = ValidateOptions()
