@@ -162,15 +162,23 @@ def command(name: str | None = None):
 
 FLAG_OF_FIELD = {
     ("CoacdOptions", "threshold"): "--coacd-threshold",
+    ("ValidateOptions", "engines"): "--engine",
     ("ValidateOptions", "rotation_tol_deg"): "--rotation-tol",
+    ("BatchOptions", "formats"): "--format",
+    ("CorrectOptions", "relations_file"): "--relations",
+    ("SegmentModelOptions", "detector"): "--segment-model",
+    ("SegmentModelOptions", "segmenter"): "--segment-masks",
     ("SegmentModelOptions", "box_threshold"): "--box-threshold",
+    ("GeneratorOptions", "name"): "--generator",
     ("VlmOptions", "url"): "--vlm-url",
     ("VlmOptions", "model"): "--vlm-model",
     ("VlmOptions", "samples"): "--vlm-samples",
     ("VlmOptions", "timeout_s"): "--vlm-timeout",
 }
 """The flag that sets an options field whose name differs from the flag's; every other field
-set from the command line is set by the flag of its own name."""
+set from the command line is set by the flag of its own name. The options classes check
+every field the flags set (the CLI checks only what it parses: --format, --engine,
+--object-size, weights references), so a bad value is said once, with the flag."""
 
 
 def _option_message(error: OptionError, flags: dict) -> str:
@@ -569,8 +577,6 @@ def _reconstruct_options(recon: ReconstructArgs, learned: LearnedArgs = LearnedA
         from cast_sim.backends.segment import SegmentModelOptions
 
         prompt = tuple(p.strip() for p in (learned.prompt or "").split(",") if p.strip())
-        if not 0.0 < learned.box_threshold < 1.0:
-            raise InputError(None, f"--box-threshold {learned.box_threshold}: expected a score in (0, 1)")
         opts = replace(opts, segment_model=SegmentModelOptions(
             detector=_model_ref(learned.segment_model, "--segment-model"),
             segmenter=_model_ref(learned.segment_masks, "--segment-masks"),
@@ -595,8 +601,6 @@ def _reconstruct_options(recon: ReconstructArgs, learned: LearnedArgs = LearnedA
     sizes = _object_sizes(recon.object_size)
     camera_height = recon.camera_height
     if camera_height is not None or sizes:
-        if camera_height is not None and not (0.05 <= camera_height <= 20.0):
-            raise InputError(None, f"--camera-height {camera_height}: expected metres in [0.05, 20]")
         from cast_sim.reconstruct.photo_only import PhotoOnlyOptions
 
         po = PhotoOnlyOptions(object_sizes=sizes, seed=seed)
@@ -621,9 +625,10 @@ def _validate_options(settle: SettleArgs, formats: tuple[str, ...], format: str,
     one that cannot), or None when validation is off or no engine can run."""
     from cast_sim.validate.report import ValidateOptions
 
-    engines = _engines(settle.engine)
-    if settle.seconds <= 0:
-        raise InputError(None, f"--seconds {settle.seconds}: expected > 0")
+    # Built (and so checked) even when validation is off: a bad flag is refused either way.
+    options = ValidateOptions(engines=_engines(settle.engine), seconds=settle.seconds, rerun=rerun,
+                              rerun_collision=rerun_collision)
+    engines = options.engines
     if settle.no_validate:
         return None
     usable = tuple(e for e in engines if ENGINE_FORMAT[e] in formats)
@@ -636,8 +641,7 @@ def _validate_options(settle: SettleArgs, formats: tuple[str, ...], format: str,
         console.print("[yellow]note:[/yellow] validation skipped: no chosen engine can load "
                       "the chosen formats")
         return None
-    return ValidateOptions(engines=usable, seconds=settle.seconds, rerun=rerun,
-                           rerun_collision=rerun_collision)
+    return replace(options, engines=usable)
 
 
 def _pipeline_options(
@@ -651,16 +655,11 @@ def _pipeline_options(
     from cast_sim.export.options import CoacdOptions, ExportOptions
 
     formats = _formats(export.format)
-    if jobs < 0:
-        raise InputError(None, f"--jobs {jobs}: expected 0 (all cores) or a positive count")
-    if not 0.0 < export.coacd_threshold <= 1.0:
-        raise InputError(None, f"--coacd-threshold {export.coacd_threshold}: expected a value in (0, 1]")
-    if export.max_hulls < 1:
-        raise InputError(None, f"--max-hulls {export.max_hulls}: expected at least 1")
-    if export.density is not None and export.density <= 0:
-        raise InputError(None, f"--density {export.density}: expected kg/m^3 > 0")
-    if export.friction <= 0:
-        raise InputError(None, f"--friction {export.friction}: expected > 0")
+    export_options = ExportOptions(
+        coacd=CoacdOptions(threshold=export.coacd_threshold, max_hulls=export.max_hulls,
+                           seed=recon.seed),
+        jobs=jobs, density=export.density, friction=export.friction,
+    )
     validate = _validate_options(settle, formats, export.format, rerun, rerun_collision)
     if relations is not None and not relations.is_file():
         raise InputError(relations, "relations file not found")
@@ -668,11 +667,7 @@ def _pipeline_options(
         formats=formats,
         reconstruct=_reconstruct_options(recon, learned),
         correct=CorrectOptions(seed=recon.seed, relations_file=relations, vlm=learned.vlm(recon.seed)),
-        export=ExportOptions(
-            coacd=CoacdOptions(threshold=export.coacd_threshold, max_hulls=export.max_hulls,
-                               seed=recon.seed),
-            jobs=jobs, density=export.density, friction=export.friction,
-        ),
+        export=export_options,
         validate=validate,
     )
 
@@ -832,15 +827,10 @@ def validate_cmd(
 
     _setup_logging(verbose)
     _scene_dir(scene_dir)
-    if seconds <= 0 or translation_tol <= 0 or rotation_tol <= 0:
-        raise InputError(None, "--seconds, --translation-tol and --rotation-tol must be > 0")
-    report = validate(
-        scene_dir,
-        ValidateOptions(engines=_engines(engine), seconds=seconds, translation_tol=translation_tol,
-                        rotation_tol_deg=rotation_tol, rerun=rerun,
-                        rerun_collision=not no_rerun_collision),
-        progress=StageProgress(),
-    )
+    options = ValidateOptions(engines=_engines(engine), seconds=seconds, translation_tol=translation_tol,
+                              rotation_tol_deg=rotation_tol, rerun=rerun,
+                              rerun_collision=not no_rerun_collision)
+    report = validate(scene_dir, options, progress=StageProgress())
     out_console.print(render_table(report))
     _strict_exit(report.to_json().get("engines", report.to_json()), strict)
 
@@ -910,21 +900,16 @@ def batch_cmd(
     from cast_sim.batch.run import run_with_progress
 
     _setup_logging(verbose)
-    if cpus_per_task < 1 or max_retries < 0:
-        raise InputError(None, "--cpus-per-task must be >= 1 and --max-retries >= 0")
     opts = _pipeline_options(exporting, settle, recon, learned, jobs=jobs)
-    result = run_with_progress(
-        input, out,
-        BatchOptions(
-            jobs=jobs, ray=ray, force=force, cpus_per_task=cpus_per_task, max_retries=max_retries,
-            depth_scale=image.depth_scale, fov=image.fov, formats=opts.formats,
-            correct=not no_correct, validate=opts.validate is not None,
-            reconstruct_options=opts.reconstruct, correct_options=opts.correct,
-            export_options=opts.export, validate_options=opts.validate, overwrite=overwrite,
-            max_pixels=image.max_pixels,
-        ),
-        console=out_console,
+    options = BatchOptions(
+        jobs=jobs, ray=ray, force=force, cpus_per_task=cpus_per_task, max_retries=max_retries,
+        depth_scale=image.depth_scale, fov=image.fov, formats=opts.formats,
+        correct=not no_correct, validate=opts.validate is not None,
+        reconstruct_options=opts.reconstruct, correct_options=opts.correct,
+        export_options=opts.export, validate_options=opts.validate, overwrite=overwrite,
+        max_pixels=image.max_pixels,
     )
+    result = run_with_progress(input, out, options, console=out_console)
     out_console.print(f"summary: {safe(out / 'summary.csv')}, {safe(out / 'summary.json')}")
     if result.failures:
         raise typer.Exit(1)
