@@ -91,3 +91,13 @@ def test_optional_fields_accept_none_and_valid_values() -> None:
     CompletionOptions(voxel_size=0.003, priors=("box",))
     PlaneOptions(ransac_n=5, max_points=10, min_inlier_fraction=1.0)
     ReconstructOptions(depth_model="some/model", min_object_points=0, min_thickness=0.0)
+
+
+@pytest.mark.parametrize("height", [0.01, 0.049, 20.5, math.inf])
+def test_camera_height_outside_the_plausible_range_is_rejected(height: float) -> None:
+    """A camera lower than 5 cm or higher than 20 m above a tabletop is a typing mistake."""
+    with pytest.raises(InputError, match=r"PhotoOnlyOptions\.camera_height must be a finite number "
+                                         r"in \[0\.05, 20\.0\] \(metres\)"):
+        PhotoOnlyOptions(camera_height=height)
+    PhotoOnlyOptions(camera_height=0.05)
+    PhotoOnlyOptions(camera_height=20.0)
