@@ -162,7 +162,6 @@ def command(name: str | None = None):
 
 FLAG_OF_FIELD = {
     ("CoacdOptions", "threshold"): "--coacd-threshold",
-    ("ValidateOptions", "engines"): "--engine",
     ("ValidateOptions", "rotation_tol_deg"): "--rotation-tol",
     ("BatchOptions", "formats"): "--format",
     ("CorrectOptions", "relations_file"): "--relations",

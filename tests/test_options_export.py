@@ -9,6 +9,7 @@ import pytest
 
 from cast_sim.batch import BatchOptions
 from cast_sim.checks import OptionError
+from cast_sim.errors import ValidationError
 from cast_sim.export import CoacdOptions, ExportOptions
 from cast_sim.validate import ValidateOptions
 
@@ -72,13 +73,19 @@ def test_friction_zero_is_a_valid_frictionless_contact() -> None:
     ("rotation_tol_deg", 0.0, "> 0"), ("rest_speed", math.inf, "> 0"), ("log_every", 0.0, "> 0"),
     ("pybullet_margin", -1e-3, ">= 0"), ("pybullet_margin", math.nan, ">= 0"),
     ("preview", "no", "True or False"), ("rerun_collision", 1, "True or False"),
-    ("engines", ("gazebo",), "one or more of mujoco, pybullet, drake"),
-    ("engines", ("mujoco", "gazebo"), "one or more of mujoco, pybullet, drake"),
-    ("engines", (), "one or more of mujoco, pybullet, drake"),
     ("rerun", Path("settle.txt"), "a file named *.rrd"),
 ])
 def test_validate_options_reject(field: str, value: object, expected: str) -> None:
     _refused(lambda: ValidateOptions(**{field: value}), "ValidateOptions", field, expected)
+
+
+@pytest.mark.parametrize("engines", [("gazebo",), ("mujoco", "gazebo"), ()])
+def test_validate_options_reject_unknown_engines(engines: tuple[str, ...]) -> None:
+    """An engine validate() cannot run is a ValidationError, worded as every option field."""
+    with pytest.raises(ValidationError) as err:
+        ValidateOptions(engines=engines)
+    assert str(err.value) == ("ValidateOptions.engines must be one or more of mujoco, pybullet, "
+                              f"drake, got {engines!r}")
 
 
 @pytest.mark.parametrize(("field", "value", "expected"), [

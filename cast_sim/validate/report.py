@@ -15,6 +15,7 @@ from rich.table import Table
 
 from cast_sim import checks
 from cast_sim.checks import OptionError
+from cast_sim.errors import ValidationError
 
 ENGINES = ("mujoco", "pybullet", "drake")
 """The physics engines the validator can settle a scene in (Drake is an optional extra)."""
@@ -60,7 +61,9 @@ class ValidateOptions:
     def __post_init__(self) -> None:
         owner = "ValidateOptions"
         if not self.engines or any(e not in ENGINES for e in self.engines):
-            raise OptionError(owner, "engines", self.engines, f"one or more of {', '.join(ENGINES)}")
+            # A ValidationError, as for any engine validate() cannot run; worded as OptionError.
+            raise ValidationError(f"{owner}.engines must be one or more of {', '.join(ENGINES)}, "
+                                  f"got {self.engines!r}")
         for name in ("seconds", "translation_tol", "rotation_tol_deg", "rest_speed", "log_every"):
             checks.number(owner, name, getattr(self, name), 0, lo_open=True)
         checks.number(owner, "pybullet_margin", self.pybullet_margin, 0, note="metres")
