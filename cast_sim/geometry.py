@@ -76,6 +76,52 @@ def backproject_pixels(rows: np.ndarray, cols: np.ndarray, z: np.ndarray, K: np.
     return np.stack([x, y, z], axis=1)
 
 
+RANSAC_BATCH_VALUES = 2_000_000
+"""Point-hypothesis distances computed at once by :func:`ransac_plane` (bounded memory)."""
+DEGENERATE_NORM = 1e-12
+"""A sampled triple whose cross product is shorter than this is collinear: no plane."""
+
+
+def ransac_plane(points: np.ndarray, threshold: float, iterations: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray | None, np.ndarray]:
+    """The plane through three of ``points`` that most points lie within ``threshold`` of.
+
+    Each of ``iterations`` hypotheses is three distinct points drawn by ``rng`` (one
+    ``rng.choice`` per hypothesis, in order), so a seeded generator gives the same plane on
+    every run and machine; ties go to the earliest hypothesis; collinear triples score
+    nothing. Hypotheses are scored in batches of at most :data:`RANSAC_BATCH_VALUES`
+    distances.
+
+    Returns:
+        ``(unit normal, inlier mask)`` of the best hypothesis (the normal's sign is that of
+        its triple's cross product), or ``(None, no inliers)`` when fewer than three points
+        are given or every triple is collinear.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n_points = len(pts)
+    best_normal, best = None, np.zeros(n_points, bool)
+    if n_points < 3 or iterations < 1:
+        return best_normal, best
+    best_count = 0
+    batch = max(1, min(iterations, RANSAC_BATCH_VALUES // n_points))
+    for start in range(0, iterations, batch):
+        triples = np.stack([rng.choice(n_points, 3, replace=False)
+                            for _ in range(min(batch, iterations - start))])
+        a, b, c = pts[triples[:, 0]], pts[triples[:, 1]], pts[triples[:, 2]]
+        normals = np.cross(b - a, c - a)
+        norms = np.linalg.norm(normals, axis=1)
+        usable = norms >= DEGENERATE_NORM
+        normals[usable] /= norms[usable, None]
+        offsets = np.einsum("ij,ij->i", normals, a)
+        counts = (np.abs(pts @ normals.T - offsets) < threshold).sum(axis=0)
+        counts[~usable] = 0
+        i = int(np.argmax(counts))
+        if counts[i] > best_count:
+            best_count, best_normal = int(counts[i]), normals[i].copy()
+            best = np.abs(pts @ best_normal - offsets[i]) < threshold
+    return best_normal, best
+
+
 def plane_basis(normal: np.ndarray) -> np.ndarray:
     """Two orthonormal rows spanning the plane perpendicular to the unit ``normal``."""
     a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])

@@ -51,3 +51,32 @@ def test_contact_polygon_margin() -> None:
     assert poly.margin(np.array([2.0, 0.5, 0.0])) < 0.0
     assert contact_polygon(square[:2], up) is None
     assert contact_polygon(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]), up) is None
+
+
+def test_ransac_plane_finds_the_plane_among_outliers_and_repeats_itself(monkeypatch) -> None:
+    from cast_sim import geometry
+    from cast_sim.geometry import ransac_plane
+
+    rng = np.random.default_rng(3)
+    plane = np.column_stack([rng.uniform(-1, 1, (800, 2)), rng.normal(0, 0.002, 800)])
+    tilt = np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]])
+    outliers = rng.uniform(-1, 1, (400, 3))
+    points = np.vstack([plane @ tilt.T, outliers])
+    normal, inliers = ransac_plane(points, 0.01, 300, np.random.default_rng(0))
+    assert abs(abs(normal @ (tilt @ [0, 0, 1])) - 1) < 1e-3
+    assert inliers[:800].mean() > 0.99 and inliers[800:].mean() < 0.05
+    again = ransac_plane(points, 0.01, 300, np.random.default_rng(0))
+    assert np.array_equal(again[0], normal) and np.array_equal(again[1], inliers)
+    monkeypatch.setattr(geometry, "RANSAC_BATCH_VALUES", 7 * len(points))  # 7 per batch
+    batched = ransac_plane(points, 0.01, 300, np.random.default_rng(0))  # same draws, same plane
+    assert np.array_equal(batched[0], normal) and np.array_equal(batched[1], inliers)
+
+
+def test_ransac_plane_without_a_plane() -> None:
+    from cast_sim.geometry import ransac_plane
+
+    normal, inliers = ransac_plane(np.zeros((2, 3)), 0.01, 10, np.random.default_rng(0))
+    assert normal is None and not inliers.any()
+    line = np.column_stack([np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)])
+    normal, inliers = ransac_plane(line, 0.01, 20, np.random.default_rng(0))
+    assert normal is None and inliers.shape == (50,) and not inliers.any()

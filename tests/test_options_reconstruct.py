@@ -33,7 +33,6 @@ INVALID = [
     (PhotoOnlyOptions, "min_height", -0.001, "PhotoOnlyOptions.min_height"),
     (PhotoOnlyOptions, "min_height_ratio", math.inf, "PhotoOnlyOptions.min_height_ratio"),
     (PlaneOptions, "distance_threshold", 0.0, "PlaneOptions.distance_threshold"),
-    (PlaneOptions, "ransac_n", 2, "PlaneOptions.ransac_n"),
     (PlaneOptions, "iterations", 0, "PlaneOptions.iterations"),
     (PlaneOptions, "min_inlier_fraction", 1.5, "PlaneOptions.min_inlier_fraction"),
     (PlaneOptions, "seed", 0.5, "PlaneOptions.seed"),
@@ -89,5 +88,5 @@ def test_optional_fields_accept_none_and_valid_values() -> None:
     SegmentOptions(cluster_eps=0.01, seed=3)
     CompletionOptions(voxel_size=None, priors=())
     CompletionOptions(voxel_size=0.003, priors=("box",))
-    PlaneOptions(ransac_n=5, max_points=10, min_inlier_fraction=1.0)
+    PlaneOptions(max_points=10, min_inlier_fraction=1.0)
     ReconstructOptions(depth_model="some/model", min_object_points=0, min_thickness=0.0)

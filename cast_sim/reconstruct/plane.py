@@ -11,10 +11,10 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from cast_sim import checks
 from cast_sim.errors import ReconstructError
+from cast_sim.geometry import ransac_plane
 
 log = logging.getLogger(__name__)
 
@@ -44,15 +44,13 @@ class PlaneOptions:
     """RANSAC inlier distance, metres. The final inlier band widens to 3 sigma of the
     measured residual noise of the fitted plane (at most ``max_threshold_factor`` times
     this value), so noisy far-away depth still counts as plane."""
-    ransac_n: int = 3
-    """Points per RANSAC hypothesis."""
     iterations: int = 1000
     """RANSAC iterations per candidate plane."""
     min_inlier_fraction: float = 0.15
     """A plane must explain at least this fraction of the valid points considered
     (valid depth outside ``exclude``)."""
     seed: int = 0
-    """Seed of the subsampling and of open3d's RANSAC."""
+    """Seed of the subsampling and of the RANSAC hypotheses."""
     max_points: int = 60000
     """Points subsampled for RANSAC (inliers are recomputed on the full image)."""
     max_planes: int = 4
@@ -66,12 +64,11 @@ class PlaneOptions:
     def __post_init__(self) -> None:
         owner = "PlaneOptions"
         checks.number(owner, "distance_threshold", self.distance_threshold, 0.0, lo_open=True)
-        checks.integer(owner, "ransac_n", self.ransac_n, 3)
         checks.integer(owner, "iterations", self.iterations, 1)
         checks.number(owner, "min_inlier_fraction", self.min_inlier_fraction, 0.0, 1.0)
         checks.integer(owner, "seed", self.seed, 0)
         # A RANSAC sample must hold a hypothesis and the fewest points a plane is fitted to.
-        checks.integer(owner, "max_points", self.max_points, max(MIN_POINTS, self.ransac_n))
+        checks.integer(owner, "max_points", self.max_points, MIN_POINTS)
         checks.integer(owner, "max_planes", self.max_planes, 1)
         checks.number(owner, "max_threshold_factor", self.max_threshold_factor, 1.0)
         checks.number(owner, "parallel_deg", self.parallel_deg, 0.0, 90.0)
@@ -108,7 +105,7 @@ def fit_support_plane(
 ) -> PlaneFit:
     """Find the dominant support plane below the objects.
 
-    Candidates are extracted by open3d RANSAC (``segment_plane``) one after another
+    Candidates are extracted by RANSAC (:func:`cast_sim.geometry.ransac_plane`) one after another
     from the valid points outside ``exclude``. The support is chosen among them by
     gravity: the camera is assumed roughly upright, so the support's normal is the one
     most opposed to the image-down direction (camera +y); walls and ceilings lose.
@@ -137,7 +134,7 @@ def fit_support_plane(
     valid, objects = _support_and_object_pixels(pts, exclude)
     idx = np.flatnonzero(valid)
     n_valid = idx.size
-    if n_valid < max(options.ransac_n, MIN_POINTS):
+    if n_valid < MIN_POINTS:
         raise ReconstructError(
             f"support plane: only {n_valid} valid depth points outside the object masks; "
             "expected a visible table or floor"
@@ -235,32 +232,22 @@ def _refine(all_pts: np.ndarray, normal: np.ndarray, offset: float,
 
 
 def _candidates(points: np.ndarray, options: PlaneOptions) -> list[tuple[np.ndarray, float, int]]:
-    """Sequential RANSAC: (unit normal towards the camera, offset, inlier count) per plane."""
-    o3d.utility.random.seed(int(options.seed))
+    """Sequential RANSAC (:func:`cast_sim.geometry.ransac_plane`, seeded by
+    ``options.seed``): (unit normal towards the camera, offset, inlier count) per plane."""
+    rng = np.random.default_rng(options.seed)
     remaining = points
     out: list[tuple[np.ndarray, float, int]] = []
     need = options.min_inlier_fraction * len(points)
     for _ in range(options.max_planes):
-        if len(remaining) < max(options.ransac_n, need, MIN_POINTS):
+        if len(remaining) < max(need, MIN_POINTS):
             break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
-        (a, b, c, d), inl = pcd.segment_plane(
-            distance_threshold=float(options.distance_threshold),
-            ransac_n=int(options.ransac_n),
-            num_iterations=int(options.iterations),
-        )
-        inl = np.asarray(inl, dtype=np.int64)
-        n = np.array([a, b, c], float)
-        norm = np.linalg.norm(n)
-        if norm == 0 or inl.size < options.ransac_n:
+        n, inliers = ransac_plane(remaining, options.distance_threshold, options.iterations, rng)
+        inl = np.flatnonzero(inliers)
+        if n is None or inl.size < 3:  # a plane needs three points
             break
-        n, offset = n / norm, -d / norm  # open3d: a x + b y + c z + d = 0
-        if inl.size >= 3:
-            n, offset = _svd_plane(remaining[inl], n)
+        n, offset = _svd_plane(remaining[inl], n)
         out.append((n, offset, int(inl.size)))
-        keep = np.ones(len(remaining), bool)
-        keep[inl] = False
-        remaining = remaining[keep]
+        remaining = remaining[~inliers]
     return out
 
 

@@ -36,7 +36,7 @@ from cast_sim import checks
 from cast_sim.decimate import decimate_watertight
 from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import InputError, ReconstructError
-from cast_sim.geometry import backproject_pixels
+from cast_sim.geometry import backproject_pixels, ransac_plane
 from cast_sim.reconstruct.voxels import (
     Grid,
     clean,
@@ -90,6 +90,9 @@ FIRM_RING = 0.03
 MIN_TILT_DEG = 8.0
 """A box is a tilted box's only when none of its axes is within this of the vertical; an
 upright box is the other priors' to complete."""
+
+DOMINANT_PLANE_TRIALS = 200
+"""RANSAC hypotheses per face of the tilted-box prior (on at most 3000 sampled points)."""
 
 
 @dataclass(frozen=True)
@@ -701,26 +704,16 @@ def _prior_box(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
 
 
 def _dominant_plane(points: np.ndarray, tol: float, rng: np.random.Generator,
-                    trials: int = 200) -> tuple[np.ndarray, np.ndarray]:
-    """RANSAC plane: (its unit normal, the inlier mask), refitted to every inlier."""
-    best = np.zeros(len(points), bool)
-    best_n = np.array([0.0, 0.0, 1.0])
-    if len(points) < 3:
-        return best_n, best
-    for _ in range(trials):
-        a, b, c = points[rng.choice(len(points), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            continue
-        n /= norm
-        inl = np.abs((points - a) @ n) < tol
-        if inl.sum() > best.sum():
-            best, best_n = inl, n
+                    trials: int = DOMINANT_PLANE_TRIALS) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC plane (:func:`cast_sim.geometry.ransac_plane`): its unit normal refitted to
+    every inlier, and the inlier mask (``+z`` and no inliers when there is no plane)."""
+    n, best = ransac_plane(points, tol, trials, rng)
+    if n is None:
+        return np.array([0.0, 0.0, 1.0]), best
     if best.sum() >= 3:
         q = points[best]
-        best_n = np.linalg.svd(q - q.mean(0), full_matrices=False)[2][2]
-    return best_n, best
+        n = np.linalg.svd(q - q.mean(0), full_matrices=False)[2][2]
+    return n, best
 
 
 def _prior_tilted(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
