@@ -6,6 +6,13 @@ pieces) placed without overlap on a textured table, some stacked, some inside an
 against each other as clutter is, settled in MuJoCo until at rest (that resting state
 is the ground truth), then rendered from a random camera with MuJoCo's offscreen
 renderer: RGB, metric depth, instance masks. Everything is deterministic from the seed.
+
+Some units are hard cases (:data:`benchmarks.shapes.HARD_UNITS`: a support hidden under
+what it holds, colour-similar stacks, containers with contents, tapered bodies, shipped
+free-form meshes), drawn from a stream of their own so that a scene without one is the
+scene its seed gave before they existed. The camera knobs (image size, field of view,
+elevation, distance, principal point) are what the benchmark's splits vary
+(:mod:`benchmarks.splits`).
 """
 
 from __future__ import annotations
@@ -13,7 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -78,8 +85,21 @@ class SceneOptions:
     closes or keeps it; placing them overlapping would make MuJoCo throw them apart)."""
     clearance: float = 0.012
     """Least gap between the footprint circles of units that are not put against each other, metres."""
+    hard_probability: float = 0.0
+    """Chance that each placement unit is instead a hard case (:data:`shapes.HARD_UNITS`), drawn
+    from a stream of its own (class first, then unit), so scenes without one are as they were.
+    Off by default, which keeps every scene of a seed as it was; the benchmark's splits turn
+    it on (``benchmarks.splits.HARD_PROBABILITY``)."""
+    hard_units: tuple[str, ...] = ()
+    """Names of the hard units to draw from; empty draws from all of them."""
     elevation_deg: tuple[float, float] = (25.0, 60.0)
     """Range of the camera elevation above the table, degrees."""
+    distance_scale: tuple[float, float] = (0.85, 1.05)
+    """Range of the camera distance, as a multiple of the distance at which the objects'
+    bounding sphere just fills the narrower field of view."""
+    principal_offset: float = 0.0
+    """Largest shift of the principal point from the image centre, as a fraction of the image
+    width and height (drawn per camera); 0 keeps it centred and draws nothing."""
     table_half_size: float = 1.5
     """Half the side of the square table top, metres."""
     settle_max_s: float = 4.0
@@ -108,6 +128,8 @@ class GTObject:
         rgba: Colour used in the rendering.
         density: Density used in the settling simulation, kg/m^3.
         visible_pixels: How many pixels of the mask show it.
+        unit: Name of the placement unit it belongs to (``single``, a key of ``shapes.STACKS``,
+            ``CONTAINED``, ``LEANS`` or ``HARD_UNITS``).
     """
 
     name: str
@@ -119,6 +141,7 @@ class GTObject:
     rgba: tuple[float, float, float, float]
     density: float
     visible_pixels: int = 0
+    unit: str = ""
 
 
 @dataclass(frozen=True)
@@ -171,12 +194,17 @@ class _Placed:
     world_from_object: np.ndarray
     parent: int | None  # index of the object holding it (a stack, a container, what it leans on)
     detail: str = "stack"  # how the parent holds it: "stack", "contained" or "lean"
+    colour_of: int | None = None  # index of the object whose colour it nearly takes
+    unit: str = ""  # name of its placement unit
 
 
 @dataclass(frozen=True)
 class _Unit:
     shapes: tuple[shapes.Shape, ...]  # bottom first
     detail: str = "stack"  # how the bottom holds the second shape (unused for a single)
+    name: str = "single"
+    held: tuple[shapes.Held, ...] = ()  # a hard unit's placement of shapes[1:] on shapes[0]
+    similar_colour: bool = False
 
 
 def _yaw(theta: float, xyz: tuple[float, float, float]) -> np.ndarray:
@@ -227,19 +255,56 @@ def _unit_members(rng: np.random.Generator, unit: _Unit, first: int, opts: Scene
 
     ``first`` is the index the bottom will have in the scene (the top's parent).
     """
+    if unit.held:
+        return _held_members(rng, unit, first)
     yaw = rng.uniform(0, 2 * np.pi)
-    members = [_Placed(unit.shapes[0], _yaw(yaw, (0.0, 0.0, 0.002)), None)]
+    members = [_Placed(unit.shapes[0], _yaw(yaw, (0.0, 0.0, 0.002)), None, unit=unit.name)]
     if len(unit.shapes) == 1:
         return members
     bottom, top = unit.shapes
     if unit.detail == "lean":
-        members.append(_Placed(top, _yaw(yaw, (0.0, 0.0, 0.0)) @ _leaning(rng, bottom, top, opts), first, "lean"))
+        members.append(_Placed(top, _yaw(yaw, (0.0, 0.0, 0.0)) @ _leaning(rng, bottom, top, opts), first, "lean",
+                               unit=unit.name))
         return members
     slack = max(0.0, bottom.support_radius - top.footprint_radius) * 0.5
     off = rng.uniform(-slack, slack, 2) if slack > 0 else np.zeros(2)
     z = 0.002 + float(bottom.support_height) + 0.003
-    members.append(_Placed(top, _yaw(rng.uniform(0, 2 * np.pi), (off[0], off[1], z)), first, unit.detail))
+    members.append(_Placed(top, _yaw(rng.uniform(0, 2 * np.pi), (off[0], off[1], z)), first, unit.detail,
+                           unit=unit.name))
     return members
+
+
+def _held_members(rng: np.random.Generator, unit: _Unit, first: int) -> list[_Placed]:
+    """A hard unit laid out around the origin: its holder at a random yaw, each held object
+    at its offset and yaw in the holder's frame, a few millimetres above the holder's support."""
+    holder = unit.shapes[0]
+    yaw = rng.uniform(0, 2 * np.pi)
+    members = [_Placed(holder, _yaw(yaw, (0.0, 0.0, 0.002)), None, unit=unit.name)]
+    z = 0.002 + float(holder.support_height) + 0.003
+    c, s = np.cos(yaw), np.sin(yaw)
+    for held in unit.held:
+        theta = yaw + held.yaw if held.yaw is not None else rng.uniform(0, 2 * np.pi)
+        x, y = c * held.xy[0] - s * held.xy[1], s * held.xy[0] + c * held.xy[1]
+        members.append(_Placed(held.shape, _yaw(theta, (x, y, z)), first, unit.detail,
+                               colour_of=first if unit.similar_colour else None, unit=unit.name))
+    return members
+
+
+def _hard_unit(hard: np.random.Generator, room: int, opts: SceneOptions) -> _Unit | None:
+    """A hard unit of a class drawn uniformly, then a unit of that class with at most ``room``
+    objects; None when the class has none that fits."""
+    names = sorted(n for n in shapes.HARD_UNITS if not opts.hard_units or n in opts.hard_units)
+    classes = [c for c in shapes.FAILURE_CLASSES if any(shapes.HARD_UNITS[n].failure_class == c for n in names)]
+    if not classes:
+        return None
+    cls = classes[int(hard.integers(len(classes)))]
+    fits = [n for n in names if shapes.HARD_UNITS[n].failure_class == cls and shapes.HARD_UNITS[n].objects <= room]
+    if not fits:
+        return None
+    name = fits[int(hard.integers(len(fits)))]
+    spec = shapes.HARD_UNITS[name]
+    holder, held = spec.build(hard)
+    return _Unit((holder, *(h.shape for h in held)), spec.detail, name, held, spec.similar_colour)
 
 
 def _leaning(rng: np.random.Generator, wall: shapes.Shape, leaner: shapes.Shape, opts: SceneOptions) -> np.ndarray:
@@ -265,12 +330,13 @@ def _leaning(rng: np.random.Generator, wall: shapes.Shape, leaner: shapes.Shape,
     return m
 
 
-def _layout(rng: np.random.Generator, kinds: np.random.Generator,
+def _layout(rng: np.random.Generator, kinds: np.random.Generator, hard: np.random.Generator,
             opts: SceneOptions) -> tuple[list[_Placed], list[tuple[int, int]]]:
     """Objects placed without overlap, a few millimetres above their support.
 
-    ``kinds`` draws only whether a stack becomes a container or a lean, so that scenes
-    with neither are the same as before those were added.
+    ``kinds`` draws only whether a stack becomes a container or a lean, and ``hard``
+    only whether a unit is a hard case and which (it also builds it), so that scenes
+    with none of those are the same as before they were added.
 
     Returns:
         The placed objects and the (earlier, later) indices of bottom objects put against
@@ -280,19 +346,26 @@ def _layout(rng: np.random.Generator, kinds: np.random.Generator,
     units: list[_Unit] = []
     count = 0
     while count < target:
+        if opts.hard_probability > 0 and hard.random() < opts.hard_probability:
+            unit = _hard_unit(hard, target - count, opts)
+            if unit is not None:
+                units.append(unit)
+                count += len(unit.shapes)
+                continue
         if target - count >= 2 and rng.random() < opts.stack_probability:
             u = kinds.random()
             if u < opts.contained_probability:
                 container, content = shapes.CONTAINED[min(shapes.CONTAINED)]  # one kind of each so far
-                units.append(_Unit((shapes.SINGLES[container](rng), content(rng)), "contained"))
+                units.append(_Unit((shapes.SINGLES[container](rng), content(rng)), "contained", min(shapes.CONTAINED)))
                 count += 2
                 continue
             if u < opts.contained_probability + opts.lean_probability:
                 wall, leaner = shapes.LEANS[min(shapes.LEANS)]
-                units.append(_Unit((wall(rng), shapes.SINGLES[leaner](rng)), "lean"))
+                units.append(_Unit((wall(rng), shapes.SINGLES[leaner](rng)), "lean", min(shapes.LEANS)))
                 count += 2
                 continue
-            bottom_name, top_name = shapes.STACKS[rng.choice(sorted(shapes.STACKS))]
+            stack_name = str(rng.choice(sorted(shapes.STACKS)))
+            bottom_name, top_name = shapes.STACKS[stack_name]
             bottom = shapes.SINGLES[bottom_name](rng)
             if top_name == "box":
                 top = shapes.small_box(rng, bottom.support_radius)
@@ -300,7 +373,7 @@ def _layout(rng: np.random.Generator, kinds: np.random.Generator,
                 top = shapes.SINGLES[top_name](rng)
             if top.footprint_radius > bottom.support_radius * 1.2:
                 continue
-            units.append(_Unit((bottom, top)))
+            units.append(_Unit((bottom, top), name=stack_name))
             count += 2
         else:
             units.append(_Unit((shapes.SINGLES[rng.choice(sorted(shapes.SINGLES))](rng),)))
@@ -340,7 +413,7 @@ def _layout(rng: np.random.Generator, kinds: np.random.Generator,
         for m in members:
             pose = m.world_from_object.copy()
             pose[:2, 3] += xy
-            placed.append(_Placed(m.shape, pose, m.parent, m.detail))
+            placed.append(replace(m, world_from_object=pose))
         outlines.append((len(placed) - len(members), unary_union(
             [_footprint(p.shape, p.world_from_object) for p in placed[-len(members):]]).convex_hull))
     return placed, touching
@@ -353,6 +426,23 @@ def _random_rgba(rng: np.random.Generator) -> tuple[float, float, float, float]:
     hsv = np.array([[[rng.uniform(0, 180), rng.uniform(40, 220), rng.uniform(70, 235)]]], np.uint8)
     rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0] / 255.0
     return (float(rgb[0]), float(rgb[1]), float(rgb[2]), 1.0)
+
+
+def _similar_colours(placed: list[_Placed], rgba: list[tuple[float, float, float, float]],
+                     hard: np.random.Generator) -> list[tuple[float, float, float, float]]:
+    """Each object with a ``colour_of`` gets that object's colour moved by at most
+    :data:`shapes.SIMILAR_HSV_STEP` in hue, saturation and value."""
+    out = list(rgba)
+    for i, p in enumerate(placed):
+        if p.colour_of is None:
+            continue
+        rgb = np.array([[rgba[p.colour_of][:3]]], np.float32)
+        hsv = cv2.cvtColor((rgb * 255).astype(np.uint8), cv2.COLOR_RGB2HSV).astype(float)
+        step = np.array(shapes.SIMILAR_HSV_STEP)
+        hsv[0, 0] = np.clip(hsv[0, 0] + hard.uniform(-step, step), 0, [179, 255, 255])
+        moved = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[0, 0] / 255.0
+        out[i] = (float(moved[0]), float(moved[1]), float(moved[2]), 1.0)
+    return out
 
 
 def _wood_texture(rng: np.random.Generator, size: int = 256) -> bytes:
@@ -431,9 +521,28 @@ def _build_spec(placed: list[_Placed], rgba: list[tuple[float, ...]], densities:
             mesh = spec.add_mesh(name=f"obj{i}_p{k}")
             mesh.uservert = piece.vertices.astype(np.float32).flatten().tolist()
             mesh.userface = piece.faces.astype(np.int32).flatten().tolist()
-            body.add_geom(name=f"obj{i}_g{k}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"obj{i}_p{k}",
-                          rgba=list(rgba[i]), density=densities[i], friction=[0.8, 0.005, 0.0001])
+            geom = body.add_geom(name=f"obj{i}_g{k}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"obj{i}_p{k}",
+                                 rgba=list(rgba[i]), density=densities[i], friction=[0.8, 0.005, 0.0001])
+            if p.shape.visual is not None:
+                geom.group = HIDDEN_GROUP
+        if p.shape.visual is not None:
+            _add_visual(spec, body, f"obj{i}", p.shape.visual, rgba[i])
     return spec
+
+
+HIDDEN_GROUP = 3
+"""Geom group of collision pieces that stand in for a visual mesh: MuJoCo's default
+visualisation options hide groups 3-5, so the renderer shows (and segments) only the mesh."""
+
+
+def _add_visual(spec: mujoco.MjSpec, body: mujoco.MjsBody, name: str, visual: trimesh.Trimesh,
+                rgba: tuple[float, ...]) -> None:
+    """A mesh that is rendered but neither collides nor weighs (its pieces do both)."""
+    mesh = spec.add_mesh(name=f"{name}_visual")
+    mesh.uservert = visual.vertices.astype(np.float32).flatten().tolist()
+    mesh.userface = visual.faces.astype(np.int32).flatten().tolist()
+    body.add_geom(name=f"{name}_visual", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{name}_visual",
+                  rgba=list(rgba), contype=0, conaffinity=0, density=0.0, group=0)
 
 
 def _still_leaning(placed: _Placed, world_from_object: np.ndarray, opts: SceneOptions) -> bool:
@@ -483,7 +592,7 @@ def _camera_pose(rng: np.random.Generator, meshes: list[trimesh.Trimesh],
     aspect = opts.width / opts.height
     half_fov = np.radians(opts.fovy_deg) / 2
     half_fov = min(half_fov, np.arctan(np.tan(half_fov) * aspect))
-    dist = radius / np.sin(half_fov) * rng.uniform(0.85, 1.05)
+    dist = radius / np.sin(half_fov) * rng.uniform(*opts.distance_scale)
     el = np.radians(rng.uniform(*opts.elevation_deg))
     az = rng.uniform(0, 2 * np.pi)
     eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
@@ -496,6 +605,46 @@ def _camera_pose(rng: np.random.Generator, meshes: list[trimesh.Trimesh],
     m[:3, :3] = np.stack([x, y, z], axis=1)
     m[:3, 3] = eye
     return m
+
+
+def _add_view_camera(spec: mujoco.MjSpec, rng: np.random.Generator, opts: SceneOptions) -> dict[str, float]:
+    """The rendering camera, and its OpenCV intrinsics.
+
+    A centred principal point keeps MuJoCo's ``fovy`` camera (and draws nothing); an
+    offset one (up to ``opts.principal_offset`` of the image size) takes MuJoCo's
+    intrinsic camera, whose ``principal_pixel`` (dx, dy) moves the image of the scene by
+    (-dx, -dy) pixels: the OpenCV principal point is the image centre minus (dx, dy).
+    """
+    intr = intrinsics_from_fovy(opts.width, opts.height, opts.fovy_deg)
+    if opts.principal_offset <= 0:
+        spec.worldbody.add_camera(name="view", fovy=opts.fovy_deg)
+        return intr
+    dx, dy = rng.uniform(-opts.principal_offset, opts.principal_offset, 2) * [opts.width, opts.height]
+    cam = spec.worldbody.add_camera(name="view")
+    pitch = 1e-5  # metres per pixel of the virtual sensor; only the ratios in pixels matter
+    cam.resolution = [opts.width, opts.height]
+    cam.sensor_size = [opts.width * pitch, opts.height * pitch]
+    cam.focal_pixel = [intr["fx"], intr["fy"]]
+    cam.principal_pixel = [float(dx), float(dy)]
+    return {**intr, "cx": opts.width / 2.0 - float(dx), "cy": opts.height / 2.0 - float(dy)}
+
+
+def silhouette(scene: GTScene, obj: GTObject) -> np.ndarray:
+    """H x W bool: the pixels the object would cover if nothing were in front of it."""
+    mesh = obj.mesh.copy().apply_transform(scene.camera_from_object(obj))
+    v = mesh.vertices
+    uv = (v[:, :2] / v[:, 2:3]) * [scene.K[0, 0], scene.K[1, 1]] + [scene.K[0, 2], scene.K[1, 2]] - PIXEL_CENTER
+    out = np.zeros(scene.masks.shape, np.uint8)
+    # One triangle at a time: fillPoly's even-odd rule would leave overlaps of several empty.
+    for tri in np.round(uv[mesh.faces] * 16).astype(np.int32):  # 4 fractional bits
+        cv2.fillConvexPoly(out, tri, 1, lineType=cv2.LINE_8, shift=4)
+    return out.astype(bool)
+
+
+def visible_fraction(scene: GTScene, obj: GTObject) -> float:
+    """Share of the object's silhouette that the camera sees (its mask over its silhouette)."""
+    area = int(np.count_nonzero(silhouette(scene, obj)))
+    return float(np.count_nonzero(scene.masks == obj.mask_id)) / area if area else 0.0
 
 
 def intrinsics_from_fovy(width: int, height: int, fovy_deg: float) -> dict[str, float]:
@@ -561,14 +710,15 @@ def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
     opts = options or SceneOptions()
     rng = np.random.default_rng(seed)
     kinds = np.random.default_rng([seed, 1])
+    hard = np.random.default_rng([seed, 2])
     timings = {"build": 0.0, "settle": 0.0, "render": 0.0}
     for attempt in range(1, opts.max_attempts + 1):
         t0 = time.perf_counter()
-        placed, touching = _layout(rng, kinds, opts)
-        rgba = [_random_rgba(rng) for _ in placed]
+        placed, touching = _layout(rng, kinds, hard, opts)
+        rgba = _similar_colours(placed, [_random_rgba(rng) for _ in placed], hard)
         densities = [float(rng.uniform(400, 900)) for _ in placed]
         spec = _build_spec(placed, rgba, densities, rng, opts)
-        spec.worldbody.add_camera(name="view", fovy=opts.fovy_deg)
+        intr = _add_view_camera(spec, rng, opts)
         model = spec.compile()
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
@@ -589,7 +739,6 @@ def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
             log.info("seed %d attempt %d: objects fell (%s) or slid off their stack (%s)", seed, attempt, fell, lost)
             continue
         world_meshes = [p.shape.union().apply_transform(m) for p, m in zip(placed, poses)]
-        intr = intrinsics_from_fovy(opts.width, opts.height, opts.fovy_deg)
         for _ in range(opts.max_attempts):
             world_from_camera = _camera_pose(rng, world_meshes, opts)
             # OpenCV -> MuJoCo camera frame at the edge: MuJoCo looks along -z with y up.
@@ -616,7 +765,7 @@ def generate_scene(seed: int, options: SceneOptions | None = None) -> GTScene:
                 name=f"{p.shape.label}_{mask_id}", label=p.shape.label, mask_id=mask_id,
                 mesh=world_meshes[i].copy().apply_transform(np.linalg.inv(poses[i])),
                 pieces=p.shape.pieces, world_from_object=poses[i], rgba=rgba[i],
-                density=densities[i], visible_pixels=int(counts[i]),
+                density=densities[i], visible_pixels=int(counts[i]), unit=p.unit or "single",
             ))
         relations = tuple({"parent": objects[p.parent].name, "child": objects[i].name, "kind": "support",
                            "detail": p.detail} for i, p in enumerate(placed) if p.parent is not None) + tuple(
