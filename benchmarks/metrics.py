@@ -43,6 +43,13 @@ class MetricOptions:
     """Stable when the object turned less than this, degrees."""
     seed: int = 0
     """Seed of the surface sampling."""
+    bad_object_chamfer: float = 0.015
+    """An object whose Chamfer exceeds this is counted as badly reconstructed, metres."""
+    inversion_margin: float = 0.005
+    """A supporter's base must lie this far above its child's base to count as placed above it, metres."""
+    base_percentile: float = 2.0
+    """Percentile of the world z of a mesh's surface samples taken as its base (a stray
+    sliver of vertices below the object does not move it)."""
 
 
 # ------------------------------------------------------------------------- geometry
@@ -106,6 +113,49 @@ def match_masks(gt: np.ndarray, pred: np.ndarray) -> list[tuple[int, int, float]
     return [(gt_ids[r], pred_ids[c], float(iou[r, c])) for r, c in zip(rows, cols) if iou[r, c] > 0]
 
 
+def base_height(points_world: np.ndarray, percentile: float = 2.0) -> float:
+    """Height of an object's base: a low percentile of the world z of its surface samples."""
+    return float(np.percentile(points_world[:, 2], percentile))
+
+
+def inverted_supports(relations: tuple[dict[str, str], ...] | list[dict[str, str]],
+                      gt_world: dict[str, np.ndarray], pred_world: dict[str, np.ndarray],
+                      options: MetricOptions = MetricOptions()) -> list[dict[str, Any]]:
+    """The ground-truth supports that the prediction turns upside down.
+
+    A support relation of the ground truth (``kind`` ``support``, the child resting on its
+    parent's top or inner floor, ``detail`` ``stack`` or ``contained``; a lean is not a
+    vertical order) is inverted when the predicted parent's base lies more than
+    ``options.inversion_margin`` above the predicted child's base: the supporter ended up
+    above what it holds. Bases are :func:`base_height` of the surface samples in the
+    ground-truth world (z up). Only pairs whose two objects were both predicted, and whose
+    ground-truth child base is above the parent's, are judged.
+
+    Args:
+        relations: The ground truth's relations.
+        gt_world: ``{name: surface samples (N x 3, world)}`` of the ground-truth objects.
+        pred_world: ``{gt name: surface samples}`` of the predicted object matched to each.
+        options: The margin and base percentile.
+
+    Returns:
+        One ``{"parent", "child", "parent_base", "child_base"}`` (predicted bases, metres)
+        per inverted pair.
+    """
+    out = []
+    for r in relations:
+        if r.get("kind") != "support" or r.get("detail") not in ("stack", "contained"):
+            continue
+        parent, child = r["parent"], r["child"]
+        if parent not in pred_world or child not in pred_world or parent not in gt_world or child not in gt_world:
+            continue
+        if base_height(gt_world[child], options.base_percentile) <= base_height(gt_world[parent], options.base_percentile):
+            continue
+        p, c = (base_height(pred_world[k], options.base_percentile) for k in (parent, child))
+        if p - c > options.inversion_margin:
+            out.append({"parent": parent, "child": child, "parent_base": p, "child_base": c})
+    return out
+
+
 # ------------------------------------------------------------------------- exported files
 
 
@@ -155,7 +205,8 @@ def fidelity(gt: GTScene, out_dir: str | Path, options: MetricOptions = MetricOp
     by_gt = {g: (p, iou) for g, p, iou in matches if p in pred_cam}
     per_object = []
     for o in gt.objects:
-        row: dict[str, Any] = {"name": o.name, "label": o.label, "found": False, "mask_iou": 0.0}
+        row: dict[str, Any] = {"name": o.name, "label": o.label, "unit": o.unit,
+                               "failure_class": failure_class(o.unit), "found": False, "mask_iou": 0.0}
         if o.mask_id in by_gt:
             p, iou = by_gt[o.mask_id]
             cd, f = chamfer_fscore(pred_pts[p], gt_pts[o.mask_id], options.fscore_threshold)
@@ -170,12 +221,30 @@ def fidelity(gt: GTScene, out_dir: str | Path, options: MetricOptions = MetricOp
     def mean(key: str) -> float | None:
         return float(np.mean([r[key] for r in matched])) if matched else None
 
+    world = gt.world_from_camera
+    gt_world = {o.name: gt_pts[o.mask_id] @ world[:3, :3].T + world[:3, 3] for o in gt.objects}
+    pred_world = {o.name: pred_pts[by_gt[o.mask_id][0]] @ world[:3, :3].T + world[:3, 3]
+                  for o in gt.objects if o.mask_id in by_gt}
+    inverted = inverted_supports(gt.relations, gt_world, pred_world, options)
     return {
         "scene_chamfer": scene_cd, "scene_fscore": scene_f,
         "object_chamfer": mean("chamfer"), "object_fscore": mean("fscore"), "box_iou": mean("box_iou"),
+        "worst_object_chamfer": max((r["chamfer"] for r in matched), default=None),
+        "objects_over_chamfer": sum(r["chamfer"] > options.bad_object_chamfer for r in matched),
+        "inverted_supports": len(inverted), "inverted": inverted,
+        "support_pairs": sum(1 for r in gt.relations if r.get("kind") == "support"
+                             and r.get("detail") in ("stack", "contained")),
         "found": sum(r["found"] for r in per_object), "objects": len(per_object),
         "predicted": len(pred), "per_object": per_object,
     }
+
+
+def failure_class(unit: str) -> str:
+    """The hard case a ground-truth unit exercises (``shapes.FAILURE_CLASSES``), or ``""``."""
+    from benchmarks.shapes import HARD_UNITS
+
+    spec = HARD_UNITS.get(unit)
+    return spec.failure_class if spec is not None else ""
 
 
 # ------------------------------------------------------------------------- physics
