@@ -19,7 +19,7 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) -m pip install -q -e ".[bench]"   # obj2mjcf, the decompose comparison's baseline
-	$(PY) -m benchmarks.run $(if $(QUICK),--quick,)
+	$(PY) -m benchmarks.run $(if $(QUICK),--quick,) $(if $(SPLIT),--split $(SPLIT),)
 	$(PY) scripts/update_readme_bench.py
 
 clean:

@@ -1,10 +1,13 @@
 """Run the benchmark: generated scenes x tracks x methods, one table, ``results/latest.*``.
 
-    python -m benchmarks.run [--quick] [--scenes N] [--tracks ...] [--jobs N]
-                             [--no-throughput] [--no-decompose] [--no-memory]
+    python -m benchmarks.run [--quick] [--split tuning|test|both] [--scenes N] [--tracks ...]
+                             [--jobs N] [--no-throughput] [--no-decompose] [--no-memory]
 
-Each ground-truth scene is generated once per seed (the tracks only differ in the
-inputs written from it). Each (track, scene) then runs in a fresh child process, so
+The scenes come from two splits (:mod:`benchmarks.splits`): ``tuning``, the seed stream
+and camera the method may be tuned on, and ``test``, another seed stream seen through
+another camera; ``latest.md`` reports ``test`` first, then ``tuning``, then their
+difference per metric. Each ground-truth scene is generated once per seed (the tracks
+only differ in the inputs written from it). Each (track, scene) then runs in a fresh child process, so
 that its peak RSS is its own, with ``--jobs`` of them at once (default: one per core)
 and CoACD limited to one worker inside each, so the two levels do not oversubscribe
 the cores. A method that fails on a scene (a missing capability included) is a
@@ -37,12 +40,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from benchmarks.splits import REPORTED, SPLITS
+
 RESULTS = Path(__file__).resolve().parent / "results"
 TRACKS = ("rgbd_masks", "rgbd", "noisy", "rgb")
 NO_CORRECTION = "cast-sim (no correction)"
 """Ablation: the same pipeline with the pose correction off (issue 4 compares the two)."""
 METHODS = ("cast-sim", NO_CORRECTION, "naive", "simulation-only")
-FIRST_SEED = 1000  # benchmark seeds are disjoint from the example's search (0, 1, ...)
+FIRST_SEED = SPLITS["tuning"].first_seed  # the throughput batch draws its seeds past it
 
 
 def noisy_depth(depth: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict[str, float]]:
@@ -107,12 +112,12 @@ def gt_path(work: str | Path, seed: int) -> Path:
     return Path(work) / "gt" / f"{seed}.pkl"
 
 
-def generate_one(seed: int, work: str) -> dict[str, Any]:
-    """Generate scene ``seed`` once and pickle it for every track; in a child process."""
+def generate_one(seed: int, work: str, split: str = "tuning") -> dict[str, Any]:
+    """Generate scene ``seed`` of ``split`` once and pickle it for every track; in a child process."""
     from benchmarks.scenes import generate_scene
 
     t0 = time.perf_counter()
-    gt = generate_scene(seed)
+    gt = generate_scene(seed, SPLITS[split].options)
     path = gt_path(work, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -121,19 +126,20 @@ def generate_one(seed: int, work: str) -> dict[str, Any]:
     return {"seed": seed, "objects": len(gt.objects), "generation_s": round(time.perf_counter() - t0, 3)}
 
 
-def run_one(track: str, seed: int, work: str) -> dict[str, Any]:
-    """Run every method on ``track`` of the generated scene ``seed``, measure; in a child process."""
+def run_one(track: str, seed: int, work: str, split: str = "tuning") -> dict[str, Any]:
+    """Run every method on ``track`` of the generated scene ``seed`` of ``split``, measure; in a child process."""
     import open3d  # noqa: F401  - before coacd, always
 
     from benchmarks import baselines
 
     path = gt_path(work, seed)
     if not path.is_file():  # run on its own (tests, one-off): generate here
-        generate_one(seed, work)
+        generate_one(seed, work, split)
     gt = pickle.loads(path.read_bytes())
     folder = Path(work) / f"{track}_{seed}"
     info = _write_inputs(gt, folder / "inputs", track, seed)
-    record: dict[str, Any] = {"track": track, "seed": seed, "objects": len(gt.objects), "methods": {}}
+    record: dict[str, Any] = {"track": track, "seed": seed, "split": split, "objects": len(gt.objects),
+                              "methods": {}}
     try:
         res = _run_cast_sim(folder / "inputs", folder / "cast-sim", track)
         res["peak_rss_mb"] = _peak_rss_mb()
@@ -265,6 +271,21 @@ def _max(values: list[float | None]) -> float | None:
     return float(np.max(v)) if v else None
 
 
+def _total(values: list[float | None]) -> int | None:
+    v = _finite(values)
+    return int(sum(v)) if v else None
+
+
+def _iou_over_naive(records: list[dict[str, Any]], method: str) -> float | None:
+    """Mean box IoU of ``method`` minus the naive baseline's, over the scenes where both ran."""
+    pairs = [(r["methods"][method]["fidelity"].get("box_iou"), r["methods"]["naive"]["fidelity"].get("box_iou"))
+             for r in records if "fidelity" in r["methods"].get(method, {}) and "fidelity" in r["methods"].get("naive", {})]
+    pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
+    if method == "naive" or not pairs:
+        return None
+    return float(np.mean([a for a, _ in pairs]) - np.mean([b for _, b in pairs]))
+
+
 def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (track, method): means over the scenes that ran, and the failures.
 
@@ -272,11 +293,16 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     penetration at t = 0 over the scenes (``mean_penetration_mm`` its mean), ``float_mm``
     the largest gap under an object at t = 0 (an object hovering), ``time_s``
     the median wall time of a scene and ``peak_rss_mb`` the largest peak RSS.
+    ``worst_object_chamfer_mm`` is the largest object Chamfer over the scenes,
+    ``objects_over_15mm`` and ``inverted_supports`` (:func:`benchmarks.metrics.inverted_supports`)
+    totals over them, and ``box_iou_over_naive`` the box IoU minus the naive baseline's on
+    the scenes where both ran.
     """
     rows = []
     for track in dict.fromkeys(r["track"] for r in records):
+        on_track = [r for r in records if r["track"] == track]
         for method in METHODS:
-            runs = [r["methods"].get(method, {"error": "not run"}) for r in records if r["track"] == track]
+            runs = [r["methods"].get(method, {"error": "not run"}) for r in on_track]
             ok = [x for x in runs if "error" not in x]
             errors = sorted({x["error"].splitlines()[0][:200] for x in runs if "error" in x})
             fid = [x["fidelity"] for x in ok]
@@ -291,6 +317,10 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "scene_fscore": _mean([f["scene_fscore"] for f in fid]),
                 "object_fscore": _mean([f["object_fscore"] for f in fid]),
                 "box_iou": _mean([f["box_iou"] for f in fid]),
+                "box_iou_over_naive": _iou_over_naive(on_track, method),
+                "worst_object_chamfer_mm": _max([(f.get("worst_object_chamfer") or np.nan) * 1000 for f in fid]),
+                "objects_over_15mm": _total([f.get("objects_over_chamfer") for f in fid]),
+                "inverted_supports": _total([f.get("inverted_supports") for f in fid]),
                 "found": _mean([f["found"] / f["objects"] for f in fid]),
                 "penetration_mm": _max(penetration),
                 "mean_penetration_mm": _mean(penetration),
@@ -308,7 +338,8 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 COLUMNS = [("track", "track"), ("method", "method"), ("ok", "ok/scenes"), ("scene_chamfer_mm", "Chamfer mm"),
            ("scene_fscore", "F@1cm"), ("object_fscore", "obj F@1cm"), ("box_iou", "box IoU"),
-           ("found", "found"), ("penetration_mm", "max pen. t=0 mm"), ("float_mm", "max float t=0 mm"),
+           ("box_iou_over_naive", "IoU - naive"), ("worst_object_chamfer_mm", "worst obj mm"),
+           ("objects_over_15mm", "obj > 15 mm"), ("inverted_supports", "inverted"), ("found", "found"), ("penetration_mm", "max pen. t=0 mm"), ("float_mm", "max float t=0 mm"),
            ("stable_mujoco", "stable MuJoCo"),
            ("stable_pybullet", "stable PyBullet"), ("drift_mm", "drift mm"), ("time_s", "median s"),
            ("peak_rss_mb", "peak RSS MB")]
@@ -322,6 +353,10 @@ def _cell(row: dict[str, Any], key: str) -> str:
         return "-"
     if isinstance(v, str):
         return v
+    if isinstance(v, int):
+        return str(v)
+    if key == "box_iou_over_naive":
+        return f"{v:+.3f}"
     return f"{v:.0f}" if key == "peak_rss_mb" else f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
 
 
@@ -356,17 +391,18 @@ def _commit() -> str:
         return "unknown"
 
 
-def _scene_records(tracks: list[str], seeds: list[int], jobs: int, work: str, t0: float) -> list[dict[str, Any]]:
-    """Generate each seed once, then run every (track, seed) job; one record per job."""
-    gens = run_jobs([(f"gen_{s}", generate_one, (s, work)) for s in seeds], jobs, work)
+def _scene_records(tracks: list[str], seeds: list[int], jobs: int, work: str, t0: float,
+                   split: str = "tuning") -> list[dict[str, Any]]:
+    """Generate each seed of ``split`` once, then run every (track, seed) job; one record per job."""
+    gens = run_jobs([(f"gen_{s}", generate_one, (s, work, split)) for s in seeds], jobs, work)
     generated = {s: gens[f"gen_{s}"] for s in seeds}
-    print(f"[{time.perf_counter() - t0:6.1f} s] generated {len(seeds)} scenes", flush=True)
+    print(f"[{time.perf_counter() - t0:6.1f} s] generated {len(seeds)} {split} scenes", flush=True)
 
     def done(key: str, rec: dict[str, Any]) -> None:
         status = ", ".join(f"{m}: {'ok' if 'error' not in r else 'FAIL'}" for m, r in rec.get("methods", {}).items())
         print(f"[{time.perf_counter() - t0:6.1f} s] {key}: {status or rec.get('error', '?')}", flush=True)
 
-    todo = [(f"{t}_{s}", run_one, (t, s, work)) for s in seeds for t in tracks
+    todo = [(f"{t}_{s}", run_one, (t, s, work, split)) for s in seeds for t in tracks
             if "error" not in generated[s]]
     out = run_jobs(todo, jobs, work, on_done=done)
     records = []
@@ -375,7 +411,7 @@ def _scene_records(tracks: list[str], seeds: list[int], jobs: int, work: str, t0
             gen = generated[seed]
             rec = out.get(f"{track}_{seed}") or {"error": f"scene generation failed: {gen.get('error')}"}
             if "methods" not in rec:  # the job (or the generation) died: every method failed
-                rec = {"track": track, "seed": seed,
+                rec = {"track": track, "seed": seed, "split": split,
                        "methods": {m: {"error": rec.get("error", "no record")} for m in METHODS}}
             rec["generation_s"] = gen.get("generation_s")
             records.append(rec)
@@ -385,7 +421,9 @@ def _scene_records(tracks: list[str], seeds: list[int], jobs: int, work: str, t0
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="cast-sim benchmark on generated ground-truth scenes")
     parser.add_argument("--quick", action="store_true", help="2-scene smoke run (fewer throughput scenes and meshes)")
-    parser.add_argument("--scenes", type=int, default=None, help="scenes per track (default 12, quick 2)")
+    parser.add_argument("--split", choices=("tuning", "test", "both"), default="both",
+                        help="which split's scenes to run (default both; the report leads with test)")
+    parser.add_argument("--scenes", type=int, default=None, help="scenes per track and split (default 12, quick 2)")
     parser.add_argument("--tracks", nargs="+", default=list(TRACKS), choices=TRACKS)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                         help="(track, scene) jobs at once (default: one per core)")
@@ -401,11 +439,16 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     n = args.scenes or (2 if args.quick else 12)
-    seeds = [FIRST_SEED + i for i in range(n)]
+    names = ["test", "tuning"] if args.split == "both" else [args.split]
     t0 = time.perf_counter()
     sections: dict[str, Any] = {}
+    splits: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="cast-sim-bench-") as work:
-        records = _scene_records(args.tracks, seeds, args.jobs, work, t0)
+        for name in names:
+            split = SPLITS[name]
+            records = _scene_records(args.tracks, split.seeds(n), args.jobs, work, t0, name)
+            splits[name] = {"first_seed": split.first_seed, "seeds": split.seeds(n), "camera": split.camera(),
+                            "describe": split.describe(), "summary": summarise(records), "records": records}
         scenes_s = time.perf_counter() - t0
         if not args.no_throughput:
             from benchmarks.throughput import throughput
@@ -426,17 +469,19 @@ def main(argv: list[str] | None = None) -> int:
 
             sections["memory"] = peak_rss_12mpx(Path(work), say=lambda m: print(m, flush=True))
             print(f"[{time.perf_counter() - t0:6.1f} s] 12 Mpx peak RSS done", flush=True)
-    rows = summarise(records)
+    reported = REPORTED if REPORTED in splits else names[0]
+    rows = splits[reported]["summary"]
     elapsed = time.perf_counter() - t0
-    command = "make bench" + (" QUICK=1" if args.quick else "")
+    command = "make bench" + (" QUICK=1" if args.quick else "") + (f" SPLIT={args.split}" if args.split != "both" else "")
     result = {"command": command, "argv": argv if argv is not None else sys.argv[1:], "scenes_per_track": n,
-              "seeds": seeds, "tracks": args.tracks, "jobs": args.jobs, "machine": _machine(),
+              "tracks": args.tracks, "jobs": args.jobs, "machine": _machine(),
               "commit": _commit(), "wall_s": round(elapsed, 1), "scenes_wall_s": round(scenes_s, 1),
-              "summary": rows, **sections, "records": records}
+              "reported_split": reported, "summary": rows, "splits": splits, **sections}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "latest.json").write_text(json.dumps(result, indent=1, default=_json_default) + "\n")
     (args.out / "latest.md").write_text(render_markdown(result))
-    _print_table(rows)
+    for name in sorted(splits, key=lambda k: k != reported):
+        _print_table(splits[name]["summary"], f"cast-sim benchmark, {name} split")
     _print_sections(sections)
     print(f"wrote {args.out / 'latest.json'} and latest.md in {elapsed:.0f} s")
     return 0
@@ -448,7 +493,10 @@ def render_markdown(result: dict[str, Any]) -> str:
     head = (f"Command: `{result['command']}` ({result['scenes_per_track']} scenes per track, "
             f"{result['jobs']} jobs; {result['wall_s']:.0f} s in total, scenes {result['scenes_wall_s']:.0f} s; "
             f"{m['cores']} cores, {m['cpu']}; commit {result['commit'][:12]})\n\n")
-    parts = [head + markdown(result["summary"])]
+    if "splits" in result:
+        parts = [head + splits_markdown(result)]
+    else:
+        parts = [head + markdown(result["summary"])]
     if "throughput" in result:
         from benchmarks.throughput import throughput_markdown
 
@@ -464,6 +512,57 @@ def render_markdown(result: dict[str, Any]) -> str:
     return "\n".join(parts)
 
 
+def _split_title(name: str, split: dict[str, Any]) -> str:
+    seeds = split["seeds"]
+    span = f"seeds {seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else f"seed {seeds[0]}"
+    role = "the figures to quote" if name == REPORTED else "the split the method may be tuned on"
+    return f"**{name.capitalize()} split** ({span}; camera {split['describe']}): {role}.\n\n"
+
+
+DIFF_KEYS = [("scene_chamfer_mm", "Chamfer mm"), ("scene_fscore", "F@1cm"), ("box_iou", "box IoU"),
+             ("box_iou_over_naive", "IoU - naive"), ("worst_object_chamfer_mm", "worst obj mm"),
+             ("objects_over_15mm", "obj > 15 mm"), ("inverted_supports", "inverted"), ("found", "found"),
+             ("penetration_mm", "max pen. t=0 mm"), ("stable_mujoco", "stable MuJoCo"),
+             ("stable_pybullet", "stable PyBullet")]
+"""The metrics compared between the splits."""
+
+
+def relative_difference(tuning: float | None, test: float | None) -> float | None:
+    """``(test - tuning) / |tuning|``; None when either is missing or tuning is 0."""
+    if tuning is None or test is None or tuning == 0:
+        return None
+    return (test - tuning) / abs(tuning)
+
+
+def _diff_cell(tuning: dict[str, Any], test: dict[str, Any], key: str) -> str:
+    a, b = _cell(tuning, key), _cell(test, key)
+    rel = relative_difference(tuning.get(key), test.get(key))
+    return f"{a} -> {b}" + (f" ({100 * rel:+.0f} %)" if rel is not None and key != "box_iou_over_naive" else "")
+
+
+def diff_markdown(tuning_rows: list[dict[str, Any]], test_rows: list[dict[str, Any]], method: str = "cast-sim") -> str:
+    """Tuning -> test per track for ``method``, with the relative difference per metric."""
+    by_track = {r["track"]: r for r in tuning_rows if r["method"] == method}
+    rows = [(by_track[r["track"]], r) for r in test_rows if r["method"] == method and r["track"] in by_track]
+    head = "| track | " + " | ".join(t for _, t in DIFF_KEYS) + " |"
+    sep = "|" + "|".join("---" for _ in range(len(DIFF_KEYS) + 1)) + "|"
+    body = ["| " + " | ".join([test["track"], *(_diff_cell(tun, test, k) for k, _ in DIFF_KEYS)]) + " |"
+            for tun, test in rows]
+    return "\n".join([head, sep, *body]) + "\n"
+
+
+def splits_markdown(result: dict[str, Any]) -> str:
+    """The reported split's table, the other split's below it, then tuning -> test for cast-sim."""
+    splits = result["splits"]
+    order = sorted(splits, key=lambda name: name != result.get("reported_split", REPORTED))
+    parts = [_split_title(name, splits[name]) + markdown(splits[name]["summary"]) for name in order]
+    if "tuning" in splits and "test" in splits:
+        parts.append("Tuning -> test, cast-sim (relative difference; more than 15 % apart means the method "
+                     "is fitted to the tuning scenes):\n\n"
+                     + diff_markdown(splits["tuning"]["summary"], splits["test"]["summary"]))
+    return "\n".join(parts)
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
@@ -472,11 +571,11 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def _print_table(rows: list[dict[str, Any]]) -> None:
+def _print_table(rows: list[dict[str, Any]], heading: str = "cast-sim benchmark") -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title="cast-sim benchmark")
+    table = Table(title=heading)
     for _, title in COLUMNS:
         table.add_column(title)
     for r in rows:
