@@ -448,7 +448,8 @@ def main(argv: list[str] | None = None) -> int:
             split = SPLITS[name]
             records = _scene_records(args.tracks, split.seeds(n), args.jobs, work, t0, name)
             splits[name] = {"first_seed": split.first_seed, "seeds": split.seeds(n), "camera": split.camera(),
-                            "describe": split.describe(), "summary": summarise(records), "records": records}
+                            "describe": split.describe(), "summary": summarise(records),
+                            "classes": class_rows(records), "records": records}
         scenes_s = time.perf_counter() - t0
         if not args.no_throughput:
             from benchmarks.throughput import throughput
@@ -551,11 +552,46 @@ def diff_markdown(tuning_rows: list[dict[str, Any]], test_rows: list[dict[str, A
     return "\n".join([head, sep, *body]) + "\n"
 
 
+def class_rows(records: list[dict[str, Any]], method: str = "cast-sim") -> list[dict[str, Any]]:
+    """Per (track, failure class) of the ground-truth objects: how ``method`` reconstructed them.
+
+    Objects outside the hard units count as ``other``; Chamfer and box IoU are over the
+    objects that were matched, ``found`` over all of them.
+    """
+    from benchmarks.shapes import FAILURE_CLASSES
+
+    rows = []
+    for track in dict.fromkeys(r["track"] for r in records):
+        objects = [o for r in records if r["track"] == track
+                   for o in r["methods"].get(method, {}).get("fidelity", {}).get("per_object", [])]
+        for cls in (*FAILURE_CLASSES, ""):
+            mine = [o for o in objects if o.get("failure_class", "") == cls]
+            if not mine:
+                continue
+            matched = [o for o in mine if "chamfer" in o]
+            rows.append({"track": track, "class": cls or "other", "objects": len(mine),
+                         "found": sum(o["found"] for o in mine) / len(mine),
+                         "chamfer_mm": _mean([1000 * o["chamfer"] for o in matched]),
+                         "worst_mm": _max([1000 * o["chamfer"] for o in matched]),
+                         "box_iou": _mean([o["box_iou"] for o in matched])})
+    return rows
+
+
+def class_markdown(rows: list[dict[str, Any]]) -> str:
+    head = "| track | hard case | objects | found | object Chamfer mm | worst mm | box IoU |\n|---|---|---|---|---|---|---|"
+    body = [f"| {r['track']} | {r['class']} | {r['objects']} | " + " | ".join(
+        _cell(r, k) for k in ("found", "chamfer_mm", "worst_mm", "box_iou")) + " |" for r in rows]
+    return "\n".join([head, *body]) + "\n"
+
+
 def splits_markdown(result: dict[str, Any]) -> str:
     """The reported split's table, the other split's below it, then tuning -> test for cast-sim."""
     splits = result["splits"]
     order = sorted(splits, key=lambda name: name != result.get("reported_split", REPORTED))
     parts = [_split_title(name, splits[name]) + markdown(splits[name]["summary"]) for name in order]
+    reported = splits[order[0]]
+    if reported.get("classes"):
+        parts.append(f"cast-sim by hard case ({order[0]} split):\n\n" + class_markdown(reported["classes"]))
     if "tuning" in splits and "test" in splits:
         parts.append("Tuning -> test, cast-sim (relative difference; more than 15 % apart means the method "
                      "is fitted to the tuning scenes):\n\n"

@@ -14,7 +14,7 @@ import pytest
 import trimesh
 
 from benchmarks.metrics import MetricOptions, inverted_supports, sample_surface
-from benchmarks.run import render_markdown, summarise
+from benchmarks.run import class_rows, render_markdown, summarise
 from benchmarks.scenes import backproject, generate_scene
 from benchmarks.splits import SPLITS
 
@@ -72,7 +72,11 @@ def _method(chamfer: float, iou: float, inverted: int = 0) -> dict:
     return {"timings": {"total": 1.0},
             "fidelity": {"scene_chamfer": chamfer, "scene_fscore": 0.9, "object_fscore": 0.9, "box_iou": iou,
                          "found": 4, "objects": 4, "worst_object_chamfer": 2 * chamfer,
-                         "objects_over_chamfer": int(chamfer > 0.0075), "inverted_supports": inverted},
+                         "objects_over_chamfer": int(chamfer > 0.0075), "inverted_supports": inverted,
+                         "per_object": [
+                             {"failure_class": "hidden_support", "found": True, "chamfer": 2 * chamfer, "box_iou": iou},
+                             {"failure_class": "hidden_support", "found": False},
+                             {"failure_class": "", "found": True, "chamfer": chamfer, "box_iou": iou}]},
             "physics": {"penetration": 0.0, "mujoco": {"stable_fraction": 1.0, "mean_translation": 0.0},
                         "pybullet": {"stable_fraction": 1.0}}}
 
@@ -83,8 +87,11 @@ def test_report_leads_with_test_and_compares_the_splits() -> None:
                  "methods": {"cast-sim": _method(chamfer, 0.9, inverted=1), "naive": _method(0.006, 0.85)}}]
 
     splits = {name: {"seeds": SPLITS[name].seeds(2), "describe": SPLITS[name].describe(),
-                     "summary": summarise(records(c, name))}
+                     "summary": summarise(records(c, name)), "classes": class_rows(records(c, name))}
               for name, c in (("test", 0.004), ("tuning", 0.002))}
+    hidden, other = splits["test"]["classes"]
+    assert (hidden["class"], hidden["objects"], hidden["found"]) == ("hidden_support", 2, 0.5)
+    assert hidden["chamfer_mm"] == pytest.approx(8.0) and other["class"] == "other"
     rows = {r["method"]: r for r in splits["test"]["summary"]}
     assert rows["cast-sim"]["box_iou_over_naive"] == pytest.approx(0.05)
     assert rows["cast-sim"]["inverted_supports"] == 1 and rows["cast-sim"]["worst_object_chamfer_mm"] == pytest.approx(8.0)
@@ -96,3 +103,4 @@ def test_report_leads_with_test_and_compares_the_splits() -> None:
     assert md.index("**Test split**") < md.index("**Tuning split**") < md.index("Tuning -> test")
     assert "| rgbd_masks | 2 -> 4 (+100 %) |" in md  # Chamfer, tuning -> test
     assert "IoU - naive" in md and "+0.050" in md
+    assert "| rgbd_masks | hidden_support | 2 | 0.5 | 8 | 8 | 0.9 |" in md
