@@ -33,7 +33,6 @@ RELATION_BAD = [
     ("stack_angle_deg", 91.0, "[0, 90]"), ("stack_angle_deg", -1.0, "[0, 90]"),
     ("lean_tilt_deg", 200.0, "[0, 180]"),
     ("contained_fraction", 0.0, "(0, 1]"), ("contained_fraction", 1.2, "(0, 1]"),
-    ("samples_per_object", 0, ">= 1"), ("seed", -3, "[0, "),
 ]
 
 
@@ -60,7 +59,7 @@ def test_the_defaults_and_the_edges_of_the_ranges_are_valid() -> None:
                    flush_max_tilt_deg=180.0, flush_min_tip_deg=90.0, relations_file=Path("r.json"),
                    snap=False, separate=False)
     CorrectOptions(relations_file="r.json")
-    RelationOptions(contained_fraction=1.0, stack_angle_deg=90.0, contact_tol=0.0, seed=0)
+    RelationOptions(contained_fraction=1.0, stack_angle_deg=90.0, contact_tol=0.0)
 
 
 def test_iterations_zero_is_refused_before_it_can_write_infinity() -> None:

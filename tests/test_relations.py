@@ -190,3 +190,19 @@ def test_relation_file_that_is_a_folder_or_binary(tmp_path: Path) -> None:
     (tmp_path / "bin.json").write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(InputError, match="not UTF-8"):
         load_relations(tmp_path / "bin.json", s)
+
+
+def test_relation_options_hold_only_what_the_inference_reads() -> None:
+    """No field of RelationOptions is ignored by correct(): the surface sampling is the
+    caller's (CorrectOptions for the correction, arguments of infer_relations), and two
+    samplings of the same scene infer the same relations."""
+    import dataclasses
+
+    from cast_sim.correct import RelationOptions
+
+    assert not {f.name for f in dataclasses.fields(RelationOptions)} & {"samples_per_object", "seed"}
+    s = scene(
+        obj("base", box((0.1, 0.1, 0.04)), pose((0, 0, 0))),
+        obj("top", box((0.04, 0.04, 0.04)), pose((0, 0, 0.041))),
+    )
+    assert _kinds(infer_relations(s, samples_per_object=300, seed=5)) == _kinds(infer_relations(s))

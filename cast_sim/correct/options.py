@@ -41,11 +41,11 @@ class RelationOptions:
         max_support_gap: An object touching nothing below it is supported by the
             nearest surface under it (an object or the plane) within this gap (m);
             beyond it the object is left unsupported, with a warning.
-        samples_per_object: Surface points sampled per object for the distance tests of
-            :func:`~cast_sim.correct.relations.infer_relations`. The correction infers its
-            relations on the shapes it optimises, sampled per ``CorrectOptions.samples_per_object``
-            and ``CorrectOptions.seed``, and does not read this.
-        seed: Seed of ``infer_relations``' surface sampling (the correction's: ``CorrectOptions.seed``).
+
+    Every field is read wherever relations are inferred; how the objects' surfaces are
+    sampled is not a tolerance of the inference: the correction samples per
+    ``CorrectOptions.samples_per_object`` and ``.seed``, and
+    :func:`~cast_sim.correct.relations.infer_relations` takes its own.
     """
 
     contact_tol: float = 0.01
@@ -54,8 +54,6 @@ class RelationOptions:
     contained_fraction: float = 0.6
     lean_tilt_deg: float = 20.0
     max_support_gap: float = 0.03
-    samples_per_object: int = 400
-    seed: int = 0
 
     def __post_init__(self) -> None:
         owner = "RelationOptions"
@@ -65,8 +63,6 @@ class RelationOptions:
         checks.number(owner, "stack_angle_deg", self.stack_angle_deg, 0, 90)
         checks.number(owner, "lean_tilt_deg", self.lean_tilt_deg, 0, 180)
         checks.number(owner, "contained_fraction", self.contained_fraction, 0, 1, lo_open=True)
-        checks.integer(owner, "samples_per_object", self.samples_per_object, 1)
-        checks.integer(owner, "seed", self.seed, 0, MAX_SEED)
 
 
 @dataclass(frozen=True)

@@ -191,18 +191,21 @@ def _fraction_inside_hull(shape: ObjectShape, world_from_object: np.ndarray, que
     return float(inside.mean())
 
 
-def infer_relations(scene: Scene, options: RelationOptions = RelationOptions()) -> tuple[Relation, ...]:
+def infer_relations(scene: Scene, options: RelationOptions = RelationOptions(), *,
+                    samples_per_object: int = 400, seed: int = 0) -> tuple[Relation, ...]:
     """Infer support and contact relations from the scene's geometry.
 
     Args:
         scene: The scene (poses at ``world_from_object``).
         options: Tolerances of the inference.
+        samples_per_object: Surface points sampled per object for the distance tests.
+        seed: Seed of the surface sampling (object ``k`` is sampled with ``seed + k``).
 
     Returns:
         The relations, ``source="geometry"``, at most one per pair.
     """
     shapes = {
-        o.name: object_shape(o, options.samples_per_object, options.seed + k)
+        o.name: object_shape(o, samples_per_object, seed + k)
         for k, o in enumerate(scene.objects)
     }
     return infer_relations_from_shapes(scene, shapes, options)[0]
@@ -232,10 +235,7 @@ class _Layout:
 def infer_relations_from_shapes(
     scene: Scene, shapes: dict[str, ObjectShape], options: RelationOptions
 ) -> tuple[tuple[Relation, ...], list[str]]:
-    """:func:`infer_relations` over prebuilt shapes; also returns warnings.
-
-    ``options.samples_per_object`` and ``options.seed`` are not read: the shapes are built.
-    """
+    """:func:`infer_relations` over prebuilt shapes; also returns warnings."""
     up = plane_normal(scene)
     offset = float(scene.support_plane.offset)
     poses = {o.name: o.world_from_object for o in scene.objects}
