@@ -91,6 +91,14 @@ MIN_TILT_DEG = 8.0
 """A box is a tilted box's only when none of its axes is within this of the vertical; an
 upright box is the other priors' to complete."""
 
+TAUBIN_LAMBDA = 0.5
+"""Shrink step of the Taubin smoothing of a carved surface (a Laplacian step of this size)."""
+TAUBIN_NU = 0.53
+"""Inflate step of the Taubin smoothing: slightly larger than ``TAUBIN_LAMBDA``, so a pair of
+steps removes the voxel steps without shrinking the surface (trimesh subtracts it)."""
+TAUBIN_STEPS = 4
+"""Taubin steps (alternating shrink and inflate: an even count ends on an inflate)."""
+
 DOMINANT_PLANE_TRIALS = 200
 """RANSAC hypotheses per face of the tilted-box prior (on at most 3000 sampled points)."""
 
@@ -874,7 +882,7 @@ def _finish(mesh: trimesh.Trimesh, support: float, voxel: float, max_faces: int,
     if not mesh.is_watertight:
         raise ReconstructError("marching cubes produced a mesh that is not watertight")
     smoothed = mesh.copy()
-    trimesh.smoothing.filter_taubin(smoothed, lamb=0.5, nu=-0.53, iterations=5)
+    trimesh.smoothing.filter_taubin(smoothed, lamb=TAUBIN_LAMBDA, nu=TAUBIN_NU, iterations=TAUBIN_STEPS)
     if smoothed.is_watertight and smoothed.is_volume:
         mesh = smoothed
     if len(mesh.faces) > max_faces:
