@@ -44,7 +44,24 @@ _HOME = {
 }
 """Where each top-level name is defined."""
 
-__all__ = ["__version__", *_HOME]
+__all__ = [
+    "BatchOptions",
+    "CastSimError",
+    "CoacdOptions",
+    "CorrectOptions",
+    "ExportOptions",
+    "ReconstructOptions",
+    "Scene",
+    "SceneObject",
+    "ValidateOptions",
+    "__version__",
+    "export_photo",
+    "export_scene",
+    "load",
+    "load_pybullet",
+    "reconstruct_photo",
+    "save",
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -18,6 +18,7 @@ def test_every_public_name_is_its_modules_own() -> None:
         assert getattr(home, name) is value, name
         assert getattr(value, "__module__", home.__name__) == home.__name__, name
     assert sorted(dir(cast_sim)) == sorted(cast_sim.__all__)
+    assert set(cast_sim.__all__) == {"__version__", *cast_sim._HOME}
 
 
 def test_importing_the_package_loads_no_heavy_library() -> None:
