@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import open3d as o3d
 from scipy import ndimage
 from scipy.cluster.vq import kmeans2
 from scipy.sparse import coo_matrix
@@ -320,6 +319,8 @@ def _dbscan_clusters(ctx: _Context) -> tuple[list[np.ndarray], np.ndarray]:
     centroids = np.stack(
         [np.bincount(inverse, weights=p[:, i], minlength=n_vox) / counts for i in range(3)], axis=1
     )
+    import open3d as o3d  # lazily: docs/conventions.md, Imports
+
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centroids))
     vlab = np.asarray(pcd.cluster_dbscan(eps=ctx.eps, min_points=ctx.options.min_points))
     noise = vlab < 0
