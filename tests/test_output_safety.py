@@ -174,6 +174,18 @@ def test_a_second_claim_of_the_same_folder_fails_with_one_line(tmp_path):
 # --------------------------------------------------------------------------- signals
 
 
+@pytest.fixture(autouse=True)
+def _ctrl_c_reaches_the_children():
+    """Children start with Ctrl-C at its default, as a command started from a terminal has it.
+
+    A shell starts background jobs with SIGINT ignored, an ignored signal stays ignored across
+    exec, and Python then never raises KeyboardInterrupt. A handled one is reset to the default.
+    """
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def _wait_for(condition, proc: subprocess.Popen, limit_s: float = 120.0) -> None:
     t0 = time.monotonic()
     while not condition():
