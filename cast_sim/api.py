@@ -63,11 +63,11 @@ def reconstruct_photo(
 def _preload(module: str) -> threading.Thread | None:
     """Import ``module`` in a background thread, or None when it is already imported.
 
-    The correction's optimiser imports torch (about 2 s here). Started when the convex
+    The correction's optimiser imports torch, which takes seconds. Started when the convex
     decomposition begins to wait for its CoACD worker processes, the import runs while this
-    thread is idle, so it costs no wall time. (Started earlier, or with a warm cache, it
-    competes with the decomposition for the interpreter lock and costs about a second.) A failed import is left to the stage itself, which
-    imports the module again and raises the real error.
+    thread is idle and costs no wall time; started earlier, it would compete with the
+    decomposition for the interpreter lock. A failed import is left to the stage itself,
+    which imports the module again and raises the real error.
     """
     if module in sys.modules:
         return None
@@ -209,7 +209,6 @@ def _collision_and_correction(
         for thread in preloads:
             thread.join()
         say("correcting poses")
-        # The correction reports (fraction, message); the pipeline shows the message.
         scene = correct_stage(
             scene, correct_options or CorrectOptions(), progress=say
         )
