@@ -242,14 +242,24 @@ def test_pusher_moves_by_the_scaled_step_and_pushes(push_env: SceneEnv) -> None:
     assert env.action_space.shape == (3,)
     assert (env.action_space.low == -1).all() and (env.action_space.high == 1).all()
     _, info = env.reset(seed=0)
-    start = info["pusher_pos"]
+    start = info["pusher_target"]
+    np.testing.assert_allclose(info["pusher_pos"], start)
     obs, _, _, _, step_info = env.step(np.array([1.0, -0.5, 0.25], np.float32))
-    np.testing.assert_allclose(env.pusher_pos() - start, PUSH_MAX_STEP * np.array([1, -0.5, 0.25]))
+    step = PUSH_MAX_STEP * np.array([1, -0.5, 0.25])
+    np.testing.assert_allclose(env.pusher_target() - start, step)
     np.testing.assert_allclose(obs[-3:], env.pusher_pos())
     np.testing.assert_allclose(step_info["pusher_pos"], env.pusher_pos())
+    np.testing.assert_allclose(step_info["pusher_target"], env.pusher_target())
+    # The sphere follows its target through the weld: part way after one step, there after a few.
+    moved = (env.pusher_pos() - start) @ step / (step @ step)
+    assert 0.2 < moved < 1.0
+    for _ in range(5):
+        env.step(np.zeros(3))
+    np.testing.assert_allclose(env.pusher_pos(), env.pusher_target(), atol=2e-4)
     for _ in range(5):  # out-of-range actions clip to a full step; the floor bounds the pusher
         env.step(np.array([0.0, 0.0, -5.0]))
-    assert env.pusher_pos()[2] == pytest.approx(PUSHER_RADIUS)
+    assert env.pusher_target()[2] == pytest.approx(PUSHER_RADIUS)
+    assert env.pusher_pos()[2] == pytest.approx(PUSHER_RADIUS, abs=1e-3)
     # Driven at the nearest object, the pusher moves it.
     env.reset(seed=0)
     states = env.object_states()

@@ -398,3 +398,26 @@ def test_bowl_floor_seen_past_its_near_rim_stays_flat(azimuth: float) -> None:
         tops.append(hits[:, 2].max() if len(hits) else np.nan)
     print(f"\nbowl floor seen from azimuth {azimuth}: {c.method}, {np.nanmin(tops) * 1000:.1f}-{np.nanmax(tops) * 1000:.1f} mm")
     assert np.all(np.abs(np.array(tops) - 0.008) < 0.002)
+
+
+def test_smoothing_keeps_the_carved_volume() -> None:
+    """Taubin smoothing removes voxel steps without shrinking: a shrinking smoother pulled
+    every completed surface about 1 % inside the silhouette it was carved to."""
+    import logging
+
+    from skimage import measure
+
+    from cast_sim.diagnostics import Diagnostics
+    from cast_sim.reconstruct.shape import _finish
+
+    voxel, radius = 0.003, 0.03
+    axis = np.arange(-0.045, 0.045 + 1e-9, voxel)
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    occupancy = (np.sqrt(x**2 + y**2 + z**2) < radius).astype(float)
+    verts, faces, _, _ = measure.marching_cubes(occupancy, 0.5, spacing=(voxel,) * 3)
+    carved = trimesh.Trimesh(verts, faces[:, ::-1])
+    assert carved.is_volume
+    smoothed = _finish(carved, support=-1.0, voxel=voxel, max_faces=10**6,
+                       diag=Diagnostics(logging.getLogger("test")))
+    assert smoothed.volume == pytest.approx(carved.volume, rel=0.005)
+    assert not np.array_equal(smoothed.vertices, carved.vertices)  # it did smooth

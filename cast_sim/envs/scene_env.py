@@ -35,9 +35,18 @@ ROBOT_SEGMENT = -1
 
 # The pusher of ``action_mode="push"`` (tuned for tabletop objects of 3-30 cm).
 PUSHER_BODY = "cast_sim/pusher"
-"""Name of the pusher's mocap body and of its sphere geom (never an object's name)."""
+"""Name of the pusher's body, its free joint and its sphere geom (never an object's name)."""
+PUSHER_TARGET = "cast_sim/pusher_target"
+"""Name of the mocap body the actions move; the pusher body is welded to it."""
 PUSHER_RADIUS = 0.015
 """Radius of the pusher sphere, metres."""
+PUSHER_MASS = 0.5
+"""Mass of the pusher sphere, kg (gravity-compensated: it floats where its target is)."""
+PUSHER_WELD_SOLREF = (0.005, 1.0)
+"""The weld's time constant (s) and damping ratio: stiff enough to follow its target within
+about half a full step at full speed, soft enough for the 2 ms timestep (at least twice it).
+A contact can hold the sphere back where a mocap geom would pass through what it touches
+(pressing a sloped object into the floor instead of pushing it)."""
 PUSH_MAX_STEP = 0.01
 """Pusher displacement per env step for an action component of +-1, metres (0.5 m/s at
 the default ``frame_skip`` of 10 x 2 ms)."""
@@ -63,12 +72,14 @@ class SceneEnv(MujocoEnv):
     Action (``action_mode``):
 
     - ``"push"`` (default): ``Box(-1, 1, shape=(3,), float32)``, a normalised delta of a
-      kinematic (mocap) pusher sphere of radius :data:`PUSHER_RADIUS`: the pusher moves by
+      pusher sphere of radius :data:`PUSHER_RADIUS`: its target (a mocap body) moves by
       ``action * PUSH_MAX_STEP`` (1 cm per step at +-1) along world x, y, z, interpolated
       over the step's physics substeps, and stays in a box around the objects
-      (:data:`PUSH_REACH`, :data:`PUSH_HEADROOM`). It starts :data:`PUSHER_CLEARANCE`
-      outside the objects' footprint on the far side from the camera, at
-      :data:`PUSHER_START_HEIGHT`. It has infinite mass: what it touches moves.
+      (:data:`PUSH_REACH`, :data:`PUSH_HEADROOM`). The sphere is a gravity-compensated body
+      of :data:`PUSHER_MASS` welded to the target (the usual way to drive a body from a
+      mocap): it follows within about half a step at full speed, and what it touches is
+      pushed rather than passed through. It starts :data:`PUSHER_CLEARANCE` outside the
+      objects' footprint on the far side from the camera, at :data:`PUSHER_START_HEIGHT`.
     - ``"none"``: a passive env (nothing acts on the scene). The action space is the
       zero-size ``Box(0, 0, shape=(0,), float32)``; ``step`` takes an empty array (e.g.
       ``env.action_space.sample()``) or None. Use it to watch a scene settle, not to
@@ -77,7 +88,7 @@ class SceneEnv(MujocoEnv):
     Observation (``obs_mode="state"``): a flat float64 vector, 13 numbers per object in the
     order of ``scene.json`` (``object_names``): position (3, world, object frame origin),
     quaternion wxyz (4), linear velocity (3, world frame) and angular velocity (3, object
-    frame; MuJoCo's free-joint convention); with the pusher, its world position (3) last.
+    frame; MuJoCo's free-joint convention); with the pusher, the sphere's world position (3) last.
     With another ``obs_mode`` it is a Dict with that vector as ``"state"`` plus images from
     the ``input`` camera: ``"rgb"`` (H x W x 3 uint8), ``"depth"`` (H x W x 1 float32
     metres along the optical axis) and ``"segmentation"`` (H x W x 1 int32: an object's
@@ -87,8 +98,8 @@ class SceneEnv(MujocoEnv):
     Reward 0, never terminates (no task; truncation by ``max_episode_steps``, 1000 in the
     registration). ``reset()`` info: ``scene`` (folder), ``object_names``,
     ``initial_poses`` (name -> pos + quat wxyz after reset noise), ``target`` (None),
-    ``success_criterion``, ``action_mode``, and ``pusher_pos`` with the pusher. ``step``
-    info: ``pusher_pos`` with the pusher.
+    ``success_criterion``, ``action_mode``, and with the pusher ``pusher_pos`` (the sphere)
+    and ``pusher_target``. ``step`` info: ``pusher_pos`` and ``pusher_target`` with the pusher.
 
     Args:
         scene: The exported scene folder (with ``scene.json`` and ``scene.xml``).
@@ -216,10 +227,13 @@ class SceneEnv(MujocoEnv):
         for adr, pose in zip(self._qpos_adr, object_qpos):
             self._initial_qpos[adr : adr + 7] = pose
         self._initial_ctrl = np.zeros(m.nu)
-        # The pusher's mocap index, or None without one (action_mode "none", subclasses).
+        # The pusher target's mocap index, or None without one (action_mode "none", subclasses).
         self._pusher: int | None = None
         if self.action_mode == "push":
-            self._pusher = int(m.body(PUSHER_BODY).mocapid[0])
+            self._pusher = int(m.body(PUSHER_TARGET).mocapid[0])
+            self._pusher_body = int(m.body(PUSHER_BODY).id)
+            self._pusher_qpos = int(m.joint(PUSHER_BODY).qposadr[0])
+            self._initial_qpos[self._pusher_qpos : self._pusher_qpos + 7] = [*self._pusher_start, 1, 0, 0, 0]
 
     # --------------------------------------------------------------- hooks for subclasses
 
@@ -237,15 +251,21 @@ class SceneEnv(MujocoEnv):
         start, _ = mount_pose(self.scene, PUSHER_CLEARANCE)
         start[2] = PUSHER_START_HEIGHT
         self._pusher_start = np.clip(start, self.pusher_low, self.pusher_high)
-        body = spec.worldbody.add_body(
-            name=PUSHER_BODY, mocap=True, pos=self._pusher_start.tolist()
-        )
+        spec.worldbody.add_body(name=PUSHER_TARGET, mocap=True, pos=self._pusher_start.tolist())
+        body = spec.worldbody.add_body(name=PUSHER_BODY, pos=self._pusher_start.tolist(), gravcomp=1.0)
+        body.add_freejoint(name=PUSHER_BODY)
         body.add_geom(
             name=PUSHER_BODY,
             type=mujoco.mjtGeom.mjGEOM_SPHERE,
             size=[PUSHER_RADIUS, 0.0, 0.0],
             rgba=[0.9, 0.3, 0.1, 1.0],
+            mass=PUSHER_MASS,
         )
+        weld = spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name1=PUSHER_BODY, name2=PUSHER_TARGET,
+                                 objtype=mujoco.mjtObj.mjOBJ_BODY)
+        # Anchor at the centre, no offset, identity relative rotation, full torque scale.
+        weld.data = [0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1, 0]
+        weld.solref = list(PUSHER_WELD_SOLREF)
 
     def _set_action_space(self) -> spaces.Box:
         if self.action_mode == "push":
@@ -269,7 +289,13 @@ class SceneEnv(MujocoEnv):
         return np.concatenate([self.object_states().ravel(), self.pusher_pos()])
 
     def pusher_pos(self) -> np.ndarray:
-        """World position of the pusher's centre (``action_mode="push"`` only)."""
+        """World position of the pusher sphere's centre (``action_mode="push"`` only)."""
+        if self._pusher is None:
+            raise InputError(None, f"action_mode {self.action_mode!r} has no pusher; use 'push'")
+        return self.data.xpos[self._pusher_body].copy()
+
+    def pusher_target(self) -> np.ndarray:
+        """World position of the pusher's target, which the actions move (``"push"`` only)."""
         if self._pusher is None:
             raise InputError(None, f"action_mode {self.action_mode!r} has no pusher; use 'push'")
         return self.data.mocap_pos[self._pusher].copy()
@@ -407,7 +433,7 @@ class SceneEnv(MujocoEnv):
             "action_mode": self.action_mode,
         }
         if self._pusher is not None:
-            info["pusher_pos"] = self.pusher_pos()
+            info["pusher_pos"], info["pusher_target"] = self.pusher_pos(), self.pusher_target()
         return info
 
     def _checked_action(self, action: Any) -> np.ndarray:
@@ -450,7 +476,8 @@ class SceneEnv(MujocoEnv):
             self.do_simulation(np.zeros(self.model.nu), self.frame_skip)
             return self._get_obs(), 0.0, False, False, {}
         self._push(np.clip(a, -1.0, 1.0) * PUSH_MAX_STEP)
-        return self._get_obs(), 0.0, False, False, {"pusher_pos": self.pusher_pos()}
+        return self._get_obs(), 0.0, False, False, {"pusher_pos": self.pusher_pos(),
+                                                    "pusher_target": self.pusher_target()}
 
     def _push(self, delta: np.ndarray) -> None:
         # The mocap pose advances in equal sub-steps, so contacts see a steady motion

@@ -92,15 +92,12 @@ MIN_TILT_DEG = 8.0
 upright box is the other priors' to complete."""
 
 TAUBIN_LAMBDA = 0.5
-"""First-step size of the Taubin smoothing of a carved surface."""
-TAUBIN_NU = -0.53
-"""Odd-step size of the Taubin smoothing. trimesh subtracts it, so this negative value makes
-every step a shrinking one: the surfaces lose about 1 % of their radius (3 % of a carved
-sphere's volume). Inflating steps (+0.53, four steps) keep the volume and raise the box IoU
-of every object found on the tuning split, but change the collision parts enough that the
-pusher environment's push test no longer moves the example's cone; they wait for that."""
-TAUBIN_STEPS = 5
-"""Taubin steps, alternating the two step sizes."""
+"""Shrink step of the Taubin smoothing of a carved surface (a Laplacian step of this size)."""
+TAUBIN_NU = 0.53
+"""Inflate step of the Taubin smoothing: slightly larger than ``TAUBIN_LAMBDA``, so a pair of
+steps removes the voxel steps without shrinking the surface (trimesh subtracts it)."""
+TAUBIN_STEPS = 4
+"""Taubin steps (alternating shrink and inflate: an even count ends on an inflate)."""
 
 DOMINANT_PLANE_TRIALS = 200
 """RANSAC hypotheses per face of the tilted-box prior (on at most 3000 sampled points)."""
