@@ -202,9 +202,9 @@ def test_input_camera_render_matches_the_photo_masks(exported_example: Path) -> 
         report[o.name] = (round(iou_projection, 4), round(iou_mask, 4), round(float(offset), 2))
         # The render is the photo's pinhole projection of the exported meshes, pixel for pixel.
         assert iou_projection >= 0.99, report
-        # Against the input masks the reconstruction's silhouette sits about one pixel inside
-        # the mask outline (0.94-0.97 here); the objects stay centred on their masks.
-        assert iou_mask >= 0.90 and offset < 1.0, report
+        # ... and the reconstruction's silhouette is the photo's: the input masks (IoU 0.95 or
+        # more for every object), with the objects centred on them.
+        assert iou_mask >= 0.95 and offset < 1.0, report
     print("IoU (render vs pinhole, render vs masks, centroid offset px):", report)
 
 

@@ -45,10 +45,10 @@ def test_a_solid_thinner_than_the_smoothing_is_a_reconstruct_error() -> None:
 
 
 def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
-    """Benchmark clutter scene 1009: a box and a plate laid side by side, each completed alone,
-    fill the same unseen space (1.4 mm deep; 2.5 mm while box sides were half a voxel too far
-    out); completed again against each other, they split it, and every object still covers its
-    visible depth points."""
+    """Generated clutter scene 1001: a book and a plate side by side, each completed alone,
+    fill the same unseen space (2.1 mm deep); completed again against each other, they split
+    it, and every object still covers its visible depth points. (Scene 1009's box and plate
+    shared 1.4 mm until free space reached down to the seen table.)"""
     from dataclasses import replace
 
     from benchmarks.scenes import SceneOptions, generate_scene, write_scene
@@ -58,7 +58,7 @@ def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
     from cast_sim.reconstruct.shape import CompletionOptions
 
     # As laid out before containers and leaning books were added to the generator.
-    folder = write_scene(generate_scene(1009, SceneOptions(contained_probability=0.0, lean_probability=0.0)),
+    folder = write_scene(generate_scene(1001, SceneOptions(contained_probability=0.0, lean_probability=0.0)),
                          tmp_path / "scene")
     inputs = load_inputs(folder / "rgb.png", depth=folder / "depth.png", intrinsics=folder / "intrinsics.json",
                          masks=folder / "masks.png", labels=folder / "labels.json")
@@ -75,7 +75,7 @@ def test_completions_do_not_claim_the_same_hidden_space(tmp_path: Path) -> None:
     together = reconstruct(inputs)
     before, pair = worst(alone)
     after, _ = worst(together)
-    assert before > 0.001 and set(pair) == {"box_0", "plate_0"}, (before, pair)
+    assert before > 0.001 and set(pair) == {"book_0", "plate_0"}, (before, pair)
     assert after < 0.5 * before, (after, before)
     cam = together.camera
     rows, cols = np.nonzero(np.isfinite(inputs.depth) & (inputs.depth > 0))

@@ -421,3 +421,62 @@ def test_smoothing_keeps_the_carved_volume() -> None:
                        diag=Diagnostics(logging.getLogger("test")))
     assert smoothed.volume == pytest.approx(carved.volume, rel=0.005)
     assert not np.array_equal(smoothed.vertices, carved.vertices)  # it did smooth
+
+
+def _silhouette_iou(mesh: trimesh.Trimesh, r: Rendered, mask_id: int = 1) -> float:
+    """IoU of the mesh's silhouette through the view's camera with the object's mask."""
+    h, w = r.masks.shape
+    own = render([mesh], [(0, 0, 0)], r.world_from_camera, width=w, height=h, plane=False).masks == 1
+    seen = r.masks == mask_id
+    return float((own & seen).sum() / (own | seen).sum())
+
+
+def _radius_at(mesh: trimesh.Trimesh, z: float) -> float:
+    """Median distance from the vertical axis through the origin of the mesh's cross-section
+    at height ``z`` (NaN where the mesh does not reach)."""
+    section = mesh.section(plane_origin=[0.0, 0.0, z], plane_normal=[0.0, 0.0, 1.0])
+    if section is None:
+        return float("nan")
+    return float(np.median(np.linalg.norm(section.vertices[:, :2], axis=1)))
+
+
+@pytest.mark.parametrize("elevation", [35.0, 45.0, 60.0])
+def test_cone_radius_follows_its_silhouette(elevation: float) -> None:
+    """The rotational prior follows the seen profile at every height, and the completed
+    cone's silhouette covers its mask. A cone's footprint is only its seen front: the circle
+    of its outline sat 2-4 mm towards the camera and 4-5 mm too small, the far side came out
+    up to 4 mm thin, and at 35 degrees the mirror prior beat it."""
+    cone = trimesh.creation.cone(radius=0.04, height=0.1, sections=96)
+    r = _view([cone], elevation=elevation)
+    c, _ = _complete(r)
+    assert c.method == "carve+rotational"
+    for z in (0.005, 0.03, 0.06, 0.085):
+        truth = 0.04 * (1.0 - z / 0.1)
+        assert _radius_at(c.mesh_world, z) == pytest.approx(truth, abs=0.0015), z
+    assert _silhouette_iou(c.mesh_world, r) >= 0.95
+
+
+def test_flaring_bowl_has_no_skirt_under_its_near_wall() -> None:
+    """Under a bowl's near wall the camera sees the table: the space just above it is free
+    too, right down to the support, so the completed base is the foot, not a thin disc out to
+    the rim (which the depth margin alone left there)."""
+    bowl = _bowl()
+    r = _view([bowl], elevation=40.0)
+    c, _ = _complete(r)
+    assert _radius_at(c.mesh_world, 0.0005) < 0.03 + 0.003
+    assert _silhouette_iou(c.mesh_world, r) >= 0.95
+
+
+def test_free_space_reaches_down_to_a_seen_support() -> None:
+    """Pixels that see the support judge free space by height: every sample above the
+    support on their rays is in front of what they see, however close to it."""
+    from cast_sim.reconstruct.voxels import Grid, free_space
+
+    r = _view([], elevation=40.0)
+    grid = Grid(origin=np.array([-0.02, -0.02, 0.0]), voxel=0.002, shape=(20, 20, 5))
+    by_depth = free_space(grid, r.depth, r.K, r.world_from_camera, margin=0.001)
+    by_height = free_space(grid, r.depth, r.K, r.world_from_camera, margin=0.001,
+                           floor=np.isfinite(r.depth))
+    assert by_depth[:, :, 0].max() < 1.0  # the margin keeps a band above the table
+    np.testing.assert_array_equal(by_height, 1.0)
+    np.testing.assert_array_equal(by_height[:, :, 2:], by_depth[:, :, 2:])

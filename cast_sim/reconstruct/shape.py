@@ -91,6 +91,16 @@ MIN_TILT_DEG = 8.0
 """A box is a tilted box's only when none of its axes is within this of the vertical; an
 upright box is the other priors' to complete."""
 
+AXIS_SECTORS = 32
+"""Angular sectors in which the wall-axis fit keeps each layer's outermost seen point."""
+AXIS_ROUNDS = 3
+"""Rounds of the wall-axis fit (each re-picks the outermost points about the new centre)."""
+AXIS_MAX_RMS = 0.25
+"""The wall-axis fit stands only when the walls' points lie on its circles to this RMS
+(voxels). Clean walls of revolution fit to about a tenth of a voxel; where some layers'
+outermost seen points are an inner wall (the far inside of a bowl, its outside hidden) the
+circles disagree by the wall's thickness, and the footprint's circle is the better axis."""
+
 TAUBIN_LAMBDA = 0.5
 """Shrink step of the Taubin smoothing of a carved surface (a Laplacian step of this size)."""
 TAUBIN_NU = 0.53
@@ -320,7 +330,8 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
                                f"(more than {MAX_VOXELS} voxels); set a larger completion voxel_size or None")
     grid = Grid(origin=origin, voxel=float(voxel), shape=shape)  # type: ignore[arg-type]
 
-    seen = free_space(grid, depth, K, world_from_camera, margin=0.5 * voxel)
+    seen = free_space(grid, depth, K, world_from_camera, margin=0.5 * voxel,
+                      floor=_sees_floor(mask_id, masks, depth, K, world_from_camera, support, 0.5 * voxel))
     empty = seen > 0.5
     # Gaps between depth samples on the object, in sub-columns: one pixel's footprint at its range.
     pixel = float(np.median(depth[own])) / float(K[0, 0])
@@ -393,6 +404,17 @@ def _above_hidden_tops(view: _View) -> np.ndarray:
     hidden = np.isfinite(cap)
     above[hidden] = g.axis(2)[None, :] > cap[hidden][:, None]
     return above
+
+
+def _sees_floor(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                world_from_camera: np.ndarray, height: float, tolerance: float) -> np.ndarray:
+    """Pixels outside the object's mask whose observed point lies within ``tolerance`` of
+    ``height`` (metres): the table, or the top of the object this one rests on, seen around it
+    (:func:`cast_sim.reconstruct.voxels.free_space` judges their rays by height)."""
+    pixels = (masks != mask_id) & np.isfinite(depth) & (depth > 0)
+    floor = np.zeros(depth.shape, bool)
+    floor[pixels] = np.abs(_lift(pixels, depth, K, world_from_camera)[:, 2] - height) <= tolerance
+    return floor
 
 
 def _lift(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
@@ -587,17 +609,76 @@ def _footprint(view: _View) -> np.ndarray:
 
 
 def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
+    """A solid of revolution about a vertical axis, its profile read from the seen points.
+
+    Two estimates of the axis compete: the circle of the footprint's outline (right when the
+    top or the rim is seen all round: cylinders, bowls) and the common centre of the seen
+    walls' arcs, height by height (right when the footprint is only the seen front: a cone
+    or a bottle's shoulder). The one whose solid more of the seen points lie on wins; near
+    ties go to the walls' axis, which does not assume the outline was seen all round.
+    """
     g = view.grid
     foot = ndimage.binary_fill_holes(_footprint(view))
     boundary = foot & ~ndimage.binary_erosion(foot)
     bx, by = np.nonzero(boundary)
     if len(bx) < 12:
         return None, view.carve
-    xy = np.stack([g.axis(0)[bx], g.axis(1)[by]], axis=1)
-    fit = _fit_circle(xy, g.voxel)
+    fit = _fit_circle(np.stack([g.axis(0)[bx], g.axis(1)[by]], axis=1), g.voxel)
     if fit is None:
         return None, view.carve
-    center, radius = fit
+    wall = _fit_wall_axis(view, *fit)
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for center, radius in ([wall] if wall is not None else []) + [fit]:
+        raw, occupied = _revolve(view, center, radius)
+        near = float(np.mean(surface_distance(occupied, g, view.points) <= NEAR_SURFACE_VOXELS * g.voxel))
+        if best is None or near > best[0] + TIE_SCORE:
+            best = (near, raw, occupied)
+    return best[1], best[2]
+
+
+def _fit_wall_axis(view: _View, center: np.ndarray, radius: float) -> tuple[np.ndarray, float] | None:
+    """The vertical axis the seen walls turn about (centre, widest radius), starting from the
+    footprint's circle ``center``/``radius``; None when the walls do not fit one.
+
+    The outermost seen point per layer and angular sector (about the current centre) lies on
+    the wall; ``x^2 + y^2 = 2 c . (x, y) + k_layer`` is linear in the centre ``c`` and one
+    constant per layer. Points beyond the body (a handle) are left out. A round with too few
+    layers or sectors, or residuals over :data:`AXIS_MAX_RMS`, ends the fit at the round before.
+    """
+    g, pts = view.grid, view.points
+    layer = np.floor((pts[:, 2] - g.origin[2]) / g.voxel).astype(np.int64)
+    fitted: tuple[np.ndarray, float] | None = None
+    for _ in range(AXIS_ROUNDS):
+        rel = pts[:, :2] - center
+        rad = np.hypot(rel[:, 0], rel[:, 1])
+        sector = np.floor((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * AXIS_SECTORS).astype(np.int64)
+        body = (rad <= radius + 1.5 * g.voxel) & (layer >= 0)
+        cell = layer * AXIS_SECTORS + np.minimum(sector, AXIS_SECTORS - 1)
+        order = np.lexsort((rad, cell))
+        order = order[body[order]]
+        last = np.r_[cell[order][1:] != cell[order][:-1], True]
+        wall = order[last]  # the outermost point of each (layer, sector) cell
+        layers, inverse, counts = np.unique(layer[wall], return_inverse=True, return_counts=True)
+        if len(wall) < 12 or (counts >= 3).sum() < 3:
+            break
+        a = np.zeros((len(wall), 2 + len(layers)))
+        a[:, :2] = 2 * pts[wall, :2]
+        a[np.arange(len(wall)), 2 + inverse] = 1.0
+        b = (pts[wall, :2] ** 2).sum(1)
+        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+        new_center = sol[:2]
+        radii = np.sqrt(np.maximum(sol[2:] + new_center @ new_center, 0.0))
+        res = np.abs(np.hypot(*(pts[wall, :2] - new_center).T) - radii[inverse])
+        if np.sqrt(np.mean(res**2)) > AXIS_MAX_RMS * g.voxel:
+            break
+        center, radius = new_center, float(radii.max())
+        fitted = (center, radius)
+    return fitted
+
+
+def _revolve(view: _View, center: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The rotational prior about ``center`` (raw solid, and the occupancy it gives)."""
+    g = view.grid
     c = g.centers()
     r = np.hypot(c[..., 0] - center[0], c[..., 1] - center[1])
     rb = np.floor(r / g.voxel).astype(np.int64)

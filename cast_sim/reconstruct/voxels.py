@@ -76,13 +76,19 @@ def project(points_world: np.ndarray, K: np.ndarray, world_from_camera: np.ndarr
 
 
 def free_space(grid: Grid, depth: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray,
-               margin: float, samples: int = 2) -> np.ndarray:
+               margin: float, samples: int = 2, floor: np.ndarray | None = None) -> np.ndarray:
     """Fraction of each voxel the camera saw through (in front of the observed depth).
 
     ``samples``**3 points spread inside each voxel are projected; a point is seen
     through when its pixel has valid depth farther than the point by more than
     ``margin``. The fraction, not a yes/no, keeps voxels that straddle a surface
     partly solid, so the iso-surface lands where the surface is.
+
+    A pixel that sees the grid's floor (the support plane, ``floor``) is judged by height
+    instead: the camera looks down on the support, so every point of that pixel's ray above
+    the floor lies in front of what it sees. The depth margin would leave a band just above
+    the support uncarved (about ``margin`` high), and a flaring object (a bowl under its near
+    wall) would keep a thin skirt there, out to its rim.
 
     Args:
         grid: The voxel grid.
@@ -91,6 +97,8 @@ def free_space(grid: Grid, depth: np.ndarray, K: np.ndarray, world_from_camera: 
         world_from_camera: 4 x 4 OpenCV camera -> world.
         margin: Depth tolerance, metres (noise and voxel discretisation).
         samples: Sub-samples per voxel edge.
+        floor: H x W bool, the pixels that see the support at the grid's floor height
+            (``grid.origin[2]``); None judges every pixel by depth.
 
     Returns:
         Float grid in [0, 1], 1 = entirely observed free space.
@@ -98,7 +106,8 @@ def free_space(grid: Grid, depth: np.ndarray, K: np.ndarray, world_from_camera: 
     h, w = depth.shape
     camera_from_world = np.linalg.inv(world_from_camera)
     rot = camera_from_world[:3, :3]
-    centers = grid.centers().reshape(-1, 3) @ rot.T + camera_from_world[:3, 3]
+    centers_world = grid.centers().reshape(-1, 3)
+    centers = centers_world @ rot.T + camera_from_world[:3, 3]
     offsets = ((np.arange(samples) + 0.5) / samples - 0.5) * grid.voxel
     seen = np.zeros(len(centers), np.float32)
     d = np.nan_to_num(depth, nan=-np.inf, posinf=-np.inf, neginf=-np.inf)
@@ -112,8 +121,11 @@ def free_space(grid: Grid, depth: np.ndarray, K: np.ndarray, world_from_camera: 
                 cols = np.floor(fx * p[:, 0] / safe + cx).astype(np.int64)
                 rows = np.floor(fy * p[:, 1] / safe + cy).astype(np.int64)
                 valid = (z > MIN_Z_CAM) & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
-                observed = d[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)]
-                seen += valid & (z < observed - margin)
+                rows, cols = np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)
+                in_front = z < d[rows, cols] - margin
+                if floor is not None:
+                    in_front = np.where(floor[rows, cols], centers_world[:, 2] + oz > grid.origin[2], in_front)
+                seen += valid & in_front
     return (seen / samples**3).reshape(grid.shape)
 
 
