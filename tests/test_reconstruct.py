@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 import trimesh
 from conftest import EXAMPLE
 from scipy.spatial import cKDTree
@@ -134,3 +135,45 @@ def test_a_bowl_seen_under_its_near_wall_is_still_rotational() -> None:
     truth = bowl.mesh.copy().apply_transform(bowl.world_from_object)
     assert c.method == "carve+rotational"
     assert _surface_chamfer(c.mesh_world, truth) < 0.004
+
+
+def test_box_hidden_under_a_box_of_its_size_stays_under_it(tmp_path: Path) -> None:
+    """Two boxes of one footprint, stacked, the lower seen only as a band: through the CLI the
+    lower box is completed under the upper one, holds it in the relation graph (never the
+    other way round) and the corrected scene keeps it there."""
+    import subprocess
+    import sys
+
+    import synth
+    from PIL import Image
+
+    lower, upper = trimesh.creation.box((0.12, 0.10, 0.05)), trimesh.creation.box((0.12, 0.105, 0.06))
+    lower.apply_translation((0, 0, 0.025))
+    upper.apply_translation((0, 0, 0.08))
+    r = synth.render([lower, upper], [(160, 60, 50), (150, 70, 60)], synth.orbit_camera(40.0, 30.0, 0.6),
+                     width=320, height=240)
+    Image.fromarray(r.rgb).save(tmp_path / "rgb.png")
+    np.save(tmp_path / "depth.npy", r.depth)
+    Image.fromarray(r.masks.astype(np.uint16)).save(tmp_path / "masks.png")
+    K = r.K
+    (tmp_path / "intrinsics.json").write_text(json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}))
+    (tmp_path / "labels.json").write_text(json.dumps({"1": "box", "2": "box"}))
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [str(Path(sys.executable).with_name("cast-sim")), "export", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.npy"),
+         "--masks", str(tmp_path / "masks.png"), "--intrinsics", str(tmp_path / "intrinsics.json"),
+         "--labels", str(tmp_path / "labels.json"), "--format", "mjcf", "--no-validate", "--out", str(out)],
+        capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    doc = json.loads((out / "scene.json").read_text())
+    by_mask = {o["mask_id"]: o["name"] for o in doc["objects"]}
+    supports = {(rel["parent"], rel["child"]) for rel in doc["relations"] if rel["kind"] == "support"}
+    assert (by_mask[1], by_mask[2]) in supports and (by_mask[2], by_mask[1]) not in supports
+    from cast_sim.scene import load
+
+    scene = load(out)
+    below, above = (scene.object(by_mask[k]).world_mesh for k in (1, 2))
+    # The scene's world frame has its own yaw: compare sizes, not axis-aligned bounds.
+    np.testing.assert_allclose(np.sort(below.bounding_box_oriented.primitive.extents), (0.05, 0.10, 0.12), atol=0.008)
+    assert below.volume == pytest.approx(lower.volume, rel=0.15)
+    assert below.bounds[1, 2] == pytest.approx(0.05, abs=0.003) and above.bounds[0, 2] >= below.bounds[1, 2] - 0.001

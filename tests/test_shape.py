@@ -480,3 +480,22 @@ def test_free_space_reaches_down_to_a_seen_support() -> None:
     assert by_depth[:, :, 0].max() < 1.0  # the margin keeps a band above the table
     np.testing.assert_array_equal(by_height, 1.0)
     np.testing.assert_array_equal(by_height[:, :, 2:], by_depth[:, :, 2:])
+
+
+@pytest.mark.parametrize("azimuth", [20.0, 60.0])
+def test_box_hidden_under_a_box_of_its_size_is_completed_under_it(azimuth: float) -> None:
+    """A box under a box of about its footprint shows only as a band below it: it is
+    completed under the upper box, up to its bottom, and the upper box rests on it (with no
+    ring of the lower one seen around it, the upper came down to the table and the lower
+    was a sliver in front)."""
+    lower = _box((0.12, 0.10, 0.05))
+    upper = _box((0.12, 0.105, 0.06), z0=0.05)
+    r = _view([lower, upper], azimuth=azimuth, elevation=40.0)
+    assert (r.masks == 1).sum() < 0.5 * (r.masks == 2).sum()  # mostly hidden
+    c_upper, _ = _complete(r, mask_id=2)
+    c_lower, _ = _complete(r, mask_id=1)
+    assert c_upper.mesh_world.bounds[0, 2] == pytest.approx(0.05, abs=0.003)
+    lo, hi = c_lower.mesh_world.bounds
+    assert hi[2] == pytest.approx(0.05, abs=0.003) and lo[2] == pytest.approx(0.0, abs=1e-6)
+    np.testing.assert_allclose(hi[:2] - lo[:2], (0.12, 0.10), atol=0.008)
+    assert _chamfer(c_lower.mesh_world, lower) < 0.004

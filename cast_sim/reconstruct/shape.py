@@ -24,7 +24,7 @@ The method is space carving on a world-frame voxel grid, completed by shape prio
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,6 +90,18 @@ FIRM_RING = 0.03
 MIN_TILT_DEG = 8.0
 """A box is a tilted box's only when none of its axes is within this of the vertical; an
 upright box is the other priors' to complete."""
+
+BENEATH_SHARE = 0.5
+"""A support seen only beneath an object: at least this share of its points near the object's
+bottom lie in the object's own columns, under the object's points there..."""
+BENEATH_MIN_POINTS = 30
+"""...and at least this many of them..."""
+BENEATH_MEETS = 0.25
+"""...and in at least this share of those columns its top is within two voxels of the
+object's lowest point (the band's top edge meets the object's bottom edge; a face seen at
+an angle spreads over the columns behind that edge, lower down)."""
+BIG = 1e9
+"""A finite stand-in for "no point here" in height maps, so grey filters stay exact."""
 
 AXIS_SECTORS = 32
 """Angular sectors in which the wall-axis fit keeps each layer's outermost seen point."""
@@ -315,11 +327,19 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
     extent_xy = float(max(hi[0] - lo[0], hi[1] - lo[1]))
     z_min_own = float(lo[2])
-    voxel = options.voxel_size or max(MIN_ADAPTIVE_VOXEL_M, max(extent_xy, hi[2]) / ADAPTIVE_VOXELS)
+    voxel = _voxel_size(points, options)
+    # The grid reaches under what rests on this object: it hides the rest of this one.
+    resting = _resting_here(points, others, other_ids, options)
+    for oid in resting:
+        upper = others[other_ids == oid]
+        lo[:2] = np.minimum(lo[:2], np.percentile(upper[:, :2], 0.5, axis=0))
+        hi[:2] = np.maximum(hi[:2], np.percentile(upper[:, :2], 99.5, axis=0))
     if support is None:
-        support = _support_height(points, others, z_min_own, voxel)
+        support = _support_height(points, others, other_ids, z_min_own, voxel)
     points = points[points[:, 2] >= support - voxel]
     top_z = float(np.percentile(points[:, 2], 99.5))
+    if resting:  # its top is hidden under their bottoms, which its seen band reaches up to
+        top_z = max(top_z, *resting.values())
 
     margin = 0.25 * max(extent_xy, top_z - support) + 2 * voxel
     origin = np.array([lo[0] - margin, lo[1] - margin, support])
@@ -345,7 +365,7 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
         return ok & (masks[rows, cols] == oid) & np.isfinite(d) & (d < z - 0.5 * voxel)
 
     sub_tops, hidden_tops = _fill_under_occluders(grid, sub_tops, others, other_ids, closing, support, top_z,
-                                                  behind)
+                                                  behind, resting)
     cavities = _open_cavities(grid, sub_tops, empty)
     field = column_field(grid, cavities.sub_tops) * (1.0 - seen)
     carve = field >= 0.5
@@ -423,15 +443,21 @@ def _lift(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_camer
     return cam @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
 
 
-def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, voxel: float) -> float:
+def _support_height(points: np.ndarray, others: np.ndarray, other_ids: np.ndarray, z_min_own: float,
+                    voxel: float) -> float:
     """Height the object's hidden volume reaches down to: z = 0 or the top of an object below.
 
     Other objects' points count when they lie under or just around the object's
-    footprint and no higher than the object's lowest visible point (plus a tolerance).
+    footprint and no higher than the object's lowest visible point (plus a tolerance):
+    a support seen around the object (a plate under a mug), or one seen only beneath it
+    (:func:`_support_beneath`: a crate under a crate of the same size).
     """
     if len(others) == 0:
         return 0.0
     tol = 2.0 * voxel
+    beneath = _support_beneath(points, others, other_ids, z_min_own, voxel)
+    if beneath is not None:
+        return beneath
     extent = float((points[:, :2].max(0) - points[:, :2].min(0)).max())
     ring = int(np.ceil(max(4 * voxel, 0.15 * extent) / voxel))  # the view shows the lower top only around
     lo, hi = points[:, :2].min(0) - (ring + 1) * voxel, points[:, :2].max(0) + (ring + 1) * voxel
@@ -469,9 +495,80 @@ def _support_height(points: np.ndarray, others: np.ndarray, z_min_own: float, vo
     return float(np.clip(np.percentile(below[:, 2], 90), 0.0, max(z_min_own, 0.0)))
 
 
+def _support_beneath(points: np.ndarray, others: np.ndarray, other_ids: np.ndarray, z_min_own: float,
+                     voxel: float) -> float | None:
+    """The object's lowest seen height when another object is seen right beneath it
+    (:func:`_rests_on`); the support's top is hidden, and the object resting on it says
+    where it is."""
+    near = others[:, 2] <= z_min_own + 2.0 * voxel
+    for oid in np.unique(other_ids[near]):
+        if _rests_on(points, z_min_own, others[near & (other_ids == oid)], voxel):
+            log.debug("support beneath: object %d", oid)
+            return max(z_min_own, 0.0)
+    return None
+
+
+def _resting_here(points: np.ndarray, others: np.ndarray, other_ids: np.ndarray,
+                  options: CompletionOptions) -> dict[int, float]:
+    """The other objects that rest on this one by :func:`_rests_on` (a crate on a crate),
+    judged at the other's own voxel size as its completion judges its support, with their
+    bottom heights (the height their completion takes as its support)."""
+    resting: dict[int, float] = {}
+    for oid in np.unique(other_ids):
+        upper = others[other_ids == oid]
+        if len(upper) < MIN_POINTS:
+            continue
+        voxel = _voxel_size(upper, options)
+        z_min = float(np.percentile(upper[:, 2], 0.5))
+        if _rests_on(upper, z_min, points[points[:, 2] <= z_min + 2.0 * voxel], voxel):
+            resting[int(oid)] = max(z_min, 0.0)
+    return resting
+
+
+def _voxel_size(points: np.ndarray, options: CompletionOptions) -> float:
+    """The completion's voxel for an object seen as ``points``: ``options.voxel_size``, or
+    :data:`ADAPTIVE_VOXELS` across its larger seen extent (width or height above the table)."""
+    lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
+    extent = max(float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(hi[2]))
+    return options.voxel_size or max(MIN_ADAPTIVE_VOXEL_M, extent / ADAPTIVE_VOXELS)
+
+
+def _rests_on(upper: np.ndarray, z_min_upper: float, lower: np.ndarray, voxel: float) -> bool:
+    """Whether the object seen as ``upper`` points rests on the one seen as ``lower`` points
+    (those near the upper's bottom), though the lower shows no ring around it.
+
+    A support about as wide as what rests on it shows only as a band below it, on the side
+    the camera sees: its points lie in the upper object's own columns, under the upper's
+    lowest point there, and along the band's top edge reach up to it (within a column). An
+    object merely in front (hiding the bottom) stands in columns of its own; one the upper
+    leans over (a box under a leaning book) lies far below it.
+    """
+    if len(lower) < BENEATH_MIN_POINTS:
+        return False
+    lo = upper[:, :2].min(0)
+    cells = np.floor((upper[:, :2] - lo) / voxel).astype(np.int64)
+    lowest = np.full(tuple(cells.max(0) + 1), np.inf)
+    np.minimum.at(lowest, (cells[:, 0], cells[:, 1]), upper[:, 2])
+    oc = np.floor((lower[:, :2] - lo) / voxel).astype(np.int64)
+    inside = np.all((oc >= 0) & (oc < lowest.shape), axis=1)
+    under = np.zeros(len(lower), bool)
+    above = lowest[oc[inside, 0], oc[inside, 1]]
+    under[inside] = np.isfinite(above) & (above >= lower[inside, 2])
+    if under.sum() < BENEATH_MIN_POINTS or under.mean() < BENEATH_SHARE:
+        return False
+    # The lowest point within a column of each, so a support a voxel narrower still meets
+    # the sides of what overhangs it.
+    nearby = ndimage.grey_erosion(np.where(np.isfinite(lowest), lowest, BIG), size=(3, 3), mode="nearest")
+    gap = np.full(lowest.shape, np.inf)
+    np.minimum.at(gap, (oc[under, 0], oc[under, 1]), nearby[oc[under, 0], oc[under, 1]] - lower[under, 2])
+    gap = gap[np.isfinite(gap)]
+    return bool(np.mean(gap <= 2.0 * voxel) >= BENEATH_MEETS)
+
+
 def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, other_ids: np.ndarray,
                           closing: int, support: float, top_z: float,
                           behind: Callable[[int, np.ndarray], np.ndarray] | None = None,
+                          resting: Mapping[int, float] | None = None,
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Extend the object under the objects resting on it (a mug on a plate), up to their bottom.
 
@@ -485,11 +582,15 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
     shadow gets that floor too: the columns inside this object's visible outline whose
     top, at that height, the occluder hides (under a fruit in a bowl whose near side a box
     hides, the bowl's floor continues on the fruit's far side instead of leaving a gap).
+    An object in ``resting`` (id -> bottom height; seen resting on this one though it covers
+    more than this one's visible outline: a crate on a crate of its size) is filled under
+    wherever it is, up to that bottom.
 
     Returns:
         The sub-column tops with those columns filled, and the filled tops as
         world points (sub-column centres), for the priors that read visible tops.
     """
+    resting = resting or {}
     sub = sub_tops.shape[0] // grid.shape[0]
     foot = np.isfinite(sub_tops)
     none = np.zeros((0, 3))
@@ -515,21 +616,24 @@ def _fill_under_occluders(grid: Grid, sub_tops: np.ndarray, others: np.ndarray, 
         outline[tuple(every[points_in_poly(every, hull)].T)] = True
     for oid in np.unique(other_ids):
         pts = others[other_ids == oid]
-        bottom = float(np.percentile(pts[:, 2], 1.0))
+        bottom = resting.get(int(oid), float(np.percentile(pts[:, 2], 1.0)))
         # Resting on this object: its bottom is above our support and not above our top.
         if not (support + grid.voxel <= bottom <= top_z + grid.voxel):
             continue
         occ = ndimage.binary_fill_holes(np.isfinite(column_tops(grid, pts, closing, sub=sub)))
         cells = np.argwhere(occ)
-        if len(cells) < 4 or np.mean(points_in_poly(cells, hull)) < 0.5:
+        if len(cells) < 4 or (int(oid) not in resting and np.mean(points_in_poly(cells, hull)) < 0.5):
             continue  # mostly beside this object, not on it
         around = ndimage.binary_dilation(occ, iterations=ring) & ~occ & foot
-        if around.sum() < 4:
+        if int(oid) in resting:
+            height = bottom  # nothing of this one shows around it: its top is under the other's bottom
+        elif around.sum() < 4:
             continue
-        # The low end of what shows around it: a plate's floor is flat around its mug, but a
-        # bowl's floor gives way to its wall close around a fruit, and a median would raise
-        # the floor hidden under the fruit into a bump it rocks on.
-        height = min(float(np.percentile(sub_tops[around], 10)), bottom)
+        else:
+            # The low end of what shows around it: a plate's floor is flat around its mug, but a
+            # bowl's floor gives way to its wall close around a fruit, and a median would raise
+            # the floor hidden under the fruit into a bump it rocks on.
+            height = min(float(np.percentile(sub_tops[around], 10)), bottom)
         hidden = occ & ~foot
         # The shadow gets a floor only: what stands higher there (a bowl's far wall behind
         # the fruit) is the priors' to fill, so it is no hidden top capping them.
