@@ -286,3 +286,31 @@ def test_simplify_decimates_within_tolerance_and_stays_watertight() -> None:
     # A tolerance no decimation meets: the welded mesh, the same surface.
     exact = simplify_visual_mesh(sphere, tolerance=1e-9)
     assert not exact.decimated and len(exact.mesh.faces) == 5120 and exact.max_deviation == 0.0
+
+
+def test_the_example_bowl_holds_a_ball_dropped_into_it(exported_example: Path) -> None:
+    """A container keeps its floor: a ball dropped into the exported bowl comes to rest on
+    the bowl's floor, inside its rim, not on the table under a ring."""
+    scene = load(exported_example)
+    bowl = scene.object("bowl_0")
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1])
+    t = bowl.world_from_object
+    frame = spec.worldbody.add_frame(pos=t[:3, 3].tolist(), quat=mujoco_quat(t[:3, :3]))
+    spec.attach(mujoco.MjSpec.from_file(str(exported_example / object_mjcf_path(bowl))), prefix="b/", frame=frame)
+    lo, hi = bowl.world_mesh.bounds
+    centre = bowl.world_mesh.centroid
+    radius = 0.015
+    ball = spec.worldbody.add_body(name="ball", pos=[centre[0], centre[1], hi[2] + 0.05])
+    ball.add_freejoint()
+    ball.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[radius, 0, 0], density=1000.0)
+    m = spec.compile()
+    data = mujoco.MjData(m)
+    for _ in range(int(1.5 / m.opt.timestep)):
+        mujoco.mj_step(m, data)
+    assert _no_warnings(data) == [0] * len(data.warning)
+    rest = data.body("ball").xpos
+    rim = 0.5 * min(hi[0] - lo[0], hi[1] - lo[1])
+    assert np.linalg.norm(rest[:2] - centre[:2]) < rim - radius, rest
+    assert radius + 0.003 < rest[2] < hi[2], rest  # on the bowl's floor, above the table
+    assert np.linalg.norm(data.body("ball").cvel[3:]) < 0.05  # still rolling a little, not falling
