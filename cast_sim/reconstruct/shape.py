@@ -514,15 +514,27 @@ def _resting_here(points: np.ndarray, others: np.ndarray, other_ids: np.ndarray,
     judged at the other's own voxel size as its completion judges its support, with their
     bottom heights (the height their completion takes as its support)."""
     resting: dict[int, float] = {}
+    lo, hi = points[:, :2].min(0), points[:, :2].max(0)
     for oid in np.unique(other_ids):
         upper = others[other_ids == oid]
-        if len(upper) < MIN_POINTS:
+        if len(upper) < MIN_POINTS or not _overlap_xy(upper, lo, hi, options):
             continue
         voxel = _voxel_size(upper, options)
         z_min = float(np.percentile(upper[:, 2], 0.5))
         if _rests_on(upper, z_min, points[points[:, 2] <= z_min + 2.0 * voxel], voxel):
             resting[int(oid)] = max(z_min, 0.0)
     return resting
+
+
+def _overlap_xy(upper: np.ndarray, lo: np.ndarray, hi: np.ndarray, options: CompletionOptions) -> bool:
+    """Whether ``upper``'s points come within one of its voxels of the box ``lo``-``hi`` in x
+    and y: :func:`_rests_on` finds nothing under an object that does not (a cheap test first,
+    so that the pairs of a cluttered scene cost little). The voxel bound uses the points'
+    full extent, never smaller than the percentile extent :func:`_voxel_size` uses."""
+    u_lo, u_hi = upper[:, :2].min(0), upper[:, :2].max(0)
+    extent = max(float((u_hi - u_lo).max()), float(upper[:, 2].max()))
+    pad = max(options.voxel_size or 0.0, MIN_ADAPTIVE_VOXEL_M, extent / ADAPTIVE_VOXELS)
+    return bool(np.all(u_lo - pad <= hi) and np.all(lo <= u_hi + pad))
 
 
 def _voxel_size(points: np.ndarray, options: CompletionOptions) -> float:
