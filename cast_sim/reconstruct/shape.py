@@ -327,7 +327,7 @@ def _carve(mask_id: int, masks: np.ndarray, depth: np.ndarray, K: np.ndarray,
     lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
     extent_xy = float(max(hi[0] - lo[0], hi[1] - lo[1]))
     z_min_own = float(lo[2])
-    voxel = _voxel_size(points, options)
+    voxel = _voxel_size(lo, hi, options)
     # The grid reaches under what rests on this object: it hides the rest of this one.
     resting = _resting_here(points, others, other_ids, options)
     for oid in resting:
@@ -519,7 +519,7 @@ def _resting_here(points: np.ndarray, others: np.ndarray, other_ids: np.ndarray,
         upper = others[other_ids == oid]
         if len(upper) < MIN_POINTS or not _overlap_xy(upper, lo, hi, options):
             continue
-        voxel = _voxel_size(upper, options)
+        voxel = _voxel_size(np.percentile(upper, 0.5, axis=0), np.percentile(upper, 99.5, axis=0), options)
         z_min = float(np.percentile(upper[:, 2], 0.5))
         if _rests_on(upper, z_min, points[points[:, 2] <= z_min + 2.0 * voxel], voxel):
             resting[int(oid)] = max(z_min, 0.0)
@@ -537,10 +537,10 @@ def _overlap_xy(upper: np.ndarray, lo: np.ndarray, hi: np.ndarray, options: Comp
     return bool(np.all(u_lo - pad <= hi) and np.all(lo <= u_hi + pad))
 
 
-def _voxel_size(points: np.ndarray, options: CompletionOptions) -> float:
-    """The completion's voxel for an object seen as ``points``: ``options.voxel_size``, or
-    :data:`ADAPTIVE_VOXELS` across its larger seen extent (width or height above the table)."""
-    lo, hi = np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)
+def _voxel_size(lo: np.ndarray, hi: np.ndarray, options: CompletionOptions) -> float:
+    """The completion's voxel for an object whose seen points span ``lo``-``hi`` (their 0.5th
+    and 99.5th percentiles): ``options.voxel_size``, or :data:`ADAPTIVE_VOXELS` across its
+    larger seen extent (width or height above the table)."""
     extent = max(float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(hi[2]))
     return options.voxel_size or max(MIN_ADAPTIVE_VOXEL_M, extent / ADAPTIVE_VOXELS)
 
@@ -746,7 +746,7 @@ def _prior_rotational(view: _View) -> tuple[np.ndarray | None, np.ndarray]:
     best: tuple[float, np.ndarray, np.ndarray] | None = None
     for center, radius in ([wall] if wall is not None else []) + [fit]:
         raw, occupied = _revolve(view, center, radius)
-        near = float(np.mean(surface_distance(occupied, g, view.points) <= NEAR_SURFACE_VOXELS * g.voxel))
+        near = _near_surface(view, occupied, view.points)
         if best is None or near > best[0] + TIE_SCORE:
             best = (near, raw, occupied)
     return best[1], best[2]
@@ -1065,9 +1065,13 @@ def _score(view: _View, occupied: np.ndarray, raw: np.ndarray | None, rng: np.ra
     pts = view.points
     if len(pts) > SCORE_SAMPLES:
         pts = pts[rng.choice(len(pts), SCORE_SAMPLES, replace=False)]
-    near = float(np.mean(surface_distance(occupied, view.grid, pts) <= NEAR_SURFACE_VOXELS * view.grid.voxel))
     free = 1.0 if raw is None else 1.0 - _contradiction(view, raw)
-    return near * free
+    return _near_surface(view, occupied, pts) * free
+
+
+def _near_surface(view: _View, occupied: np.ndarray, points: np.ndarray) -> float:
+    """Fraction of ``points`` within :data:`NEAR_SURFACE_VOXELS` of ``occupied``'s surface."""
+    return float(np.mean(surface_distance(occupied, view.grid, points) <= NEAR_SURFACE_VOXELS * view.grid.voxel))
 
 
 # ----------------------------------------------------------------------------- meshing
