@@ -128,11 +128,14 @@ def build_scene_folder(
     validate_options=None,
     progress: Progress | None = None,
     final_dir: str | Path | None = None,
+    repair_options=None,
 ) -> Scene:
     """:func:`export_scene`'s work, written straight into ``folder`` (a claimed staging folder).
 
     ``final_dir`` is the folder ``folder`` becomes once it is committed: paths printed and
-    recorded (the Rerun recording's) name it, not the staging folder.
+    recorded (the Rerun recording's) name it, not the staging folder. With ``correct``, the
+    settle loop (:mod:`cast_sim.validate.repair`, ``repair_options``) checks the written
+    scene in the simulators and repairs what moves before the validation.
 
     Returns:
         The exported scene (with ``validation`` filled when ``validate``).
@@ -156,14 +159,31 @@ def build_scene_folder(
     scene, t_collision = _collision_and_correction(
         scene, export_options, correct, correct_options, say
     )
+    loop = None
+    if correct:
+        from cast_sim.validate.repair import RepairOptions, loop_engines
+
+        loop = repair_options or RepairOptions()
+        if loop.rounds == 0 or not loop_engines(loop, formats):
+            loop = None
     t1 = time.perf_counter()
     say("writing " + ", ".join(formats))
+    # A preview rendered before the settle loop could show poses the loop then repairs.
     result = export(
         scene, tmp, formats=formats,
-        options=replace(export_options, preview=False) if settled_preview else export_options,
+        options=replace(export_options, preview=False) if settled_preview or loop else export_options,
         progress=say,
     )
     scene = result.scene.with_timing("export", time.perf_counter() - t1 + t_collision)
+    if loop is not None:
+        from cast_sim.validate.repair import settle_loop
+
+        say("settle loop: checking the scene in the simulators")
+        scene, _ = settle_loop(tmp, scene, formats, export_options, loop, progress=say)
+        if export_options.preview and not settled_preview:
+            from cast_sim.export import add_preview
+
+            scene = add_preview(scene, tmp, formats, progress=say).scene
     if validate:
         from cast_sim.validate.run import validate_scene
 

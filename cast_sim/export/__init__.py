@@ -124,10 +124,6 @@ def export(
     Raises:
         ExportError: Unknown format, or a writer failed (the message says which).
     """
-    from cast_sim.export.mjcf import MJCF_FILE, object_mjcf_paths, write_mjcf
-    from cast_sim.export.urdf import write_urdfs
-    from cast_sim.export.usd import USD_FILE, object_usd_path, write_usd
-
     fmts = resolve_formats(formats)
     say = progress or (lambda _msg: None)
     out = Path(out_dir)
@@ -139,9 +135,34 @@ def export(
     if scene.photo is not None:
         say("baking appearance")
         scene = bake_appearance(scene, options)
+    return write_formats(scene, out, fmts, options, progress=progress)
+
+
+def write_formats(
+    scene: Scene,
+    out_dir: str | Path,
+    formats: Sequence[str] = FORMATS,
+    options: ExportOptions = ExportOptions(),
+    progress: Progress | None = None,
+    *,
+    meshes: bool = True,
+) -> ExportResult:
+    """Write an export-ready scene (collision parts and mass properties filled): meshes,
+    ``scene.json``, the chosen formats and the preview (``options.preview``).
+
+    :func:`export` ends here; the settle loop calls it again after it has moved objects
+    (``meshes=False`` when no object's shape changed, so the meshes are not rewritten).
+    """
+    from cast_sim.export.mjcf import MJCF_FILE, object_mjcf_paths, write_mjcf
+    from cast_sim.export.urdf import write_urdfs
+    from cast_sim.export.usd import USD_FILE, object_usd_path, write_usd
+
+    fmts = resolve_formats(formats)
+    say = progress or (lambda _msg: None)
+    out = Path(out_dir)
     files: dict[str, Any] = {k: v for k, v in scene.files.items() if k not in _FILE_KEYS}
     scene = replace(scene, files=files)
-    save(scene, out, meshes=True)
+    save(scene, out, meshes=meshes)
 
     if "mjcf" in fmts:
         say("writing MJCF")
@@ -162,26 +183,41 @@ def export(
         say("writing SDFormat")
         write_sdf(scene, out)
         files["sdf"] = SDF_FILE
-    if options.preview:
-        if "mjcf" not in fmts:
-            scene = scene.with_warning("preview skipped: it renders scene.xml (add the mjcf format)")
-        else:
-            say("rendering preview")
-            if write_preview(out, scene) is None:
-                scene = scene.with_warning("preview skipped: MuJoCo offscreen rendering unavailable")
-            else:
-                files["preview"] = "preview.png"
     scene = replace(scene, files=dict(files))
+    if options.preview:
+        return add_preview(scene, out, fmts, progress)
     save(scene, out, meshes=False)
     return ExportResult(scene=scene, out_dir=out, files=dict(files))
+
+
+def add_preview(
+    scene: Scene, out_dir: str | Path, formats: Sequence[str], progress: Progress | None = None
+) -> ExportResult:
+    """Render ``preview.png`` of a written scene folder (a warning when it cannot be) and
+    save ``scene.json`` listing it."""
+    out = Path(out_dir)
+    files = dict(scene.files)
+    if "mjcf" not in resolve_formats(formats):
+        scene = scene.with_warning("preview skipped: it renders scene.xml (add the mjcf format)")
+    else:
+        (progress or (lambda _msg: None))("rendering preview")
+        if write_preview(out, scene) is None:
+            scene = scene.with_warning("preview skipped: MuJoCo offscreen rendering unavailable")
+        else:
+            files["preview"] = "preview.png"
+    scene = replace(scene, files=files)
+    save(scene, out, meshes=False)
+    return ExportResult(scene=scene, out_dir=out, files=files)
 
 
 __all__ = [
     "FORMATS",
     "CoacdOptions",
+    "add_preview",
     "Decomposition",
     "ExportOptions",
     "ExportResult",
+    "write_formats",
     "bake_appearance",
     "compute_collision",
     "compute_mass",

@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 
 from cast_sim.errors import ValidationError
+from cast_sim.export.mjcf import quat_wxyz
 from cast_sim.scene import Scene
 from cast_sim.validate.motion import (
     EngineNotes,
@@ -70,6 +71,19 @@ def _reset(model: mujoco.MjModel, data: mujoco.MjData, note: EngineNotes) -> Non
     mujoco.mj_forward(model, data)
 
 
+def _place(
+    model: mujoco.MjModel, data: mujoco.MjData, body_ids: list[int], poses: list[np.ndarray]
+) -> None:
+    """Set each body's free joint to its ``world_from_object`` pose, at rest, and forward."""
+    for body_id, world_from_object in zip(body_ids, poses):
+        adr = int(model.jnt_qposadr[model.body_jntadr[body_id]])
+        data.qpos[adr:adr + 3] = world_from_object[:3, 3]
+        data.qpos[adr + 3:adr + 7] = quat_wxyz(world_from_object[:3, :3])
+        vadr = int(model.jnt_dofadr[model.body_jntadr[body_id]])
+        data.qvel[vadr:vadr + 6] = 0.0
+    mujoco.mj_forward(model, data)
+
+
 def _count_warnings(data: mujoco.MjData, note: EngineNotes) -> int:
     """How many MuJoCo warnings the run raised (each kind noted once with its count)."""
     warnings = 0
@@ -123,6 +137,7 @@ def settle_mujoco(
     scene: Scene,
     options: ValidateOptions = DEFAULT_OPTIONS,
     on_poses: PoseCallback | None = None,
+    start: dict[str, np.ndarray] | None = None,
 ) -> EngineReport:
     """Load ``scene.xml``, reset to keyframe ``initial`` and step for ``options.seconds``.
 
@@ -132,6 +147,8 @@ def settle_mujoco(
         options: Tolerances, duration, rest threshold and logging rate.
         on_poses: Called with ``(sim_time, {name: world_from_object})`` every
             ``options.log_every`` simulated seconds (and at t = 0 and at the end).
+        start: ``{name: world_from_object}`` to start from instead of the keyframe (a
+            perturbed or repaired scene); the drifts are measured from these poses.
 
     Returns:
         The MuJoCo :class:`EngineReport`.
@@ -139,7 +156,7 @@ def settle_mujoco(
     Raises:
         ValidationError: ``scene.xml`` is missing or does not load, or lacks an object's body.
     """
-    start = time.perf_counter()
+    t0 = time.perf_counter()
     scene_dir = Path(scene_dir)
     model = _load_model(scene_dir, scene)
     data = mujoco.MjData(model)
@@ -147,12 +164,14 @@ def settle_mujoco(
     body_ids = _object_body_ids(model, scene_dir, names)
     note = EngineNotes(ENGINE, log)
     _reset(model, data, note)
+    if start is not None:
+        _place(model, data, body_ids, [start[n] for n in names])
     contacts = initial_contacts(model, data)
 
     def poses() -> dict[str, np.ndarray]:
         return {n: _world_from_body(data, b) for n, b in zip(names, body_ids)}
 
-    reference = {o.name: o.world_from_object for o in scene.objects}
+    reference = dict(start) if start is not None else {o.name: o.world_from_object for o in scene.objects}
     note_start_offsets(poses(), reference, note)
 
     dt = float(model.opt.timestep)
@@ -180,6 +199,6 @@ def settle_mujoco(
     warnings = _count_warnings(data, note)
     return engine_report(
         ENGINE, objects=objects, contacts=contacts, warnings=warnings,
-        seconds=time.perf_counter() - start, sim_seconds=steps * dt, final=final, options=options,
+        seconds=time.perf_counter() - t0, sim_seconds=steps * dt, final=final, options=options,
         notes=note.notes,
     )

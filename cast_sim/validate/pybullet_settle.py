@@ -115,8 +115,11 @@ def _urdf_paths(scene_dir: Path, scene: Scene) -> list[Path]:
     return urdfs
 
 
-def _load_world(pybullet: Any, cid: int, scene: Scene, urdfs: list[Path]) -> _World:
-    """The ground plane and every object's URDF at its manifest pose, under the scene's gravity."""
+def _load_world(
+    pybullet: Any, cid: int, scene: Scene, urdfs: list[Path], poses: dict[str, np.ndarray]
+) -> _World:
+    """The ground plane and every object's URDF at its pose in ``poses``, under the scene's
+    gravity."""
     pybullet.setGravity(*scene.gravity, physicsClientId=cid)
     pybullet.setTimeStep(TIMESTEP, physicsClientId=cid)
     plane_shape = pybullet.createCollisionShape(pybullet.GEOM_PLANE, physicsClientId=cid)
@@ -127,7 +130,7 @@ def _load_world(pybullet: Any, cid: int, scene: Scene, urdfs: list[Path]) -> _Wo
     bodies: list[int] = []
     link_from_com: list[np.ndarray] = []
     for o, urdf in zip(scene.objects, urdfs):
-        world_from_object = o.world_from_object
+        world_from_object = poses[o.name]
         quat_xyzw = Rotation.from_matrix(
             world_from_object[:3, :3]
         ).as_quat()  # SciPy and PyBullet: xyzw
@@ -196,6 +199,7 @@ def settle_pybullet(
     scene: Scene,
     options: ValidateOptions = DEFAULT_OPTIONS,
     on_poses: PoseCallback | None = None,
+    start: dict[str, np.ndarray] | None = None,
 ) -> EngineReport:
     """Load each ``urdf/<name>.urdf`` at its manifest pose on a ground plane and step.
 
@@ -208,6 +212,8 @@ def settle_pybullet(
         options: Tolerances, duration, rest threshold, logging rate, collision margin.
         on_poses: Called with ``(sim_time, {name: world_from_object})`` every
             ``options.log_every`` simulated seconds (and at t = 0 and at the end).
+        start: ``{name: world_from_object}`` to start from instead of the manifest poses (a
+            perturbed or repaired scene); the drifts are measured from these poses.
 
     Returns:
         The PyBullet :class:`EngineReport`.
@@ -215,14 +221,15 @@ def settle_pybullet(
     Raises:
         ValidationError: A URDF is missing or PyBullet cannot load it.
     """
-    start = time.perf_counter()
+    t0 = time.perf_counter()
     scene_dir = Path(scene_dir)
     urdfs = _urdf_paths(scene_dir, scene)
     pybullet = import_pybullet()
     cid = pybullet.connect(pybullet.DIRECT)
     note = EngineNotes(ENGINE, log)
     try:
-        world = _load_world(pybullet, cid, scene, urdfs)
+        reference = dict(start) if start is not None else {o.name: o.world_from_object for o in scene.objects}
+        world = _load_world(pybullet, cid, scene, urdfs, reference)
         contacts = _initial_contacts(world, options.pybullet_margin)
         steps, log_stride = step_counts(options, TIMESTEP)
         tracker = MotionTracker(
@@ -241,7 +248,7 @@ def settle_pybullet(
         pybullet.disconnect(physicsClientId=cid)
 
     objects = tracker.results(
-        {o.name: o.world_from_object for o in scene.objects},
+        reference,
         final,
         kinetic,
         options.translation_tol,
@@ -249,6 +256,6 @@ def settle_pybullet(
     )
     return engine_report(
         ENGINE, objects=objects, contacts=contacts, warnings=issues,
-        seconds=time.perf_counter() - start, sim_seconds=steps * TIMESTEP, final=final, options=options,
+        seconds=time.perf_counter() - t0, sim_seconds=steps * TIMESTEP, final=final, options=options,
         notes=note.notes,
     )

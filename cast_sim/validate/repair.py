@@ -1,0 +1,585 @@
+"""The settle loop: settle the exported scene in MuJoCo and PyBullet, say why each object
+that moves moves, repair it with the smallest change, and settle again.
+
+    scene = settle_loop(scene_dir, scene, formats, export_options, RepairOptions())
+
+One round is a check and, when something moved, a diagnosis and a repair:
+
+1. **Check.** Each engine settles the exported models (``scene.xml``, ``urdf/``) from the
+   current poses for ``check.seconds`` and judges every object (:func:`judge`).
+2. **Diagnose** each object that moved beyond the tolerance in any engine (see
+   :data:`CAUSES`): it overlaps a neighbour or the floor at t = 0 (``sinks`` or ``pops``),
+   rests with its centre of mass outside its contact patch (``rolls``, or ``topples`` when
+   tall), moves without turning (``slides``), or only moved because something it touches
+   moved (``knocked``).
+3. **Repair** with the smallest change that can work, escalating per object over the rounds
+   (:data:`LADDERS`): push an overlapping object out along the contact normal; widen the
+   hidden base along gravity (a flat part under the lowest points and the centre of mass:
+   nothing visible moves); re-seat the object in its settled orientation back where the
+   photo put it; as a last resort accept the settled pose (of it and of what it knocked).
+
+The loop ends when both engines agree that everything stays, or when ``rounds`` checks or
+``budget_s`` seconds are used up (said in a warning). Every repair is recorded in
+``scene.json`` (``correction.settle_loop``) with its cause, what changed and how far the
+visible surface moved.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import trimesh
+
+from cast_sim import checks
+from cast_sim.checks import OptionError
+from cast_sim.geometry import contact_polygon
+from cast_sim.progress import Progress, or_silent
+from cast_sim.scene import Scene, SceneObject
+from cast_sim.validate.mujoco_settle import settle_mujoco
+from cast_sim.validate.pybullet_settle import settle_pybullet
+from cast_sim.validate.report import DEFAULT_ENGINES, EngineReport, ValidateOptions, rotation_angle_deg
+
+log = logging.getLogger(__name__)
+
+# ----------------------------------------------------------------------------- constants
+CAUSES = ("sinks", "pops", "rolls", "topples", "slides", "knocked")
+"""Why an object moves: it starts inside a neighbour or the floor and is pushed down
+(``sinks``) or out (``pops``); its centre of mass lies outside its contact patch and it
+turns over (``rolls``, ``topples`` when tall); it moves without turning (``slides``: a
+tilted support); or it is only moved by a neighbour that moves on its own (``knocked``)."""
+LADDERS = {
+    "sinks": ("separate", "reseat", "settled"),
+    "pops": ("separate", "reseat", "settled"),
+    "rolls": ("widen_base", "reseat", "settled"),
+    "topples": ("widen_base", "reseat", "settled"),
+    "slides": ("settled",),
+    "knocked": ("wait", "reseat", "settled"),
+}
+"""The repairs tried for each cause, one per round, smallest change first. ``separate``
+pushes the object out of its deepest overlap; ``widen_base`` adds a flat collision part under
+its lowest points and its centre of mass (the visible surface does not move); ``reseat``
+keeps the settled orientation (the contact the engine found) and puts the centre of mass
+back where the photo put it; ``settled`` accepts the settled pose; ``wait`` leaves an object
+knocked by a neighbour to that neighbour's repair. A sliding object turns no differently
+when re-seated, hence straight to its settled pose."""
+ENGINE_FORMAT = {"mujoco": "mjcf", "pybullet": "urdf"}
+"""The exported file each loop engine settles."""
+_SETTLE = {"mujoco": settle_mujoco, "pybullet": settle_pybullet}
+PENETRATION_CAUSE = 5e-4
+"""Two bodies overlapping deeper than this at t = 0, m, are pushed apart by the engines
+(PyBullet's margin hides up to 1.5 mm of it from its own contact report)."""
+SEPARATION_CLEARANCE = 2e-4
+"""A separated object ends this far outside its neighbour, m."""
+SEPARATION_PASSES = 4
+"""Separate, re-measure, separate again: the deepest contact changes as the object moves."""
+CONTACT_BAND = 1e-3
+"""Collision vertices within this height of an object's lowest point are its contact patch, m."""
+BASE_BAND = 3e-3
+"""A widened base spans the collision vertices within this height of the lowest point, m."""
+BASE_RADIUS_SHARE = 0.15
+"""A widened base's disc under the centre of mass: this share of the narrowest footprint
+width (and never past the footprint's edge)."""
+BASE_DISC_POINTS = 16
+"""Points on that disc's rim."""
+TALL_RATIO = 1.5
+"""An object this many times taller than its narrowest footprint width topples, not rolls."""
+VISIBLE_SAMPLES = 2000
+"""Surface samples that measure how far the visible surface of a repaired object moved."""
+
+
+@dataclass(frozen=True)
+class RepairOptions:
+    """Options of the settle loop.
+
+    Attributes:
+        rounds: Most settle checks (the first is the diagnosis; each later one follows a
+            repair). 0 turns the loop off.
+        budget_s: Wall-clock seconds after which no further round starts.
+        engines: The engines that check, a subset of ``mujoco``, ``pybullet`` (those whose
+            format was not exported are skipped).
+        check: Duration and tolerances of each check (our judge: 1 cm, 5 deg, 2 s).
+    """
+
+    rounds: int = 4
+    budget_s: float = 4.0
+    engines: tuple[str, ...] = DEFAULT_ENGINES
+    check: ValidateOptions = field(default_factory=lambda: ValidateOptions(preview=False))
+
+    def __post_init__(self) -> None:
+        owner = "RepairOptions"
+        checks.integer(owner, "rounds", self.rounds, 0)
+        checks.number(owner, "budget_s", self.budget_s, 0, lo_open=True, note="seconds")
+        if not self.engines or any(e not in ENGINE_FORMAT for e in self.engines):
+            raise OptionError(owner, "engines", self.engines,
+                              f"one or more of {', '.join(ENGINE_FORMAT)}")
+        checks.instance(owner, "check", self.check, ValidateOptions)
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """Why one object moved in one round."""
+
+    name: str
+    cause: str
+    """One of :data:`CAUSES`."""
+    engine: str
+    """The engine it moved most in (its settled pose is that engine's)."""
+    translation_drift: float
+    """How far its frame origin moved there, m."""
+    rotation_drift_deg: float
+    """How far it turned there, deg."""
+    detail: str
+    """The evidence, in words."""
+    partner: str | None = None
+    """The body it overlaps (``sinks``/``pops``) or that knocked it (``knocked``)."""
+
+
+@dataclass(frozen=True)
+class Repair:
+    """One repair of one object, as recorded in ``scene.json``."""
+
+    round: int
+    name: str
+    cause: str
+    repair: str
+    """One of the repairs in :data:`LADDERS`."""
+    engine: str
+    detail: str
+    translation_mm: float
+    """How far the object's frame moved, mm."""
+    rotation_deg: float
+    """How far it turned, deg."""
+    visible_moved_mm: float
+    """Mean distance from its camera-facing surface before to its surface after, mm."""
+    before_world_from_object: np.ndarray
+    after_world_from_object: np.ndarray
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "round": self.round, "object": self.name, "cause": self.cause, "repair": self.repair,
+            "engine": self.engine, "detail": self.detail,
+            "translation_mm": round(self.translation_mm, 3),
+            "rotation_deg": round(self.rotation_deg, 3),
+            "visible_moved_mm": round(self.visible_moved_mm, 3),
+            "before_world_from_object": np.round(self.before_world_from_object, 9).tolist(),
+            "after_world_from_object": np.round(self.after_world_from_object, 9).tolist(),
+        }
+
+
+# ----------------------------------------------------------------------------- geometry
+def _world_vertices(o: SceneObject, world_from_object: np.ndarray) -> np.ndarray:
+    """Every collision part's vertices at ``world_from_object`` (the visual mesh's when none)."""
+    parts = o.collision or (o.mesh,)
+    v = np.concatenate([np.asarray(p.vertices, float) for p in parts])
+    return v @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+
+
+def _world_com(o: SceneObject, world_from_object: np.ndarray) -> np.ndarray:
+    com = np.zeros(3) if o.center_of_mass is None else np.asarray(o.center_of_mass, float)
+    return world_from_object[:3, :3] @ com + world_from_object[:3, 3]
+
+
+def _com_margin(o: SceneObject, world_from_object: np.ndarray) -> float:
+    """How far (m) the centre of mass projects inside the patch of the lowest collision
+    vertices (negative outside; -inf when the patch is a point or a line)."""
+    v = _world_vertices(o, world_from_object)
+    patch = v[v[:, 2] <= v[:, 2].min() + CONTACT_BAND]
+    polygon = contact_polygon(patch, np.array([0.0, 0.0, 1.0]))
+    if polygon is None:
+        return -np.inf
+    return polygon.margin(_world_com(o, world_from_object))
+
+
+def _is_tall(o: SceneObject, world_from_object: np.ndarray) -> bool:
+    v = _world_vertices(o, world_from_object)
+    extent = np.ptp(v, axis=0)
+    return bool(extent[2] >= TALL_RATIO * max(min(extent[0], extent[1]), 1e-9))
+
+
+class _Overlaps:
+    """MuJoCo's collision detection on the exported ``scene.xml`` at chosen poses: the
+    deepest overlap of each object with any other body, and its normal."""
+
+    def __init__(self, scene_dir: Path, scene: Scene) -> None:
+        from cast_sim.validate.mujoco_settle import _load_model, _object_body_ids
+
+        self.model = _load_model(scene_dir, scene)
+        self.data = mujoco.MjData(self.model)
+        self.names = scene.names
+        self.body_ids = _object_body_ids(self.model, scene_dir, self.names)
+        self.index = {b: n for b, n in zip(self.body_ids, self.names)}
+
+    def deepest(self, poses: dict[str, np.ndarray], name: str) -> tuple[float, np.ndarray, str]:
+        """The deepest overlap of ``name`` at ``poses``: (depth m, unit normal pointing out of
+        the other body towards ``name``, the other body's name or ``floor``)."""
+        from cast_sim.validate.mujoco_settle import _place
+
+        _place(self.model, self.data, self.body_ids, [poses[n] for n in self.names])
+        best = (0.0, np.array([0.0, 0.0, 1.0]), "floor")
+        target = self.body_ids[self.names.index(name)]
+        for k in range(self.data.ncon):
+            c = self.data.contact[k]
+            b1 = int(self.model.geom_bodyid[c.geom1])
+            b2 = int(self.model.geom_bodyid[c.geom2])
+            if target not in (b1, b2) or b1 == b2 or -float(c.dist) <= best[0]:
+                continue
+            normal = np.array(c.frame[:3], float)  # from geom1 to geom2
+            other = b2 if b1 == target else b1
+            if b1 == target:
+                normal = -normal
+            best = (-float(c.dist), normal, self.index.get(other, "floor"))
+        return best
+
+
+def _visible_moved(o: SceneObject, before: np.ndarray, after: np.ndarray, camera_position: np.ndarray) -> float:
+    """Mean distance (m) from the camera-facing surface at ``before`` to the surface at ``after``."""
+    if np.allclose(before, after):
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    points, faces = trimesh.sample.sample_surface_even(o.mesh, VISIBLE_SAMPLES, seed=0)
+    normals = o.mesh.face_normals[faces]
+    b = points @ before[:3, :3].T + before[:3, 3]
+    facing = np.einsum("ij,ij->i", normals @ before[:3, :3].T, camera_position - b) > 0
+    if not facing.any():
+        facing[:] = True
+    a = points @ after[:3, :3].T + after[:3, 3]
+    distance, _ = cKDTree(a).query(b[facing])
+    return float(distance.mean())
+
+
+# ----------------------------------------------------------------------------- diagnosis
+def _worst_engine(name: str, reports: dict[str, EngineReport]) -> tuple[str, float, float]:
+    """The engine ``name`` moved most in (drifts over the tolerances), with its drifts (the
+    first engine's when it stayed in all of them: an overlap flagged it)."""
+    best: tuple[str, float, float, float] | None = None
+    for engine, report in reports.items():
+        s = next(x for x in report.objects if x.name == name)
+        score = s.translation_drift / report.translation_tol + s.rotation_drift_deg / report.rotation_tol_deg
+        if best is None or score > best[3]:
+            best = (engine, s.translation_drift, s.rotation_drift_deg, score)
+    assert best is not None
+    return best[:3]
+
+
+def _touching(reports: dict[str, EngineReport], engine: str, name: str) -> set[str]:
+    """The objects ``name`` touches at t = 0 in ``engine`` (not the floor)."""
+    out = set()
+    for c in reports[engine].contacts:
+        if name in (c.a, c.b):
+            out.add(c.b if c.a == name else c.a)
+    return out - {name, "floor"}
+
+
+def movers(scene: Scene, reports: dict[str, EngineReport], overlaps: _Overlaps | None) -> list[str]:
+    """The objects to repair: those that moved in any engine, and those that start inside a
+    neighbour or the floor deeper than :data:`PENETRATION_CAUSE` (the engines push them out,
+    if not always beyond the tolerance)."""
+    moved = {n for r in reports.values() for n in r.unstable}
+    if overlaps is not None:
+        poses = {o.name: o.world_from_object for o in scene.objects}
+        moved |= {n for n in scene.names if overlaps.deepest(poses, n)[0] > PENETRATION_CAUSE}
+    return sorted(moved, key=scene.names.index)
+
+
+def diagnose(
+    scene: Scene, reports: dict[str, EngineReport], overlaps: _Overlaps | None
+) -> list[Diagnosis]:
+    """Why each of the :func:`movers` moves (see :data:`CAUSES`)."""
+    poses = {o.name: o.world_from_object for o in scene.objects}
+    by_name = {o.name: o for o in scene.objects}
+    names = movers(scene, reports, overlaps)
+    own: dict[str, Diagnosis] = {}
+    rest: list[str] = []
+    for name in names:
+        o = by_name[name]
+        engine, drift, turn = _worst_engine(name, reports)
+        depth, _, partner = (overlaps.deepest(poses, name) if overlaps is not None
+                             else (0.0, None, "floor"))
+        if depth > PENETRATION_CAUSE:
+            final = reports[engine].final_world_from_object[name]
+            cause = "pops" if final[2, 3] >= poses[name][2, 3] else "sinks"
+            own[name] = Diagnosis(name, cause, engine, drift, turn,
+                                  f"starts {depth * 1000:.1f} mm inside {partner}", partner)
+            continue
+        margin = _com_margin(o, poses[name])
+        if margin < 0:
+            cause = "topples" if _is_tall(o, poses[name]) else "rolls"
+            detail = ("centre of mass outside its contact patch" if np.isinf(margin) else
+                      f"centre of mass {-margin * 1000:.1f} mm outside its contact patch")
+            own[name] = Diagnosis(name, cause, engine, drift, turn, detail)
+            continue
+        rest.append(name)
+    out = dict(own)
+    for name in rest:
+        engine, drift, turn = _worst_engine(name, reports)
+        knockers = sorted(_touching(reports, engine, name) & set(own))
+        if knockers:
+            out[name] = Diagnosis(name, "knocked", engine, drift, turn,
+                                  f"touches {', '.join(knockers)}, which moved on its own", knockers[0])
+        elif turn <= reports[engine].rotation_tol_deg:
+            out[name] = Diagnosis(name, "slides", engine, drift, turn, "moved without turning")
+        else:
+            o = by_name[name]
+            cause = "topples" if _is_tall(o, poses[name]) else "rolls"
+            out[name] = Diagnosis(name, cause, engine, drift, turn,
+                                  f"turned {turn:.1f} deg on a contact patch that holds its centre of mass")
+    return [out[n] for n in names]
+
+
+# ----------------------------------------------------------------------------- repairs
+def _separate(o: SceneObject, poses: dict[str, np.ndarray], overlaps: _Overlaps) -> tuple[np.ndarray, str]:
+    """Push ``o`` out of its deepest overlaps along their normals."""
+    pose = poses[o.name].copy()
+    moved = np.zeros(3)
+    trial = dict(poses)
+    for _ in range(SEPARATION_PASSES):
+        trial[o.name] = pose
+        depth, normal, partner = overlaps.deepest(trial, o.name)
+        if depth <= PENETRATION_CAUSE / 2:
+            break
+        step = normal * (depth + SEPARATION_CLEARANCE)
+        pose = pose.copy()
+        pose[:3, 3] += step
+        moved += step
+    return pose, f"pushed {np.linalg.norm(moved) * 1000:.1f} mm out of its overlap"
+
+
+def _widen_base(o: SceneObject, pose: np.ndarray) -> tuple[SceneObject, str] | None:
+    """``o`` with one more collision part, its hidden bottom extended along gravity: the
+    slice of its collision parts within :data:`BASE_BAND` of the lowest point, and a disc
+    under the centre of mass (radius :data:`BASE_RADIUS_SHARE` of the narrowest footprint
+    width, inside the footprint), projected down to the lowest point. None when the centre
+    of mass does not project inside the footprint (no base under it would be hidden)."""
+    v = _world_vertices(o, pose)
+    z_min = v[:, 2].min()
+    footprint = contact_polygon(v, np.array([0.0, 0.0, 1.0]))
+    com = _world_com(o, pose)
+    inside = -np.inf if footprint is None else footprint.margin(com)
+    if inside <= 0:
+        return None
+    cap = []
+    for part in o.collision or (o.mesh,):
+        world = part.copy().apply_transform(pose)
+        if world.vertices[:, 2].min() > z_min + BASE_BAND:
+            continue
+        piece = world.slice_plane([0.0, 0.0, z_min + BASE_BAND], [0.0, 0.0, -1.0], cap=True)
+        if piece is not None and len(piece.vertices):
+            cap.append(np.asarray(piece.vertices))
+    extent = np.ptp(v[:, :2], axis=0)
+    radius = min(inside, BASE_RADIUS_SHARE * float(extent.min()))
+    angles = np.linspace(0.0, 2.0 * np.pi, BASE_DISC_POINTS, endpoint=False)
+    disc = np.column_stack([com[0] + radius * np.cos(angles), com[1] + radius * np.sin(angles),
+                            np.full(BASE_DISC_POINTS, z_min)])
+    top = np.vstack(cap) if cap else v[v[:, 2] <= z_min + BASE_BAND]
+    floor = top.copy()
+    floor[:, 2] = z_min
+    try:
+        part = trimesh.convex.convex_hull(np.vstack([top, floor, disc]))
+    except Exception:  # noqa: BLE001 - qhull: degenerate points
+        return None
+    if not part.is_volume or part.volume <= 0:
+        return None
+    bottom = float(part.area_faces[part.face_normals[:, 2] < -0.99].sum())
+    part.apply_transform(np.linalg.inv(pose))
+    widened = replace(o, collision=(*o.collision, part))
+    return widened, f"added a flat hidden base of {bottom * 1e4:.1f} cm2 under its centre of mass"
+
+
+def _reseat(o: SceneObject, start: np.ndarray, settled: np.ndarray) -> np.ndarray:
+    """The settled orientation (the contact the engine found), the centre of mass moved back
+    over where it started (height from the settled pose)."""
+    pose = settled.copy()
+    shift = _world_com(o, start) - _world_com(o, settled)
+    pose[:2, 3] += shift[:2]
+    return pose
+
+
+# ----------------------------------------------------------------------------- the loop
+@dataclass
+class _State:
+    """What the loop carries from round to round."""
+
+    scene: Scene
+    step: dict[str, int] = field(default_factory=dict)
+    """How far along its cause's ladder each object is."""
+    repairs: list[Repair] = field(default_factory=list)
+    shapes_changed: bool = False
+
+
+def _check(scene_dir: Path, scene: Scene, engines: Sequence[str], options: ValidateOptions) -> dict[str, EngineReport]:
+    start = {o.name: o.world_from_object for o in scene.objects}
+    return {e: _SETTLE[e](scene_dir, scene, options, start=start) for e in engines}
+
+
+def _repair_round(
+    state: _State, reports: dict[str, EngineReport], overlaps: _Overlaps | None, round_: int
+) -> bool:
+    """Diagnose and repair the movers of one check; True when something changed."""
+    scene = state.scene
+    poses = {o.name: o.world_from_object for o in scene.objects}
+    camera = scene.camera.world_from_camera[:3, 3]
+    objects = {o.name: o for o in scene.objects}
+    diagnoses = diagnose(scene, reports, overlaps)
+    knocked_by: dict[str, list[str]] = {}
+    for d in diagnoses:
+        if d.cause == "knocked" and d.partner is not None:
+            knocked_by.setdefault(d.partner, []).append(d.name)
+    changed = False
+    for d in diagnoses:
+        ladder = LADDERS[d.cause]
+        step = state.step.get(d.name, 0)
+        repair = ladder[min(step, len(ladder) - 1)]
+        state.step[d.name] = step + 1
+        o = objects[d.name]
+        before = poses[d.name]
+        settled = reports[d.engine].final_world_from_object[d.name]
+        detail = ""
+        after = before
+        if repair == "wait":
+            continue
+        if repair == "separate" and overlaps is not None:
+            after, detail = _separate(o, poses, overlaps)
+        elif repair == "widen_base":
+            widened = _widen_base(o, before)
+            if widened is None:
+                repair = "reseat"
+                state.step[d.name] += 1
+            else:
+                objects[d.name], detail = widened
+                state.shapes_changed = True
+        if repair == "reseat":
+            after = _reseat(o, before, settled)
+            if overlaps is not None:
+                trial = dict(poses)
+                trial[d.name] = after
+                depth, _, partner = overlaps.deepest(trial, d.name)
+                if depth > PENETRATION_CAUSE:
+                    repair, after = "settled", settled
+                    detail = f"re-seated it would start {depth * 1000:.1f} mm inside {partner}"
+            if repair == "reseat":
+                detail = "settled orientation, centre of mass back where the photo put it"
+        if repair == "settled":
+            after = settled
+            detail = detail or f"accepted its settled pose in {d.engine}"
+            for other in knocked_by.get(d.name, []):
+                other_after = reports[d.engine].final_world_from_object[other]
+                state.repairs.append(_record(round_, objects[other], "knocked", "settled", d.engine,
+                                             f"settled with {d.name}", poses[other], other_after, camera))
+                poses[other] = other_after
+        poses[d.name] = after
+        state.repairs.append(_record(round_, o, d.cause, repair, d.engine,
+                                     f"{d.detail}; {detail}", before, after, camera))
+        changed = True
+    state.scene = scene.with_objects(
+        [replace(objects[o.name], world_from_object=poses[o.name]) for o in scene.objects]
+    )
+    return changed
+
+
+def _record(round_: int, o: SceneObject, cause: str, repair: str, engine: str, detail: str,
+            before: np.ndarray, after: np.ndarray, camera: np.ndarray) -> Repair:
+    return Repair(
+        round=round_, name=o.name, cause=cause, repair=repair, engine=engine, detail=detail,
+        translation_mm=float(np.linalg.norm(after[:3, 3] - before[:3, 3]) * 1000),
+        rotation_deg=rotation_angle_deg(before[:3, :3], after[:3, :3]),
+        visible_moved_mm=_visible_moved(o, before, after, camera) * 1000,
+        before_world_from_object=before.copy(), after_world_from_object=after.copy(),
+    )
+
+
+def loop_engines(options: RepairOptions, formats: Sequence[str]) -> tuple[str, ...]:
+    """The loop's engines whose file is among the exported ``formats``."""
+    return tuple(e for e in options.engines if ENGINE_FORMAT[e] in formats)
+
+
+def settle_loop(
+    scene_dir: str | Path,
+    scene: Scene,
+    formats: Sequence[str],
+    export_options: Any,
+    options: RepairOptions = RepairOptions(),
+    progress: Progress | None = None,
+) -> tuple[Scene, dict[str, EngineReport]]:
+    """Check the exported scene in the simulators and repair what moves (module docstring).
+
+    Args:
+        scene_dir: The folder :func:`cast_sim.export.export` has just written.
+        scene: The exported scene.
+        formats: The formats written (the loop rewrites them after a repair).
+        export_options: The ``ExportOptions`` they were written with.
+        options: Rounds, budget, engines and the check's duration and tolerances.
+        progress: Called with a line per round.
+
+    Returns:
+        The scene (repaired poses and shapes, ``correction["settle_loop"]`` filled; its files
+        rewritten when anything changed) and the last check's reports (empty when the loop
+        did not run).
+    """
+    from cast_sim.export import write_formats
+
+    say = or_silent(progress)
+    scene_dir = Path(scene_dir)
+    engines = loop_engines(options, formats)
+    if options.rounds == 0 or not engines or not scene.objects:
+        return scene, {}
+    t0 = time.perf_counter()
+    state = _State(scene)
+    overlaps = _Overlaps(scene_dir, scene) if "mujoco" in engines else None
+    first: dict[str, float] = {}
+    reports: dict[str, EngineReport] = {}
+    status = "rounds"
+    checks_run = 0
+    for round_ in range(1, options.rounds + 1):
+        reports = _check(scene_dir, state.scene, engines, options.check)
+        checks_run += 1
+        if not first:
+            first = {e: r.stable_fraction for e, r in reports.items()}
+        moving = movers(state.scene, reports, overlaps)
+        if not moving:
+            status = "stable"
+            break
+        say(f"settle loop, round {round_}: {len(moving)} to repair ({', '.join(moving)})")
+        if round_ == options.rounds:
+            break
+        if time.perf_counter() - t0 > options.budget_s:
+            status = "budget"
+            break
+        if not _repair_round(state, reports, overlaps, round_):
+            status = "no repair"
+            break
+        if state.shapes_changed:
+            # The engines load the collision parts from the files: write them before the next check.
+            write_formats(state.scene, scene_dir, [f for f in formats if f in ("mjcf", "urdf")],
+                          replace(export_options, preview=False), meshes=True)
+            overlaps = _Overlaps(scene_dir, state.scene) if overlaps is not None else None
+    still = movers(state.scene, reports, overlaps) if reports else []
+    record = {
+        "status": status,
+        "checks": checks_run,
+        "seconds": round(time.perf_counter() - t0, 3),
+        "engines": list(engines),
+        "stable_before": {e: round(f, 4) for e, f in first.items()},
+        "stable_after": {e: round(r.stable_fraction, 4) for e, r in reports.items()},
+        "still_moving": still,
+        "repairs": [r.to_json() for r in state.repairs],
+    }
+    scene = replace(state.scene, correction={**state.scene.correction, "settle_loop": record})
+    if still:
+        scene = scene.with_warning(
+            f"settle loop: {', '.join(still)} still move(s) after {checks_run} check(s) "
+            f"({'the time budget ran out' if status == 'budget' else 'no repair left' if status == 'no repair' else 'the rounds ran out'})"
+        )
+    if state.repairs:
+        say(f"settle loop: {len(state.repairs)} repair(s), "
+            f"{'everything stays' if not still else f'{len(still)} still moving'}")
+        scene = write_formats(scene, scene_dir, formats, replace(export_options, preview=False),
+                              meshes=state.shapes_changed).scene
+    return scene.with_timing("settle_loop", time.perf_counter() - t0), reports

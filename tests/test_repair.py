@@ -1,0 +1,197 @@
+"""The settle loop (cast_sim.validate.repair): one small scene per cause, each written by the
+real exporter and settled in MuJoCo and PyBullet, diagnosed, repaired and settled again."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from cast_sim.checks import OptionError
+from cast_sim.export import ExportOptions, export
+from cast_sim.scene import Camera, Scene, SceneObject, load
+from cast_sim.validate import ValidateOptions, settle_mujoco, settle_pybullet
+from cast_sim.validate.repair import (
+    CAUSES,
+    LADDERS,
+    RepairOptions,
+    diagnose,
+    settle_loop,
+)
+
+FORMATS = ("mjcf", "urdf")
+EXPORT = ExportOptions(preview=False)
+CHECK = ValidateOptions(preview=False, seconds=1.5)
+LOOP = RepairOptions(rounds=4, budget_s=30.0, check=CHECK)
+
+
+def mesh_object(name: str, mesh: trimesh.Trimesh, world_from_object: np.ndarray,
+                density: float = 500.0, collision: trimesh.Trimesh | None = None) -> SceneObject:
+    """An object whose one collision part is ``collision`` (else the mesh's convex hull),
+    with mass properties."""
+    hull = (collision if collision is not None else mesh).convex_hull
+    hull.density = density
+    return SceneObject(
+        name=name, label="object", mask_id=0, mesh=mesh, world_from_object=world_from_object,
+        initial_world_from_object=world_from_object, collision=(hull,), collision_method="convex",
+        mass=float(hull.mass), density=density, friction=0.8,
+        center_of_mass=np.asarray(hull.center_mass), inertia=np.asarray(hull.moment_inertia),
+    )
+
+
+def on_floor(mesh: trimesh.Trimesh, rotation: np.ndarray, xy=(0.0, 0.0)) -> np.ndarray:
+    """A pose with ``rotation`` at ``xy`` whose lowest vertex touches z = 0."""
+    m = np.eye(4)
+    m[:3, :3] = rotation
+    m[:2, 3] = xy
+    m[2, 3] = -(mesh.vertices @ rotation.T)[:, 2].min()
+    return m
+
+
+def export_scene(out: Path, objects: list[SceneObject]) -> Scene:
+    camera = Camera(width=64, height=48, fx=60.0, fy=60.0, cx=32.0, cy=24.0,
+                    world_from_camera=_looking_down())
+    scene = Scene(camera=camera, objects=tuple(replace(o, mask_id=k + 1) for k, o in enumerate(objects)))
+    return export(scene, out, formats=FORMATS, options=EXPORT).scene
+
+
+def _looking_down() -> np.ndarray:
+    """A camera 0.5 m up and 0.5 m back, looking at the origin (OpenCV axes)."""
+    eye, target = np.array([0.0, -0.5, 0.5]), np.zeros(3)
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    m = np.eye(4)
+    m[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    m[:3, 3] = eye
+    return m
+
+
+def settle_both(out: Path, scene: Scene) -> dict[str, list[str]]:
+    """The unstable objects of each engine after a full 2 s settle from the scene's poses."""
+    start = {o.name: o.world_from_object for o in scene.objects}
+    options = ValidateOptions(preview=False)
+    return {
+        "mujoco": settle_mujoco(out, scene, options, start=start).unstable,
+        "pybullet": settle_pybullet(out, scene, options, start=start).unstable,
+    }
+
+
+def repairs_of(scene: Scene) -> list[dict]:
+    return scene.correction["settle_loop"]["repairs"]
+
+
+def sloped_sphere() -> SceneObject:
+    """A ball (4 cm radius) whose collision hull is coarse (an icosahedron), turned so that
+    it rests on one vertex of a sloped facet, its centre of mass beside the contact."""
+    hull = trimesh.creation.icosphere(subdivisions=0, radius=0.04)
+    rotation = Rotation.from_rotvec([0.3, 0.1, 0.0]).as_matrix()
+    return mesh_object("ball", trimesh.creation.icosphere(subdivisions=3, radius=0.04),
+                       on_floor(hull, rotation), collision=hull)
+
+
+def bumpy_tower() -> trimesh.Trimesh:
+    """A tall thin box (3 x 3 x 15 cm) whose hidden base carries a 2.5 mm bump near its middle."""
+    box = trimesh.creation.box((0.03, 0.03, 0.15))
+    box.apply_translation((0.0, 0.0, 0.075))
+    bump = np.array([[0.004, 0.003, -0.0025]])
+    return trimesh.convex.convex_hull(np.vstack([box.vertices, bump]))
+
+
+def test_the_sphere_on_a_sloped_facet_is_diagnosed_rolling_and_repaired(tmp_path: Path) -> None:
+    out = tmp_path / "sphere"
+    scene = export_scene(out, [sloped_sphere()])
+    before = settle_both(out, scene)
+    assert before["mujoco"] == ["ball"] and before["pybullet"] == ["ball"]  # it really rolls
+
+    start = {o.name: o.world_from_object for o in scene.objects}
+    reports = {"mujoco": settle_mujoco(out, scene, CHECK, start=start)}
+    assert [d.cause for d in diagnose(scene, reports, None)] == ["rolls"]
+
+    repaired, last = settle_loop(out, scene, FORMATS, EXPORT, LOOP)
+    record = repaired.correction["settle_loop"]
+    assert record["status"] == "stable" and record["still_moving"] == []
+    assert record["stable_before"] == {"mujoco": 0.0, "pybullet": 0.0}
+    assert record["stable_after"] == {"mujoco": 1.0, "pybullet": 1.0}
+    first = repairs_of(repaired)[0]
+    assert (first["cause"], first["repair"]) == ("rolls", "widen_base")
+    # The hidden base widened: the pose and so the visible surface did not move.
+    assert first["visible_moved_mm"] == 0.0 and first["translation_mm"] == 0.0
+    # The repaired files are the ones the engines load: a fresh settle from them agrees.
+    reloaded = load(out)
+    assert len(reloaded.objects[0].collision) == 2
+    assert settle_both(out, reloaded) == {"mujoco": [], "pybullet": []}
+    assert all(r.unstable == [] for r in last.values())
+
+
+def test_a_tall_thin_box_on_a_bumpy_hidden_base_stands(tmp_path: Path) -> None:
+    tower = bumpy_tower()
+    out = tmp_path / "tower"
+    scene = export_scene(out, [mesh_object("tower", tower, on_floor(tower, np.eye(3)))])
+    assert settle_both(out, scene)["mujoco"] == ["tower"]  # it falls over as exported
+
+    repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, LOOP)
+    first = repairs_of(repaired)[0]
+    assert first["cause"] == "topples" and first["repair"] == "widen_base"
+    assert repaired.correction["settle_loop"]["status"] == "stable"
+    reloaded = load(out)
+    assert settle_both(out, reloaded) == {"mujoco": [], "pybullet": []}
+    # Standing where the photo put it, not lying down.
+    assert np.allclose(reloaded.objects[0].world_from_object, scene.objects[0].world_from_object)
+
+
+def test_a_pair_interpenetrating_within_pybullets_margin_is_separated(tmp_path: Path) -> None:
+    box = trimesh.creation.box((0.06, 0.06, 0.06))
+    box.apply_translation((0.0, 0.0, 0.03))
+    out = tmp_path / "pair"
+    # 1 mm of overlap: less than PyBullet's 1.5 mm margin, which hides it from its report.
+    scene = export_scene(out, [
+        mesh_object("left", box, on_floor(box, np.eye(3), (0.0, 0.0))),
+        mesh_object("right", box, on_floor(box, np.eye(3), (0.059, 0.0))),
+    ])
+    repaired, last = settle_loop(out, scene, FORMATS, EXPORT, LOOP)
+    causes = {(r["object"], r["cause"], r["repair"]) for r in repairs_of(repaired)}
+    assert causes & {("left", "pops", "separate"), ("right", "pops", "separate")}
+    assert repaired.correction["settle_loop"]["status"] == "stable"
+    left, right = (o.world_from_object[:3, 3] for o in repaired.objects)
+    assert right[0] - left[0] >= 0.06  # apart
+    assert abs(right[1] - left[1]) < 1e-6 and abs(right[2] - left[2]) < 1e-6  # along the overlap only
+    moved = [r["visible_moved_mm"] for r in repairs_of(repaired)]
+    assert 0.0 < max(moved) < 2.0
+    assert max(c.penetration for r in last.values() for c in r.contacts) < 5e-4
+
+
+def test_a_scene_that_stays_is_left_alone(tmp_path: Path) -> None:
+    box = trimesh.creation.box((0.05, 0.05, 0.05))
+    box.apply_translation((0.0, 0.0, 0.025))
+    out = tmp_path / "still"
+    scene = export_scene(out, [mesh_object("still", box, on_floor(box, np.eye(3)))])
+    written = (out / "scene.xml").read_text()
+    repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, LOOP)
+    record = repaired.correction["settle_loop"]
+    assert record["status"] == "stable" and record["checks"] == 1 and record["repairs"] == []
+    assert (out / "scene.xml").read_text() == written  # nothing rewritten
+    assert np.array_equal(repaired.objects[0].world_from_object, scene.objects[0].world_from_object)
+
+
+def test_a_budget_that_runs_out_is_said(tmp_path: Path) -> None:
+    out = tmp_path / "budget"
+    scene = export_scene(out, [sloped_sphere()])
+    repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, replace(LOOP, rounds=1))
+    record = repaired.correction["settle_loop"]
+    assert record["status"] == "rounds" and record["still_moving"] == ["ball"]
+    assert any("ball still move" in w and "rounds ran out" in w for w in repaired.warnings)
+
+
+def test_every_cause_has_a_ladder_and_options_check_themselves() -> None:
+    assert set(LADDERS) == set(CAUSES)
+    with pytest.raises(OptionError, match="rounds"):
+        RepairOptions(rounds=-1)
+    with pytest.raises(OptionError, match="engines"):
+        RepairOptions(engines=("drake",))
+    with pytest.raises(OptionError, match="budget_s"):
+        RepairOptions(budget_s=0)
