@@ -50,6 +50,14 @@ class MetricOptions:
     base_percentile: float = 2.0
     """Percentile of the world z of a mesh's surface samples taken as its base (a stray
     sliver of vertices below the object does not move it)."""
+    protocol_seeds: int = 3
+    """Perturbed settles per engine for the field's stability protocols (:func:`protocols`)."""
+    perturb_xy: float = 1e-3
+    """Each object's start is shifted by up to this in x and in y (uniform), metres."""
+    perturb_lift: float = 1e-3
+    """... lifted by up to this (uniform), metres ..."""
+    perturb_yaw_deg: float = 1.0
+    """... and turned about the vertical by up to this (uniform), degrees."""
 
 
 # ------------------------------------------------------------------------- geometry
@@ -167,28 +175,44 @@ class ExportedObject:
     world_from_object: np.ndarray
 
 
-def read_export(out_dir: str | Path) -> tuple[np.ndarray, list[ExportedObject], np.ndarray | None]:
-    """``(world_from_camera, objects, masks)`` from an exported folder's own files."""
+def read_export(out_dir: str | Path, poses: dict[str, np.ndarray] | None = None
+                ) -> tuple[np.ndarray, list[ExportedObject], np.ndarray | None]:
+    """``(world_from_camera, objects, masks)`` from an exported folder's own files
+    (``poses`` overrides the exported poses of the objects it names)."""
     root = Path(out_dir)
     manifest = json.loads((root / "scene.json").read_text())
     world_from_camera = np.asarray(manifest["camera"]["world_from_camera"], float)
     objects = []
     for o in manifest["objects"]:
         mesh = trimesh.load(root / o["mesh"], force="mesh", process=False)
-        objects.append(ExportedObject(o["name"], int(o["mask_id"]), mesh, np.asarray(o["world_from_object"], float)))
+        pose = (poses or {}).get(o["name"], o["world_from_object"])
+        objects.append(ExportedObject(o["name"], int(o["mask_id"]), mesh, np.asarray(pose, float)))
     masks_file = root / manifest.get("files", {}).get("masks", "masks.png")
     masks = cv2.imread(str(masks_file), cv2.IMREAD_UNCHANGED) if masks_file.exists() else None
     return world_from_camera, objects, masks
 
 
-def fidelity(gt: GTScene, out_dir: str | Path, options: MetricOptions = MetricOptions()) -> dict[str, Any]:
-    """Chamfer, F-score, box IoU and objects found, in the camera frame.
+def poses_before_loop(out_dir: str | Path) -> dict[str, np.ndarray]:
+    """The poses the settle loop started from, of the objects it moved (its first repair of
+    each); empty when it moved nothing."""
+    manifest = json.loads((Path(out_dir) / "scene.json").read_text())
+    loop = manifest.get("correction", {}).get("settle_loop") or {}
+    out: dict[str, np.ndarray] = {}
+    for r in loop.get("repairs", []):
+        out.setdefault(r["object"], np.asarray(r["before_world_from_object"], float))
+    return out
+
+
+def fidelity(gt: GTScene, out_dir: str | Path, options: MetricOptions = MetricOptions(),
+             poses: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Chamfer, F-score, box IoU and objects found, in the camera frame (``poses``
+    overrides exported poses, e.g. :func:`poses_before_loop`).
 
     Both sides share the camera: ground truth goes through ``gt.world_from_camera``,
     the prediction through the camera pose it wrote itself. Boxes are axis-aligned in
     the ground-truth world (z up), i.e. gravity-aligned.
     """
-    pred_world_from_camera, pred, pred_masks = read_export(out_dir)
+    pred_world_from_camera, pred, pred_masks = read_export(out_dir, poses)
     cam_from_pred_world = np.linalg.inv(pred_world_from_camera)
     gt_cam_from_world = np.linalg.inv(gt.world_from_camera)
     seed = options.seed
@@ -303,34 +327,54 @@ def clearance_mujoco(model: mujoco.MjModel, data: mujoco.MjData, body_id: int) -
     return float(best)
 
 
-def settle_mujoco_file(scene_xml: str | Path, names: list[str], seconds: float) -> dict[str, Any]:
+def settle_mujoco_file(scene_xml: str | Path, names: list[str], seconds: float,
+                       start: dict[str, np.ndarray] | None = None,
+                       snapshots: tuple[float, ...] = ()) -> dict[str, Any]:
     """Load an exported MJCF, measure the t = 0 penetration, then simulate.
 
     Args:
         scene_xml: The exported ``scene.xml``.
         names: Object (body) names to track.
         seconds: Simulated time.
+        start: ``{name: world_from_object}`` to start from instead of the keyframe.
+        snapshots: Simulated times at which the poses are also kept.
 
     Returns:
-        ``{"penetration": m, "clearance": {name: m}, "poses": {name: (initial, final)}}``:
-        the t = 0 penetration, each object's gap above what is under it at t = 0
-        (:func:`clearance_mujoco`), and the poses before and after.
+        ``{"penetration": m, "clearance": {name: m}, "poses": {name: (initial, final)},
+        "snapshots": {t: {name: pose}}}``: the t = 0 penetration, each object's gap above
+        what is under it at t = 0 (:func:`clearance_mujoco`), and the poses.
     """
+    from scipy.spatial.transform import Rotation
+
     model = mujoco.MjModel.from_xml_path(str(scene_xml))
     data = mujoco.MjData(model)
     if model.nkey:
         mujoco.mj_resetDataKeyframe(model, data, 0)
-    penetration = max_penetration_mujoco(model, data)
     ids = {n: model.body(n).id for n in names}
+    for n, world_from_object in (start or {}).items():
+        joint = model.body_jntadr[ids[n]]
+        adr = model.jnt_qposadr[joint]
+        x, y, z, w = Rotation.from_matrix(world_from_object[:3, :3]).as_quat()
+        data.qpos[adr:adr + 7] = [*world_from_object[:3, 3], w, x, y, z]
+    penetration = max_penetration_mujoco(model, data)
     clearance = {n: clearance_mujoco(model, data, b) for n, b in ids.items()}
     initial = {n: _mj_pose(data, b) for n, b in ids.items()}
-    for _ in range(int(round(seconds / model.opt.timestep))):
+    at = _snapshot_steps(snapshots, model.opt.timestep)
+    kept: dict[float, dict[str, np.ndarray]] = {}
+    for step in range(1, int(round(seconds / model.opt.timestep)) + 1):
         mujoco.mj_step(model, data)
-    return {"penetration": penetration, "clearance": clearance,
+        if step in at:
+            kept[at[step]] = {n: _mj_pose(data, b) for n, b in ids.items()}
+    return {"penetration": penetration, "clearance": clearance, "snapshots": kept,
             "poses": {n: (initial[n], _mj_pose(data, b)) for n, b in ids.items()}}
 
 
-def settle_pybullet_files(urdfs: dict[str, tuple[Path, np.ndarray]], seconds: float) -> dict[str, Any]:
+def _snapshot_steps(snapshots: tuple[float, ...], dt: float) -> dict[int, float]:
+    return {max(1, int(round(t / dt))): t for t in snapshots}
+
+
+def settle_pybullet_files(urdfs: dict[str, tuple[Path, np.ndarray]], seconds: float,
+                          snapshots: tuple[float, ...] = ()) -> dict[str, Any]:
     """Load exported URDFs at their manifest poses on a plane and simulate.
 
     PyBullet reports a base's pose at its inertial frame, so the object frame is
@@ -339,9 +383,11 @@ def settle_pybullet_files(urdfs: dict[str, tuple[Path, np.ndarray]], seconds: fl
     Args:
         urdfs: ``{name: (urdf path, world_from_object)}``.
         seconds: Simulated time.
+        snapshots: Simulated times at which the poses are also kept.
 
     Returns:
-        ``{"poses": {name: (initial, final)}}`` of the object frames.
+        ``{"poses": {name: (initial, final)}, "snapshots": {t: {name: pose}}}`` of the
+        object frames.
     """
     import pybullet_data
 
@@ -378,9 +424,13 @@ def settle_pybullet_files(urdfs: dict[str, tuple[Path, np.ndarray]], seconds: fl
             return world_from_inertial @ np.linalg.inv(object_from_inertial)
 
         initial = {n: pose(b) for n, b in bodies.items()}
-        for _ in range(int(round(seconds / dt))):
+        at = _snapshot_steps(snapshots, dt)
+        kept: dict[float, dict[str, np.ndarray]] = {}
+        for step in range(1, int(round(seconds / dt)) + 1):
             pb.stepSimulation(physicsClientId=client)
-        return {"poses": {n: (initial[n], pose(b)) for n, b in bodies.items()}}
+            if step in at:
+                kept[at[step]] = {n: pose(b) for n, b in bodies.items()}
+        return {"poses": {n: (initial[n], pose(b)) for n, b in bodies.items()}, "snapshots": kept}
     finally:
         pb.disconnect(client)
 
@@ -420,3 +470,91 @@ def physics(out_dir: str | Path, options: MetricOptions = MetricOptions()) -> di
             "per_object": rows,
         }
     return result
+
+
+# ------------------------------------------------------------------------- the field's protocols
+
+PROTOCOLS = {
+    "ours": "drift <= 1 cm and rotation <= 5 deg after 2 s (cast-sim's judge)",
+    "phyrecon": "tilt < 5 deg and drop < 5 cm after 3.3 s (PhyRecon)",
+    "sceneeval": "displacement <= 1 cm and rotation <= 0.1 rad after 2 s (SceneEval)",
+}
+"""The stability protocols :func:`protocols` scores, each over perturbed starts."""
+PHYRECON_SECONDS = 3.3
+SHORT_SECONDS = 2.0
+
+
+def perturbed(poses: dict[str, np.ndarray], rng: np.random.Generator,
+              options: MetricOptions = MetricOptions()) -> dict[str, np.ndarray]:
+    """Each pose shifted, lifted and turned about the vertical by a small uniform amount."""
+    from scipy.spatial.transform import Rotation
+
+    out = {}
+    for name, world_from_object in poses.items():
+        m = world_from_object.copy()
+        yaw = Rotation.from_euler("z", rng.uniform(-1, 1) * options.perturb_yaw_deg, degrees=True)
+        m[:3, :3] = yaw.as_matrix() @ m[:3, :3]
+        m[:2, 3] += rng.uniform(-1, 1, 2) * options.perturb_xy
+        m[2, 3] += rng.uniform(0, 1) * options.perturb_lift
+        out[name] = m
+    return out
+
+
+def protocol_verdicts(start: np.ndarray, at_short: np.ndarray, at_long: np.ndarray,
+                      options: MetricOptions = MetricOptions()) -> dict[str, tuple[bool, float]]:
+    """``{protocol: (stable, displacement m)}`` of one object from its start pose, its pose
+    after :data:`SHORT_SECONDS` and after :data:`PHYRECON_SECONDS`."""
+    translation, rotation_deg, ours = judge(start, at_short, options.translation_tol, options.rotation_tol_deg)
+    up = at_long[:3, :3] @ start[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    tilt_deg = float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))
+    drop = float(start[2, 3] - at_long[2, 3])
+    long_displacement = float(np.linalg.norm(at_long[:3, 3] - start[:3, 3]))
+    return {
+        "ours": (bool(ours), translation),
+        "phyrecon": (tilt_deg < 5.0 and drop < 0.05, long_displacement),
+        "sceneeval": (translation <= 0.01 and np.radians(rotation_deg) <= 0.1, translation),
+    }
+
+
+def protocols(out_dir: str | Path, options: MetricOptions = MetricOptions()) -> dict[str, Any]:
+    """Stability by :data:`PROTOCOLS` in MuJoCo and PyBullet, over ``protocol_seeds``
+    perturbed starts: ``{engine: {protocol: {stable_fraction, mean_displacement,
+    max_displacement}}}`` (fractions over objects x seeds; displacements in metres)."""
+    root = Path(out_dir)
+    manifest = json.loads((root / "scene.json").read_text())
+    names = [o["name"] for o in manifest["objects"]]
+    poses = {o["name"]: np.asarray(o["world_from_object"], float) for o in manifest["objects"]}
+    mjcf = root / manifest.get("files", {}).get("mjcf", "scene.xml")
+    verdicts: dict[str, dict[str, list[tuple[bool, float]]]] = {}
+    for seed in range(options.protocol_seeds):
+        start = perturbed(poses, np.random.default_rng(seed), options)
+        runs = {}
+        try:
+            runs["mujoco"] = settle_mujoco_file(mjcf, names, PHYRECON_SECONDS, start=start,
+                                                snapshots=(SHORT_SECONDS,))
+        except Exception as e:  # noqa: BLE001 - a broken export is a result, not a crash
+            verdicts.setdefault("mujoco_error", {})[str(e)[:200]] = []
+        try:
+            urdfs = {o["name"]: (root / o["urdf"], start[o["name"]]) for o in manifest["objects"]}
+            runs["pybullet"] = settle_pybullet_files(urdfs, PHYRECON_SECONDS, snapshots=(SHORT_SECONDS,))
+        except Exception as e:  # noqa: BLE001
+            verdicts.setdefault("pybullet_error", {})[str(e)[:200]] = []
+        for engine, run in runs.items():
+            short = run["snapshots"][SHORT_SECONDS]
+            for name, (initial, final) in run["poses"].items():
+                for protocol, verdict in protocol_verdicts(initial, short[name], final, options).items():
+                    verdicts.setdefault(engine, {}).setdefault(protocol, []).append(verdict)
+    out: dict[str, Any] = {}
+    for engine, by_protocol in verdicts.items():
+        if engine.endswith("_error"):
+            out[engine] = sorted(by_protocol)
+            continue
+        out[engine] = {
+            protocol: {
+                "stable_fraction": float(np.mean([ok for ok, _ in rows])),
+                "mean_displacement": float(np.mean([d for _, d in rows])),
+                "max_displacement": float(np.max([d for _, d in rows])),
+            }
+            for protocol, rows in by_protocol.items()
+        }
+    return out

@@ -94,10 +94,27 @@ def _run_cast_sim(folder: Path, out: Path, track: str, correct: bool = True) -> 
     return {"timings": {**scene.timings, "total": time.perf_counter() - t0}}
 
 
-def _measure(gt: Any, out: Path) -> dict[str, Any]:
-    from benchmarks.metrics import fidelity, physics
+def _measure(gt: Any, out: Path, protocols: bool = False) -> dict[str, Any]:
+    """Fidelity and physics of one exported folder; with ``protocols`` (cast-sim's own
+    export) also the field's stability protocols and the settle loop without -> with."""
+    from benchmarks.metrics import fidelity, physics, poses_before_loop
+    from benchmarks.metrics import protocols as field_protocols
 
-    return {"fidelity": fidelity(gt, out), "physics": physics(out)}
+    loop = json.loads((out / "scene.json").read_text()).get("correction", {}).get("settle_loop")
+    measured = {"fidelity": fidelity(gt, out), "physics": physics(out)}
+    if protocols:
+        measured["protocols"] = field_protocols(out)
+    if loop is not None:
+        before = poses_before_loop(out)
+        fid = fidelity(gt, out, poses=before) if before else measured["fidelity"]
+        measured["settle_loop"] = {
+            "status": loop["status"], "checks": loop["checks"], "seconds": loop["seconds"],
+            "stable_before": loop["stable_before"], "stable_after": loop["stable_after"],
+            "repairs": [{k: r[k] for k in ("object", "cause", "repair", "visible_moved_mm")}
+                        for r in loop["repairs"]],
+            "scene_chamfer_before": fid["scene_chamfer"],
+        }
+    return measured
 
 
 def _peak_rss_mb() -> float:
@@ -143,7 +160,7 @@ def run_one(track: str, seed: int, work: str, split: str = "tuning") -> dict[str
     try:
         res = _run_cast_sim(folder / "inputs", folder / "cast-sim", track)
         res["peak_rss_mb"] = _peak_rss_mb()
-        res.update(_measure(gt, folder / "cast-sim"))
+        res.update(_measure(gt, folder / "cast-sim", protocols=True))
         record["methods"]["cast-sim"] = res
     except Exception as e:  # noqa: BLE001 - recorded as a failure of this method
         record["methods"]["cast-sim"] = {"error": f"{type(e).__name__}: {e}",
@@ -449,7 +466,8 @@ def main(argv: list[str] | None = None) -> int:
             records = _scene_records(args.tracks, split.seeds(n), args.jobs, work, t0, name)
             splits[name] = {"first_seed": split.first_seed, "seeds": split.seeds(n), "camera": split.camera(),
                             "describe": split.describe(), "summary": summarise(records),
-                            "classes": class_rows(records), "records": records}
+                            "classes": class_rows(records), "loop": loop_rows(records),
+                            "protocols": protocol_rows(records), "records": records}
         scenes_s = time.perf_counter() - t0
         if not args.no_throughput:
             from benchmarks.throughput import throughput
@@ -584,6 +602,79 @@ def class_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join([head, *body]) + "\n"
 
 
+def loop_rows(records: list[dict[str, Any]], method: str = "cast-sim") -> list[dict[str, Any]]:
+    """Per track: stability (cast-sim's judge, from the loop's own checks) and scene Chamfer
+    without and with the settle loop, the repairs by cause and the loop's time."""
+    from collections import Counter
+
+    rows = []
+    for track in dict.fromkeys(r["track"] for r in records):
+        runs = [r["methods"].get(method, {}) for r in records if r["track"] == track]
+        loops = [x["settle_loop"] for x in runs if "settle_loop" in x]
+        if not loops:
+            continue
+        fid = [x["fidelity"] for x in runs if "settle_loop" in x]
+        causes = Counter(f"{r['cause']}/{r['repair']}" for lp in loops for r in lp["repairs"])
+        rows.append({
+            "track": track, "scenes": len(loops),
+            "before_mujoco": _mean([lp["stable_before"].get("mujoco") for lp in loops]),
+            "before_pybullet": _mean([lp["stable_before"].get("pybullet") for lp in loops]),
+            "after_mujoco": _mean([lp["stable_after"].get("mujoco") for lp in loops]),
+            "after_pybullet": _mean([lp["stable_after"].get("pybullet") for lp in loops]),
+            "chamfer_before_mm": _mean([1000 * lp["scene_chamfer_before"] for lp in loops]),
+            "chamfer_after_mm": _mean([1000 * f["scene_chamfer"] for f in fid]),
+            "visible_moved_mm": _mean([r["visible_moved_mm"] for lp in loops for r in lp["repairs"]]),
+            "loop_s": _median([lp["seconds"] for lp in loops]),
+            "unresolved": sum(lp["status"] != "stable" for lp in loops),
+            "repairs": ", ".join(f"{k} {v}" for k, v in sorted(causes.items())) or "none",
+        })
+    return rows
+
+
+def loop_markdown(rows: list[dict[str, Any]]) -> str:
+    head = ("| track | stable MuJoCo before -> after | stable PyBullet before -> after | Chamfer mm "
+            "before -> after | visible moved mm (mean per repair) | loop s (median) | scenes still moving "
+            "| repairs (cause/repair count) |\n|---|---|---|---|---|---|---|---|")
+    body = [f"| {r['track']} | {_cell(r, 'before_mujoco')} -> {_cell(r, 'after_mujoco')} | "
+            f"{_cell(r, 'before_pybullet')} -> {_cell(r, 'after_pybullet')} | "
+            f"{_cell(r, 'chamfer_before_mm')} -> {_cell(r, 'chamfer_after_mm')} | {_cell(r, 'visible_moved_mm')} | "
+            f"{_cell(r, 'loop_s')} | {r['unresolved']}/{r['scenes']} | {r['repairs']} |" for r in rows]
+    return "\n".join([head, *body]) + "\n"
+
+
+def protocol_rows(records: list[dict[str, Any]], method: str = "cast-sim") -> list[dict[str, Any]]:
+    """Per track and engine: stable fraction and displacements under each of the field's
+    protocols (benchmarks.metrics.PROTOCOLS), over the perturbed starts."""
+    from benchmarks.metrics import PROTOCOLS
+
+    rows = []
+    for track in dict.fromkeys(r["track"] for r in records):
+        runs = [r["methods"].get(method, {}).get("protocols") for r in records if r["track"] == track]
+        runs = [p for p in runs if p]
+        for engine in ("mujoco", "pybullet"):
+            row: dict[str, Any] = {"track": track, "engine": engine}
+            for protocol in PROTOCOLS:
+                cells = [p[engine][protocol] for p in runs if isinstance(p.get(engine), dict)]
+                row[f"{protocol}_stable"] = _mean([c["stable_fraction"] for c in cells])
+                row[f"{protocol}_mean_mm"] = _mean([1000 * c["mean_displacement"] for c in cells])
+                row[f"{protocol}_max_mm"] = _max([1000 * c["max_displacement"] for c in cells])
+            rows.append(row)
+    return rows
+
+
+def protocol_markdown(rows: list[dict[str, Any]]) -> str:
+    from benchmarks.metrics import PROTOCOLS
+
+    head = ("| track | engine | " + " | ".join(f"{p}: stable, mean / max mm" for p in PROTOCOLS) + " |\n|"
+            + "---|" * (2 + len(PROTOCOLS)))
+    body = [f"| {r['track']} | {r['engine']} | " + " | ".join(
+        f"{_cell(r, p + '_stable')}, {_cell(r, p + '_mean_mm')} / {_cell(r, p + '_max_mm')}" for p in PROTOCOLS)
+        + " |" for r in rows]
+    legend = "; ".join(f"{k}: {v}" for k, v in PROTOCOLS.items())
+    return "\n".join([head, *body, "", f"Protocols ({legend}), each over 3 starts perturbed by up to 1 mm "
+                       "and 1 deg; displacement of the object frame."]) + "\n"
+
+
 def splits_markdown(result: dict[str, Any]) -> str:
     """The reported split's table, the other split's below it, then tuning -> test for cast-sim."""
     splits = result["splits"]
@@ -592,6 +683,13 @@ def splits_markdown(result: dict[str, Any]) -> str:
     reported = splits[order[0]]
     if reported.get("classes"):
         parts.append(f"cast-sim by hard case ({order[0]} split):\n\n" + class_markdown(reported["classes"]))
+    for name in order:
+        if splits[name].get("loop"):
+            parts.append(f"The settle loop, cast-sim ({name} split): without -> with\n\n"
+                         + loop_markdown(splits[name]["loop"]))
+        if splits[name].get("protocols"):
+            parts.append(f"Stability by the field's protocols, cast-sim ({name} split):\n\n"
+                         + protocol_markdown(splits[name]["protocols"]))
     if "tuning" in splits and "test" in splits:
         parts.append("Tuning -> test, cast-sim (relative difference; more than 15 % apart means the method "
                      "is fitted to the tuning scenes):\n\n"

@@ -128,13 +128,12 @@ def build_scene_folder(
     validate_options=None,
     progress: Progress | None = None,
     final_dir: str | Path | None = None,
-    repair_options=None,
 ) -> Scene:
     """:func:`export_scene`'s work, written straight into ``folder`` (a claimed staging folder).
 
     ``final_dir`` is the folder ``folder`` becomes once it is committed: paths printed and
     recorded (the Rerun recording's) name it, not the staging folder. With ``correct``, the
-    settle loop (:mod:`cast_sim.validate.repair`, ``repair_options``) checks the written
+    settle loop (:mod:`cast_sim.validate.repair`, ``correct_options.settle_loop``) checks the written
     scene in the simulators and repairs what moves before the validation.
 
     Returns:
@@ -159,11 +158,12 @@ def build_scene_folder(
     scene, t_collision = _collision_and_correction(
         scene, export_options, correct, correct_options, say
     )
-    loop = None
+    loop, loop_reports = None, {}
     if correct:
-        from cast_sim.validate.repair import RepairOptions, loop_engines
+        from cast_sim.correct import CorrectOptions
+        from cast_sim.validate.repair import loop_engines
 
-        loop = repair_options or RepairOptions()
+        loop = (correct_options or CorrectOptions()).settle_loop
         if loop.rounds == 0 or not loop_engines(loop, formats):
             loop = None
     t1 = time.perf_counter()
@@ -179,7 +179,7 @@ def build_scene_folder(
         from cast_sim.validate.repair import settle_loop
 
         say("settle loop: checking the scene in the simulators")
-        scene, _ = settle_loop(tmp, scene, formats, export_options, loop, progress=say)
+        scene, loop_reports = settle_loop(tmp, scene, formats, export_options, loop, progress=say)
         if export_options.preview and not settled_preview:
             from cast_sim.export import add_preview
 
@@ -188,10 +188,11 @@ def build_scene_folder(
         from cast_sim.validate.run import validate_scene
 
         say("settling in the simulators")
-        # The scene in memory is the one just written: no need to read the folder back.
+        # The scene in memory is the one just written: no need to read the folder back. The
+        # settle loop's last check settled exactly this scene: the same runs are not repeated.
         report, scene = validate_scene(
             tmp, scene, validate_options, progress=say, make_preview=settled_preview,
-            final_dir=final_dir,
+            final_dir=final_dir, settled=_same_check(loop, loop_reports, validate_options),
         )
         scene = replace(scene, validation=report.to_json())
     else:
@@ -199,6 +200,20 @@ def build_scene_folder(
 
         save(scene, tmp, meshes=False)
     return scene
+
+
+def _same_check(loop, reports: dict, validate_options) -> dict:
+    """The settle loop's last check reports when they are the validation's runs (the same
+    duration and tolerances; the loop checks with the default margin and rest speed)."""
+    from cast_sim.validate import ValidateOptions
+
+    if loop is None:
+        return {}
+    default, v = ValidateOptions(), validate_options
+    same = (loop.seconds, loop.translation_tol, loop.rotation_tol_deg, default.pybullet_margin,
+            default.rest_speed) == (v.seconds, v.translation_tol, v.rotation_tol_deg,
+                                    v.pybullet_margin, v.rest_speed)
+    return dict(reports) if same else {}
 
 
 def _collision_and_correction(

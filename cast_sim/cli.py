@@ -165,6 +165,8 @@ FLAG_OF_FIELD = {
     ("ValidateOptions", "rotation_tol_deg"): "--rotation-tol",
     ("BatchOptions", "formats"): "--format",
     ("CorrectOptions", "relations_file"): "--relations",
+    ("SettleLoopOptions", "rounds"): "--settle-rounds",
+    ("SettleLoopOptions", "budget_s"): "--settle-budget",
     ("SegmentModelOptions", "detector"): "--segment-model",
     ("SegmentModelOptions", "segmenter"): "--segment-masks",
     ("SegmentModelOptions", "box_threshold"): "--box-threshold",
@@ -437,6 +439,8 @@ FrictionOpt = Annotated[float, _opt("--friction", panel=EXPORT, help="Sliding fr
 NoValidateOpt = Annotated[bool, _opt("--no-validate", panel=VALIDATION, flag=True, help="Skip settling in the simulators.")]
 EngineOpt = Annotated[str, _opt("--engine", panel=VALIDATION, help="Validation engines, a comma list of mujoco, pybullet, drake.")]
 SecondsOpt = Annotated[float, _opt("--seconds", panel=VALIDATION, help="Settle time, s.")]
+SettleRoundsOpt = Annotated[int, _opt("--settle-rounds", panel=VALIDATION, help="Settle loop: most checks in MuJoCo and PyBullet after the export, repairing what moves between them (0: no loop).")]
+SettleBudgetOpt = Annotated[float, _opt("--settle-budget", panel=VALIDATION, help="Settle loop: seconds after which no further round starts.")]
 RerunOpt = Annotated[Path | None, _opt("--rerun", panel=VALIDATION, help="Write the settle runs as a Rerun .rrd (a bare name or a path inside --out goes into the scene folder).")]
 NoRerunCollisionOpt = Annotated[bool, _opt("--no-rerun-collision", panel=VALIDATION, flag=True, help="Leave the convex collision parts out of the Rerun recording.")]
 StrictOpt = Annotated[bool, _opt("--strict", panel=VALIDATION, flag=True, help="Exit 1 when any object is unstable.")]
@@ -550,6 +554,8 @@ class SettleArgs:
     no_validate: NoValidateOpt = False
     engine: EngineOpt = "mujoco,pybullet"
     seconds: SecondsOpt = 2.0
+    settle_rounds: SettleRoundsOpt = 5
+    settle_budget: SettleBudgetOpt = 10.0
 
 
 @dataclass(frozen=True)
@@ -650,7 +656,7 @@ def _pipeline_options(
     rerun_collision: bool = True,
 ) -> _PipelineOptions:
     """Check the shared export options and build each stage's options from them."""
-    from cast_sim.correct import CorrectOptions
+    from cast_sim.correct import CorrectOptions, SettleLoopOptions
     from cast_sim.export.options import CoacdOptions, ExportOptions
 
     formats = _formats(export.format)
@@ -665,7 +671,11 @@ def _pipeline_options(
     return _PipelineOptions(
         formats=formats,
         reconstruct=_reconstruct_options(recon, learned),
-        correct=CorrectOptions(seed=recon.seed, relations_file=relations, vlm=learned.vlm(recon.seed)),
+        correct=CorrectOptions(
+            seed=recon.seed, relations_file=relations, vlm=learned.vlm(recon.seed),
+            settle_loop=SettleLoopOptions(rounds=settle.settle_rounds, budget_s=settle.settle_budget,
+                                          seconds=settle.seconds),
+        ),
         export=export_options,
         validate=validate,
     )

@@ -38,6 +38,8 @@ EXPORT_CASES = [
     (["--camera-height", "0.01"], "--camera-height 0.01: expected a finite number in [0.05, 20.0] (metres)"),
     (["--camera-height", "25"], "--camera-height 25.0: expected a finite number in [0.05, 20.0] (metres)"),
     (["--seed", "-1"], "--seed -1: expected an integer >= 0"),
+    (["--settle-rounds", "-1"], "--settle-rounds -1: expected an integer >= 0 (0 = no settle loop)"),
+    (["--settle-budget", "0"], "--settle-budget 0.0: expected a finite number > 0"),
 ]
 
 

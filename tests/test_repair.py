@@ -12,13 +12,13 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from cast_sim.checks import OptionError
+from cast_sim.correct import CorrectOptions, SettleLoopOptions
 from cast_sim.export import ExportOptions, export
 from cast_sim.scene import Camera, Scene, SceneObject, load
 from cast_sim.validate import ValidateOptions, settle_mujoco, settle_pybullet
 from cast_sim.validate.repair import (
     CAUSES,
     LADDERS,
-    RepairOptions,
     diagnose,
     settle_loop,
 )
@@ -26,7 +26,7 @@ from cast_sim.validate.repair import (
 FORMATS = ("mjcf", "urdf")
 EXPORT = ExportOptions(preview=False)
 CHECK = ValidateOptions(preview=False, seconds=1.5)
-LOOP = RepairOptions(rounds=4, budget_s=30.0, check=CHECK)
+LOOP = SettleLoopOptions(rounds=4, budget_s=30.0, seconds=CHECK.seconds)
 
 
 def mesh_object(name: str, mesh: trimesh.Trimesh, world_from_object: np.ndarray,
@@ -190,8 +190,40 @@ def test_a_budget_that_runs_out_is_said(tmp_path: Path) -> None:
 def test_every_cause_has_a_ladder_and_options_check_themselves() -> None:
     assert set(LADDERS) == set(CAUSES)
     with pytest.raises(OptionError, match="rounds"):
-        RepairOptions(rounds=-1)
+        SettleLoopOptions(rounds=-1)
     with pytest.raises(OptionError, match="engines"):
-        RepairOptions(engines=("drake",))
+        SettleLoopOptions(engines=("drake",))
     with pytest.raises(OptionError, match="budget_s"):
-        RepairOptions(budget_s=0)
+        SettleLoopOptions(budget_s=0)
+    with pytest.raises(OptionError, match="settle_loop"):
+        CorrectOptions(settle_loop=4)
+
+
+def test_the_pipeline_repairs_before_it_validates_and_does_not_settle_twice(tmp_path: Path) -> None:
+    from cast_sim.api import export_scene
+
+    camera = Camera(width=64, height=48, fx=60.0, fy=60.0, cx=32.0, cy=24.0,
+                    world_from_camera=_looking_down())
+    ball = replace(sloped_sphere(), mask_id=1)
+    out = tmp_path / "pipeline"
+    # A correction that leaves the pose as it is (one step, no snap, no stability terms), so
+    # that what the loop repairs is the rolling ball itself.
+    barely = CorrectOptions(iterations=1, lr=1e-9, snap=False, separate=False, stability_weight=0.0,
+                            conform_max=0.0)
+    scene = export_scene(Scene(camera=camera, objects=(ball,)), out, formats=FORMATS,
+                         export_options=EXPORT, correct_options=barely)
+    loop = scene.correction["settle_loop"]
+    assert loop["repairs"] and loop["status"] == "stable"
+    assert {e: r["stable_fraction"] for e, r in scene.validation.items()} == {"mujoco": 1.0, "pybullet": 1.0}
+    # The validation's runs are the loop's last check, not a second settle of the same scene.
+    assert scene.timings["validate"] < scene.timings["settle_loop"]
+    saved = load(out)
+    assert saved.correction["settle_loop"]["repairs"] == loop["repairs"]
+    assert "settle_loop" in saved.timings
+
+
+def test_the_bundled_example_stays_at_the_first_check(exported_example: Path) -> None:
+    scene = load(exported_example)
+    loop = scene.correction["settle_loop"]
+    assert (loop["status"], loop["checks"], loop["repairs"]) == ("stable", 1, [])
+    assert loop["stable_before"] == loop["stable_after"] == {"mujoco": 1.0, "pybullet": 1.0}

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-STAGES = ("reconstruct", "correct", "export", "validate")
+STAGES = ("reconstruct", "correct", "export", "settle_loop", "validate")
 """The stages whose wall time a row records (``seconds_<stage>``)."""
 ENGINES = ("mujoco", "pybullet")
 """The engines whose stable fraction a row records (``stable_<engine>``)."""

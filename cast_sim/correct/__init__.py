@@ -15,13 +15,14 @@ import logging
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
-from cast_sim.correct.options import CorrectOptions, RelationOptions
+from cast_sim.correct.options import CorrectOptions, RelationOptions, SettleLoopOptions
 from cast_sim.scene import Scene
 
 __all__ = [
     "CorrectOptions",
     "CorrectionReport",
     "RelationOptions",
+    "SettleLoopOptions",
     "correct",
     "fold_directions",
     "format_table",

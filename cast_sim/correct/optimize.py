@@ -217,9 +217,11 @@ def _correct_poses(scene: Scene, options: CorrectOptions, progress: Progress | N
         seconds=round(seconds, 4),
         messages=tuple(o.message for o in overrides),
         options={
-            k: (str(v) if isinstance(v, Path) else v)
-            for k, v in vars(options).items()
-            if k not in ("relation_options", "vlm")
+            **{k: (str(v) if isinstance(v, Path) else v)
+               for k, v in vars(options).items()
+               if k not in ("relation_options", "vlm", "settle_loop")},
+            "settle_loop": {k: list(v) if isinstance(v, tuple) else v
+                            for k, v in vars(options.settle_loop).items()},
         },
     )
     objects = [

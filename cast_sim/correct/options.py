@@ -65,6 +65,44 @@ class RelationOptions:
         checks.number(owner, "contained_fraction", self.contained_fraction, 0, 1, lo_open=True)
 
 
+LOOP_ENGINES = ("mujoco", "pybullet")
+"""The engines the settle loop can check in (the exported MJCF and URDF)."""
+
+
+@dataclass(frozen=True)
+class SettleLoopOptions:
+    """Options of the settle loop (:mod:`cast_sim.validate.repair`): after the export, the
+    scene is settled in the simulators and what moves is repaired, round by round.
+
+    Attributes:
+        rounds: Most settle checks (the first diagnoses; each later one follows a repair).
+            0 turns the loop off.
+        budget_s: Wall-clock seconds after which no further round starts.
+        engines: The engines that check, a subset of :data:`LOOP_ENGINES` (one whose
+            format is not exported is skipped).
+        seconds: Simulated time of each check, s.
+        translation_tol: An object moved farther than this in a check is repaired, m.
+        rotation_tol_deg: ... or turned more than this, deg.
+    """
+
+    rounds: int = 5
+    budget_s: float = 10.0
+    engines: tuple[str, ...] = LOOP_ENGINES
+    seconds: float = 2.0
+    translation_tol: float = 0.01
+    rotation_tol_deg: float = 5.0
+
+    def __post_init__(self) -> None:
+        owner = "SettleLoopOptions"
+        checks.integer(owner, "rounds", self.rounds, 0, note="0 = no settle loop")
+        for name in ("budget_s", "seconds", "translation_tol", "rotation_tol_deg"):
+            checks.number(owner, name, getattr(self, name), 0, lo_open=True)
+        if not isinstance(self.engines, tuple) or not self.engines:
+            raise checks.OptionError(owner, "engines", self.engines,
+                                     f"a non-empty tuple of {', '.join(LOOP_ENGINES)}")
+        checks.choices(owner, "engines", self.engines, LOOP_ENGINES)
+
+
 @dataclass(frozen=True)
 class CorrectOptions:
     """Options of the pose correction.
@@ -115,6 +153,8 @@ class CorrectOptions:
             the relation graph and let its majority-voted relations override the geometric
             ones (None = geometry only). Typed loosely so the core never imports the
             backends; handled by :func:`cast_sim.correct.correct`.
+        settle_loop: The settle loop that checks the exported scene in the simulators and
+            repairs what moves (run by the export pipeline after the files are written).
     """
 
     iterations: int = 150
@@ -140,6 +180,7 @@ class CorrectOptions:
     relations_file: Path | None = None
     relation_options: RelationOptions = field(default_factory=RelationOptions)
     vlm: object | None = None
+    settle_loop: SettleLoopOptions = field(default_factory=SettleLoopOptions)
 
     def __post_init__(self) -> None:
         owner = "CorrectOptions"
@@ -165,3 +206,5 @@ class CorrectOptions:
                             "a path or None")
         checks.instance(owner, "relation_options", self.relation_options, RelationOptions,
                         "a RelationOptions")
+        checks.instance(owner, "settle_loop", self.settle_loop, SettleLoopOptions,
+                        "a SettleLoopOptions")

@@ -1,7 +1,7 @@
 """The settle loop: settle the exported scene in MuJoCo and PyBullet, say why each object
 that moves moves, repair it with the smallest change, and settle again.
 
-    scene = settle_loop(scene_dir, scene, formats, export_options, RepairOptions())
+    scene, reports = settle_loop(scene_dir, scene, formats, export_options, SettleLoopOptions())
 
 One round is a check and, when something moved, a diagnosis and a repair:
 
@@ -37,14 +37,13 @@ import mujoco
 import numpy as np
 import trimesh
 
-from cast_sim import checks
-from cast_sim.checks import OptionError
+from cast_sim.correct.options import SettleLoopOptions
 from cast_sim.geometry import contact_polygon
 from cast_sim.progress import Progress, or_silent
 from cast_sim.scene import Scene, SceneObject
 from cast_sim.validate.mujoco_settle import settle_mujoco
 from cast_sim.validate.pybullet_settle import settle_pybullet
-from cast_sim.validate.report import DEFAULT_ENGINES, EngineReport, ValidateOptions, rotation_angle_deg
+from cast_sim.validate.report import EngineReport, ValidateOptions, rotation_angle_deg
 
 log = logging.getLogger(__name__)
 
@@ -92,34 +91,6 @@ TALL_RATIO = 1.5
 """An object this many times taller than its narrowest footprint width topples, not rolls."""
 VISIBLE_SAMPLES = 2000
 """Surface samples that measure how far the visible surface of a repaired object moved."""
-
-
-@dataclass(frozen=True)
-class RepairOptions:
-    """Options of the settle loop.
-
-    Attributes:
-        rounds: Most settle checks (the first is the diagnosis; each later one follows a
-            repair). 0 turns the loop off.
-        budget_s: Wall-clock seconds after which no further round starts.
-        engines: The engines that check, a subset of ``mujoco``, ``pybullet`` (those whose
-            format was not exported are skipped).
-        check: Duration and tolerances of each check (our judge: 1 cm, 5 deg, 2 s).
-    """
-
-    rounds: int = 4
-    budget_s: float = 4.0
-    engines: tuple[str, ...] = DEFAULT_ENGINES
-    check: ValidateOptions = field(default_factory=lambda: ValidateOptions(preview=False))
-
-    def __post_init__(self) -> None:
-        owner = "RepairOptions"
-        checks.integer(owner, "rounds", self.rounds, 0)
-        checks.number(owner, "budget_s", self.budget_s, 0, lo_open=True, note="seconds")
-        if not self.engines or any(e not in ENGINE_FORMAT for e in self.engines):
-            raise OptionError(owner, "engines", self.engines,
-                              f"one or more of {', '.join(ENGINE_FORMAT)}")
-        checks.instance(owner, "check", self.check, ValidateOptions)
 
 
 @dataclass(frozen=True)
@@ -433,7 +404,10 @@ def _repair_round(
         if d.cause == "knocked" and d.partner is not None:
             knocked_by.setdefault(d.partner, []).append(d.name)
     changed = False
+    done: set[str] = set()  # repaired this round (a knocked one with its knocker's settled poses)
     for d in diagnoses:
+        if d.name in done:
+            continue
         ladder = LADDERS[d.cause]
         step = state.step.get(d.name, 0)
         repair = ladder[min(step, len(ladder) - 1)]
@@ -445,7 +419,9 @@ def _repair_round(
         after = before
         if repair == "wait":
             continue
-        if repair == "separate" and overlaps is not None:
+        if repair == "separate" and overlaps is None:
+            repair = "reseat"  # no MuJoCo model to measure the overlap with
+        if repair == "separate":
             after, detail = _separate(o, poses, overlaps)
         elif repair == "widen_base":
             widened = _widen_base(o, before)
@@ -470,11 +446,15 @@ def _repair_round(
             after = settled
             detail = detail or f"accepted its settled pose in {d.engine}"
             for other in knocked_by.get(d.name, []):
+                if other in done:
+                    continue
+                done.add(other)
                 other_after = reports[d.engine].final_world_from_object[other]
                 state.repairs.append(_record(round_, objects[other], "knocked", "settled", d.engine,
                                              f"settled with {d.name}", poses[other], other_after, camera))
                 poses[other] = other_after
         poses[d.name] = after
+        done.add(d.name)
         state.repairs.append(_record(round_, o, d.cause, repair, d.engine,
                                      f"{d.detail}; {detail}", before, after, camera))
         changed = True
@@ -495,7 +475,7 @@ def _record(round_: int, o: SceneObject, cause: str, repair: str, engine: str, d
     )
 
 
-def loop_engines(options: RepairOptions, formats: Sequence[str]) -> tuple[str, ...]:
+def loop_engines(options: SettleLoopOptions, formats: Sequence[str]) -> tuple[str, ...]:
     """The loop's engines whose file is among the exported ``formats``."""
     return tuple(e for e in options.engines if ENGINE_FORMAT[e] in formats)
 
@@ -505,7 +485,7 @@ def settle_loop(
     scene: Scene,
     formats: Sequence[str],
     export_options: Any,
-    options: RepairOptions = RepairOptions(),
+    options: SettleLoopOptions = SettleLoopOptions(),
     progress: Progress | None = None,
 ) -> tuple[Scene, dict[str, EngineReport]]:
     """Check the exported scene in the simulators and repair what moves (module docstring).
@@ -515,7 +495,7 @@ def settle_loop(
         scene: The exported scene.
         formats: The formats written (the loop rewrites them after a repair).
         export_options: The ``ExportOptions`` they were written with.
-        options: Rounds, budget, engines and the check's duration and tolerances.
+        options: Rounds, budget, engines and each check's duration and tolerances.
         progress: Called with a line per round.
 
     Returns:
@@ -528,6 +508,10 @@ def settle_loop(
     say = or_silent(progress)
     scene_dir = Path(scene_dir)
     engines = loop_engines(options, formats)
+    check = ValidateOptions(
+        engines=engines or ("mujoco",), seconds=options.seconds, preview=False,
+        translation_tol=options.translation_tol, rotation_tol_deg=options.rotation_tol_deg,
+    )
     if options.rounds == 0 or not engines or not scene.objects:
         return scene, {}
     t0 = time.perf_counter()
@@ -538,7 +522,7 @@ def settle_loop(
     status = "rounds"
     checks_run = 0
     for round_ in range(1, options.rounds + 1):
-        reports = _check(scene_dir, state.scene, engines, options.check)
+        reports = _check(scene_dir, state.scene, engines, check)
         checks_run += 1
         if not first:
             first = {e: r.stable_fraction for e, r in reports.items()}

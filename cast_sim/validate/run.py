@@ -125,6 +125,7 @@ def validate_scene(
     *,
     make_preview: bool = False,
     final_dir: Path | None = None,
+    settled: dict[str, EngineReport] | None = None,
 ) -> tuple[StabilityReport, Scene]:
     """:func:`validate` on a scene already in memory (the one exported to ``scene_dir``).
 
@@ -149,6 +150,9 @@ def validate_scene(
         make_preview: Render ``preview.png`` even when the folder has none yet.
         final_dir: The folder ``scene_dir`` becomes once it is renamed into place (a
             staging folder's target); None when ``scene_dir`` is final already.
+        settled: Reports of runs already made on exactly this scene and these options
+            (the settle loop's last check): those engines are not settled again, unless a
+            recording is asked for (it needs the poses as they are stepped).
 
     Returns:
         The :class:`StabilityReport`.
@@ -166,7 +170,10 @@ def validate_scene(
     recording = None
     if options.rerun is not None:
         recording = _Recording.open(scene_dir, scene, engines, options, final_dir)
-    reports = _settle_all(scene_dir, scene, engines, options, recording, say)
+    reused = {} if recording is not None else {e: r for e, r in (settled or {}).items() if e in engines}
+    ran = _settle_all(scene_dir, scene, tuple(e for e in engines if e not in reused), options,
+                      recording, say)
+    reports = {e: reused[e] if e in reused else ran[e] for e in engines}
     result = StabilityReport(
         engines=reports,
         tolerances={
