@@ -196,3 +196,56 @@ def test_leaning_and_contained_units_settle_as_built() -> None:
     fruit_w = fruit.mesh.copy().apply_transform(fruit.world_from_object)
     assert np.all(fruit_w.bounds[0, :2] > bowl_w.bounds[0, :2]) and np.all(fruit_w.bounds[1, :2] < bowl_w.bounds[1, :2])
     assert 0.004 < fruit_w.vertices[:, 2].min() < bowl_w.vertices[:, 2].max()
+
+
+def _pose(xyz=(0.0, 0.0, 0.0), rotvec=(0.0, 0.0, 0.0)) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    m[:3, 3] = xyz
+    return m
+
+
+def test_the_field_protocols_on_known_motions() -> None:
+    from benchmarks.metrics import protocol_verdicts
+
+    start = _pose((0.0, 0.0, 0.1))
+    still = protocol_verdicts(start, start, start)
+    assert all(ok for ok, _ in still.values())
+    # Turned 4 deg (0.07 rad) about the vertical: within all three (yaw is no tilt).
+    yawed = _pose((0.0, 0.0, 0.1), (0.0, 0.0, np.radians(4.0)))
+    assert all(ok for ok, _ in protocol_verdicts(start, yawed, yawed).values())
+    # Turned 5.5 deg about the vertical: beyond ours (5 deg), within SceneEval (0.1 rad =
+    # 5.73 deg) and PhyRecon (no tilt).
+    yawed = _pose((0.0, 0.0, 0.1), (0.0, 0.0, np.radians(5.5)))
+    v = protocol_verdicts(start, yawed, yawed)
+    assert (v["ours"][0], v["sceneeval"][0], v["phyrecon"][0]) == (False, True, True)
+    # Slid 3 cm along the floor: PhyRecon only looks at tilt and drop.
+    slid = _pose((0.03, 0.0, 0.1))
+    v = protocol_verdicts(start, slid, slid)
+    assert (v["ours"][0], v["sceneeval"][0], v["phyrecon"][0]) == (False, False, True)
+    assert v["ours"][1] == pytest.approx(0.03)
+    # Tipped over 80 deg after 3.3 s though still at 2 s: only PhyRecon sees it.
+    tipped = _pose((0.0, 0.0, 0.1), (np.radians(80.0), 0.0, 0.0))
+    v = protocol_verdicts(start, start, tipped)
+    assert (v["ours"][0], v["sceneeval"][0], v["phyrecon"][0]) == (True, True, False)
+    # Dropped 6 cm: PhyRecon's 5 cm.
+    assert not protocol_verdicts(start, start, _pose((0.0, 0.0, 0.04)))["phyrecon"][0]
+
+
+def test_perturbed_starts_stay_small_and_are_seeded() -> None:
+    from benchmarks.metrics import MetricOptions, perturbed
+
+    poses = {"a": _pose((0.1, 0.2, 0.0)), "b": _pose((0.0, 0.0, 0.05), (0.3, 0.0, 0.0))}
+    one = perturbed(poses, np.random.default_rng(0))
+    again = perturbed(poses, np.random.default_rng(0))
+    other = perturbed(poses, np.random.default_rng(1))
+    assert all(np.array_equal(one[k], again[k]) for k in poses)
+    assert not np.allclose(one["a"], other["a"])
+    o = MetricOptions()
+    for k, m in poses.items():
+        t, r, _ = judge(m, one[k], 1.0, 180.0)
+        assert t <= np.sqrt(2 * o.perturb_xy**2 + o.perturb_lift**2) + 1e-12
+        assert r <= o.perturb_yaw_deg + 1e-9
+        assert one[k][2, 3] >= m[2, 3]  # lifted, never pushed into the floor

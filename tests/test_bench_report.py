@@ -134,3 +134,33 @@ def test_outside_share_of_hulls() -> None:
                                 engine="manifold")
     share = outside_share(ell, [ell.convex_hull])
     assert 0.05 < share < 0.6
+
+
+def test_the_settle_loop_and_protocol_tables() -> None:
+    from benchmarks.run import loop_markdown, loop_rows, protocol_markdown, protocol_rows
+
+    def record(before: float, after: float, repairs: list[dict], chamfer_before: float, chamfer: float) -> dict:
+        cell = {"stable_fraction": after, "mean_displacement": 0.001, "max_displacement": 0.004}
+        return {"track": "rgb", "methods": {"cast-sim": {
+            "fidelity": {"scene_chamfer": chamfer},
+            "settle_loop": {"status": "stable" if after == 1.0 else "budget", "checks": 2, "seconds": 0.5,
+                            "stable_before": {"mujoco": before, "pybullet": before},
+                            "stable_after": {"mujoco": after, "pybullet": after},
+                            "repairs": repairs, "scene_chamfer_before": chamfer_before},
+            "protocols": {e: {p: cell for p in ("ours", "phyrecon", "sceneeval")} for e in ("mujoco", "pybullet")},
+        }}}
+
+    rolled = {"object": "ball", "cause": "rolls", "repair": "widen_base", "visible_moved_mm": 0.0}
+    popped = {"object": "box", "cause": "pops", "repair": "separate", "visible_moved_mm": 1.0}
+    rows = loop_rows([record(0.5, 1.0, [rolled, popped], 0.004, 0.0041), record(1.0, 0.8, [], 0.003, 0.003)])
+    (row,) = rows
+    assert row["before_mujoco"] == pytest.approx(0.75) and row["after_mujoco"] == pytest.approx(0.9)
+    assert row["chamfer_before_mm"] == pytest.approx(3.5) and row["chamfer_after_mm"] == pytest.approx(3.55)
+    assert row["unresolved"] == 1 and row["repairs"] == "pops/separate 1, rolls/widen_base 1"
+    assert row["visible_moved_mm"] == pytest.approx(0.5)
+    md = loop_markdown(rows)
+    assert "| rgb | 0.75 -> 0.9 |" in md and "1/2" in md
+    prot = protocol_rows([record(0.5, 1.0, [], 0.004, 0.004)])
+    assert [r["engine"] for r in prot] == ["mujoco", "pybullet"]
+    assert prot[0]["phyrecon_stable"] == 1.0 and prot[0]["sceneeval_max_mm"] == pytest.approx(4.0)
+    assert "PhyRecon" in protocol_markdown(prot)

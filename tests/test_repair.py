@@ -118,8 +118,8 @@ def test_the_sphere_on_a_sloped_facet_is_diagnosed_rolling_and_repaired(tmp_path
     assert record["stable_before"] == {"mujoco": 0.0, "pybullet": 0.0}
     assert record["stable_after"] == {"mujoco": 1.0, "pybullet": 1.0}
     first = repairs_of(repaired)[0]
-    assert (first["cause"], first["repair"]) == ("rolls", "widen_base")
-    # The hidden base widened: the pose and so the visible surface did not move.
+    assert (first["cause"], first["repair"]) == ("rolls", "extend_base")
+    # The hidden base extended: the pose and so the visible surface did not move.
     assert first["visible_moved_mm"] == 0.0 and first["translation_mm"] == 0.0
     # The repaired files are the ones the engines load: a fresh settle from them agrees.
     reloaded = load(out)
@@ -136,7 +136,7 @@ def test_a_tall_thin_box_on_a_bumpy_hidden_base_stands(tmp_path: Path) -> None:
 
     repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, LOOP)
     first = repairs_of(repaired)[0]
-    assert first["cause"] == "topples" and first["repair"] == "widen_base"
+    assert first["cause"] == "topples" and first["repair"] == "extend_base"
     assert repaired.correction["settle_loop"]["status"] == "stable"
     reloaded = load(out)
     assert settle_both(out, reloaded) == {"mujoco": [], "pybullet": []}

@@ -13,9 +13,9 @@ One round is a check and, when something moved, a diagnosis and a repair:
    tall), moves without turning (``slides``), or only moved because something it touches
    moved (``knocked``).
 3. **Repair** with the smallest change that can work, escalating per object over the rounds
-   (:data:`LADDERS`): push an overlapping object out along the contact normal; widen the
-   hidden base along gravity (a flat part under the lowest points and the centre of mass:
-   nothing visible moves); re-seat the object in its settled orientation back where the
+   (:data:`LADDERS`): push an overlapping object out along the contact normal; extend the
+   hidden base along gravity down to the support under the centre of mass (nothing visible
+   moves); re-seat the object in its settled orientation back where the
    photo put it; as a last resort accept the settled pose (of it and of what it knocked).
 
 The loop ends when both engines agree that everything stays, or when ``rounds`` checks or
@@ -56,16 +56,18 @@ tilted support); or it is only moved by a neighbour that moves on its own (``kno
 LADDERS = {
     "sinks": ("separate", "reseat", "settled"),
     "pops": ("separate", "reseat", "settled"),
-    "rolls": ("widen_base", "reseat", "settled"),
-    "topples": ("widen_base", "reseat", "settled"),
+    "rolls": ("extend_base", "reseat", "settled"),
+    "topples": ("extend_base", "reseat", "settled"),
     "slides": ("settled",),
     "knocked": ("wait", "reseat", "settled"),
 }
 """The repairs tried for each cause, one per round, smallest change first. ``separate``
-pushes the object out of its deepest overlap; ``widen_base`` adds a flat collision part under
-its lowest points and its centre of mass (the visible surface does not move); ``reseat``
+pushes the object out of its deepest overlap; ``extend_base`` extends its hidden bottom along
+gravity to meet its support under its centre of mass (a collision part: the visible surface
+does not move); ``reseat``
 keeps the settled orientation (the contact the engine found) and puts the centre of mass
-back where the photo put it; ``settled`` accepts the settled pose; ``wait`` leaves an object
+back where the photo put it; ``settled`` accepts the settled pose (not farther than
+:data:`SETTLED_MAX_MOVE` from the photo's); ``wait`` leaves an object
 knocked by a neighbour to that neighbour's repair. A sliding object turns no differently
 when re-seated, hence straight to its settled pose."""
 ENGINE_FORMAT = {"mujoco": "mjcf", "pybullet": "urdf"}
@@ -80,13 +82,23 @@ SEPARATION_PASSES = 4
 """Separate, re-measure, separate again: the deepest contact changes as the object moves."""
 CONTACT_BAND = 1e-3
 """Collision vertices within this height of an object's lowest point are its contact patch, m."""
-BASE_BAND = 3e-3
-"""A widened base spans the collision vertices within this height of the lowest point, m."""
-BASE_RADIUS_SHARE = 0.15
-"""A widened base's disc under the centre of mass: this share of the narrowest footprint
+BASE_RADIUS_SHARE = 0.3
+"""An extended base's disc under the centre of mass: this share of the narrowest footprint
 width (and never past the footprint's edge)."""
 BASE_DISC_POINTS = 16
 """Points on that disc's rim."""
+BASE_RAY_START = 0.01
+"""The rays finding an object's underside start this far below its lowest point, m."""
+BASE_OVERLAP = 5e-4
+"""An extended base reaches this far up into the object (no seam between the parts), m."""
+BASE_PROBES = 200
+"""Surface points of an extended base checked for overlap with the other objects."""
+MAX_EXTEND = 0.015
+"""The most an object's hidden bottom is extended down to its support, m: a larger gap
+under the centre of mass is not a hidden base (it would show), the object needs moving."""
+SETTLED_MAX_MOVE = 0.03
+"""A settled pose that moves an object's visible surface farther than this (mean, m) is
+not accepted: the object stays where the photo put it and is reported as still moving."""
 TALL_RATIO = 1.5
 """An object this many times taller than its narrowest footprint width topples, not rolls."""
 VISIBLE_SAMPLES = 2000
@@ -157,15 +169,27 @@ def _world_com(o: SceneObject, world_from_object: np.ndarray) -> np.ndarray:
     return world_from_object[:3, :3] @ com + world_from_object[:3, 3]
 
 
-def _com_margin(o: SceneObject, world_from_object: np.ndarray) -> float:
-    """How far (m) the centre of mass projects inside the patch of the lowest collision
-    vertices (negative outside; -inf when the patch is a point or a line)."""
+def _com_margin(o: SceneObject, world_from_object: np.ndarray, others: list[trimesh.Trimesh]) -> float:
+    """How far (m) the centre of mass projects inside its contact patch along gravity
+    (negative outside; -inf when the patch is a point or a line). The patch is the hull of
+    the collision vertices within :data:`CONTACT_BAND` of the floor or of ``others`` (the
+    other objects' collision parts, world frame)."""
+    from cast_sim.geometry import Raycaster
+
     v = _world_vertices(o, world_from_object)
-    patch = v[v[:, 2] <= v[:, 2].min() + CONTACT_BAND]
-    polygon = contact_polygon(patch, np.array([0.0, 0.0, 1.0]))
+    near = v[:, 2] <= CONTACT_BAND
+    if others:
+        near |= Raycaster(others).distance(v) <= CONTACT_BAND
+    polygon = contact_polygon(v[near], np.array([0.0, 0.0, 1.0]))
     if polygon is None:
         return -np.inf
     return polygon.margin(_world_com(o, world_from_object))
+
+
+def _others(scene: Scene, poses: dict[str, np.ndarray], name: str) -> list[trimesh.Trimesh]:
+    """The collision parts of every object but ``name`` at ``poses``, world frame."""
+    return [part.copy().apply_transform(poses[o.name]) for o in scene.objects if o.name != name
+            for part in (o.collision or (o.mesh,))]
 
 
 def _is_tall(o: SceneObject, world_from_object: np.ndarray) -> bool:
@@ -280,7 +304,7 @@ def diagnose(
             own[name] = Diagnosis(name, cause, engine, drift, turn,
                                   f"starts {depth * 1000:.1f} mm inside {partner}", partner)
             continue
-        margin = _com_margin(o, poses[name])
+        margin = _com_margin(o, poses[name], _others(scene, poses, name))
         if margin < 0:
             cause = "topples" if _is_tall(o, poses[name]) else "rolls"
             detail = ("centre of mass outside its contact patch" if np.isinf(margin) else
@@ -323,45 +347,60 @@ def _separate(o: SceneObject, poses: dict[str, np.ndarray], overlaps: _Overlaps)
     return pose, f"pushed {np.linalg.norm(moved) * 1000:.1f} mm out of its overlap"
 
 
-def _widen_base(o: SceneObject, pose: np.ndarray) -> tuple[SceneObject, str] | None:
-    """``o`` with one more collision part, its hidden bottom extended along gravity: the
-    slice of its collision parts within :data:`BASE_BAND` of the lowest point, and a disc
-    under the centre of mass (radius :data:`BASE_RADIUS_SHARE` of the narrowest footprint
-    width, inside the footprint), projected down to the lowest point. None when the centre
-    of mass does not project inside the footprint (no base under it would be hidden)."""
+def _extend_base(
+    o: SceneObject, pose: np.ndarray, others: list[trimesh.Trimesh]
+) -> tuple[SceneObject, str] | None:
+    """``o`` with one more collision part: its hidden bottom extended along gravity to meet
+    what is under it (the floor at z = 0 or ``others``, collision parts in the world frame),
+    over a disc under its centre of mass (radius :data:`BASE_RADIUS_SHARE` of the narrowest
+    footprint width, inside the footprint). The part spans, at each point of the disc, from
+    the object's underside down to the first surface below, so the object rests on a patch
+    that holds its centre of mass. None when the centre of mass does not project inside the
+    footprint, or the gap under the disc exceeds :data:`MAX_EXTEND` (a base there would show)."""
+    from cast_sim.geometry import Raycaster
+
     v = _world_vertices(o, pose)
-    z_min = v[:, 2].min()
     footprint = contact_polygon(v, np.array([0.0, 0.0, 1.0]))
     com = _world_com(o, pose)
     inside = -np.inf if footprint is None else footprint.margin(com)
     if inside <= 0:
         return None
-    cap = []
-    for part in o.collision or (o.mesh,):
-        world = part.copy().apply_transform(pose)
-        if world.vertices[:, 2].min() > z_min + BASE_BAND:
-            continue
-        piece = world.slice_plane([0.0, 0.0, z_min + BASE_BAND], [0.0, 0.0, -1.0], cap=True)
-        if piece is not None and len(piece.vertices):
-            cap.append(np.asarray(piece.vertices))
-    extent = np.ptp(v[:, :2], axis=0)
-    radius = min(inside, BASE_RADIUS_SHARE * float(extent.min()))
+    radius = min(inside, BASE_RADIUS_SHARE * float(np.ptp(v[:, :2], axis=0).min()))
     angles = np.linspace(0.0, 2.0 * np.pi, BASE_DISC_POINTS, endpoint=False)
-    disc = np.column_stack([com[0] + radius * np.cos(angles), com[1] + radius * np.sin(angles),
-                            np.full(BASE_DISC_POINTS, z_min)])
-    top = np.vstack(cap) if cap else v[v[:, 2] <= z_min + BASE_BAND]
-    floor = top.copy()
-    floor[:, 2] = z_min
+    xy = np.vstack([com[:2], com[:2] + radius * np.column_stack([np.cos(angles), np.sin(angles)])])
+    below = v[:, 2].min() - BASE_RAY_START
+    own = Raycaster([part.copy().apply_transform(pose) for part in (o.collision or (o.mesh,))])
+    up = np.column_stack([xy, np.full(len(xy), below), np.tile([0.0, 0.0, 1.0], (len(xy), 1))])
+    underside = below + own.first_hit(up).astype(float)
+    ok = np.isfinite(underside)
+    support = np.zeros(len(xy))  # the floor
+    if others:
+        down = np.column_stack([xy, underside, np.tile([0.0, 0.0, -1.0], (len(xy), 1))])
+        down[~ok, 2] = below
+        hit = Raycaster(others).first_hit(down).astype(float)
+        support = np.maximum(support, np.where(np.isfinite(hit), down[:, 2] - hit, 0.0))
+    gap = underside - support
+    ok &= (gap >= 0) & (gap <= MAX_EXTEND)
+    if not ok[0] or ok.sum() < 4:
+        return None
+    top = np.column_stack([xy[ok], underside[ok] + BASE_OVERLAP])
+    bottom = np.column_stack([xy[ok], support[ok]])
     try:
-        part = trimesh.convex.convex_hull(np.vstack([top, floor, disc]))
+        part = trimesh.convex.convex_hull(np.vstack([top, bottom]))
     except Exception:  # noqa: BLE001 - qhull: degenerate points
         return None
     if not part.is_volume or part.volume <= 0:
         return None
-    bottom = float(part.area_faces[part.face_normals[:, 2] < -0.99].sum())
+    if others:
+        # Chords between points on a convex support's top pass inside it: such a base would
+        # start inside its support (and pop), so it is no repair.
+        probe = np.vstack([part.vertices, trimesh.sample.sample_surface_even(part, BASE_PROBES, seed=0)[0]])
+        if -Raycaster(others).signed_distance(probe).min() > PENETRATION_CAUSE:
+            return None
     part.apply_transform(np.linalg.inv(pose))
-    widened = replace(o, collision=(*o.collision, part))
-    return widened, f"added a flat hidden base of {bottom * 1e4:.1f} cm2 under its centre of mass"
+    extended = replace(o, collision=(*o.collision, part))
+    return extended, (f"extended its hidden base down to its support, a disc of {radius * 2000:.0f} mm "
+                      f"under its centre of mass (gap up to {gap[ok].max() * 1000:.1f} mm)")
 
 
 def _reseat(o: SceneObject, start: np.ndarray, settled: np.ndarray) -> np.ndarray:
@@ -383,6 +422,8 @@ class _State:
     """How far along its cause's ladder each object is."""
     repairs: list[Repair] = field(default_factory=list)
     shapes_changed: bool = False
+    refused: list[dict[str, Any]] = field(default_factory=list)
+    """Settled poses not accepted (too far from the photo's): recorded and said in the warning."""
 
 
 def _check(scene_dir: Path, scene: Scene, engines: Sequence[str], options: ValidateOptions) -> dict[str, EngineReport]:
@@ -423,13 +464,14 @@ def _repair_round(
             repair = "reseat"  # no MuJoCo model to measure the overlap with
         if repair == "separate":
             after, detail = _separate(o, poses, overlaps)
-        elif repair == "widen_base":
-            widened = _widen_base(o, before)
-            if widened is None:
+        elif repair == "extend_base":
+            current = scene.with_objects(list(objects.values()))
+            extended = _extend_base(o, before, _others(current, poses, d.name))
+            if extended is None:
                 repair = "reseat"
                 state.step[d.name] += 1
             else:
-                objects[d.name], detail = widened
+                objects[d.name], detail = extended
                 state.shapes_changed = True
         if repair == "reseat":
             after = _reseat(o, before, settled)
@@ -443,6 +485,12 @@ def _repair_round(
             if repair == "reseat":
                 detail = "settled orientation, centre of mass back where the photo put it"
         if repair == "settled":
+            moved = _visible_moved(o, before, settled, camera)
+            if moved > SETTLED_MAX_MOVE:
+                state.refused.append({"round": round_, "object": d.name, "cause": d.cause,
+                                      "detail": f"{d.detail}; {detail or 'no smaller repair held'}",
+                                      "settled_visible_moved_mm": round(moved * 1000, 1)})
+                continue
             after = settled
             detail = detail or f"accepted its settled pose in {d.engine}"
             for other in knocked_by.get(d.name, []):
@@ -521,12 +569,16 @@ def settle_loop(
     reports: dict[str, EngineReport] = {}
     status = "rounds"
     checks_run = 0
+    best: tuple[list[str], int, Scene, dict[str, EngineReport], int] | None = None
+    moving: list[str] = []
     for round_ in range(1, options.rounds + 1):
         reports = _check(scene_dir, state.scene, engines, check)
         checks_run += 1
         if not first:
             first = {e: r.stable_fraction for e, r in reports.items()}
         moving = movers(state.scene, reports, overlaps)
+        if best is None or len(moving) < len(best[0]):
+            best = (moving, checks_run, state.scene, reports, len(state.repairs))
         if not moving:
             status = "stable"
             break
@@ -544,24 +596,34 @@ def settle_loop(
             write_formats(state.scene, scene_dir, [f for f in formats if f in ("mjcf", "urdf")],
                           replace(export_options, preview=False), meshes=True)
             overlaps = _Overlaps(scene_dir, state.scene) if overlaps is not None else None
-    still = movers(state.scene, reports, overlaps) if reports else []
+    reverted = None
+    still = moving
+    if best is not None and len(moving) > len(best[0]):
+        # A repair must not leave the scene worse than a check found it: back to the best one.
+        still, reverted, state.scene, reports, kept = best
+        state.repairs = state.repairs[:kept]
+        state.shapes_changed = True  # the files hold the later shapes: write the kept ones
     record = {
         "status": status,
         "checks": checks_run,
+        "reverted_to_check": reverted,
         "seconds": round(time.perf_counter() - t0, 3),
         "engines": list(engines),
         "stable_before": {e: round(f, 4) for e, f in first.items()},
         "stable_after": {e: round(r.stable_fraction, 4) for e, r in reports.items()},
         "still_moving": still,
         "repairs": [r.to_json() for r in state.repairs],
+        "refused": state.refused,
     }
     scene = replace(state.scene, correction={**state.scene.correction, "settle_loop": record})
     if still:
+        why = {"budget": "the time budget ran out", "no repair": "no repair left"}.get(status, "the rounds ran out")
+        far = dict.fromkeys(f"{r['object']} ({r['settled_visible_moved_mm']:.0f} mm away)" for r in state.refused)
+        refused = f"; not moved to a settled pose: {', '.join(far)}" if far else ""
         scene = scene.with_warning(
-            f"settle loop: {', '.join(still)} still move(s) after {checks_run} check(s) "
-            f"({'the time budget ran out' if status == 'budget' else 'no repair left' if status == 'no repair' else 'the rounds ran out'})"
+            f"settle loop: {', '.join(still)} still move(s) after {checks_run} check(s) ({why}{refused})"
         )
-    if state.repairs:
+    if state.repairs or reverted is not None:
         say(f"settle loop: {len(state.repairs)} repair(s), "
             f"{'everything stays' if not still else f'{len(still)} still moving'}")
         scene = write_formats(scene, scene_dir, formats, replace(export_options, preview=False),
