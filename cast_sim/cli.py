@@ -780,12 +780,14 @@ def correct_cmd(
     scene_dir: Annotated[Path, typer.Argument(help="A scene folder written by cast-sim.")],
     relations: Annotated[Path | None, typer.Option("--relations", help="JSON list of {parent, child, kind}.")] = None,
     seed: SeedOpt = 0,
+    settle_rounds: SettleRoundsOpt = 5,
     verbose: VerboseOpt = 0,
 ) -> None:
-    """Re-run the pose correction on an existing scene folder (re-exports its formats)."""
-    from cast_sim.correct import CorrectOptions, correct
+    """Re-run the pose correction on an existing scene folder (re-exports its formats, then
+    the settle loop checks it in the simulators and repairs what moves)."""
+    from cast_sim.correct import CorrectOptions, SettleLoopOptions, correct
     from cast_sim.correct.report import CorrectionReport
-    from cast_sim.export import ExportOptions, export
+    from cast_sim.export import ExportOptions, add_preview, export
     from cast_sim.scene import load
 
     _setup_logging(verbose)
@@ -806,8 +808,17 @@ def correct_cmd(
     # marker (folders from older versions), only the protected-folder rules.
     with claim_output(scene_dir, seed_from=scene_dir, overwrite=True,
                       inputs=(relations,)) as staging:
-        result = export(replace(scene, validation={}), staging.path,
-                        formats=formats or ("mjcf", "urdf", "usd"), options=ExportOptions())
+        formats = formats or ("mjcf", "urdf", "usd")
+        # The preview is rendered last: the settle loop may move what it would show.
+        result = export(replace(scene, validation={}), staging.path, formats=formats,
+                        options=ExportOptions(preview=False))
+        scene = result.scene
+        if settle_rounds:
+            from cast_sim.validate.repair import settle_loop
+
+            loop = SettleLoopOptions(rounds=settle_rounds)
+            scene, _ = settle_loop(staging.path, scene, formats, ExportOptions(), loop, progress=progress)
+        result = add_preview(scene, staging.path, formats, progress=progress)
     _summary(result.scene, scene_dir)
     rows = Table(title="correction", title_justify="left")
     for col in ("parent", "child", "kind", "penetration before mm", "after mm", "gap before mm", "after mm"):

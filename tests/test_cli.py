@@ -140,6 +140,8 @@ def test_correct_reruns_on_a_folder(exported, tmp_path):
     assert r.exit_code == 0, r.output
     doc = json.loads((folder / "scene.json").read_text())
     assert doc["correction"] and doc["relations"]
+    assert doc["correction"]["settle_loop"]["status"] == "stable"  # checked in the simulators again
+    assert (folder / "preview.png").is_file()
 
 
 def test_real_subprocess_reconstruct(tmp_path):

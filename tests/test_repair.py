@@ -227,3 +227,66 @@ def test_the_bundled_example_stays_at_the_first_check(exported_example: Path) ->
     loop = scene.correction["settle_loop"]
     assert (loop["status"], loop["checks"], loop["repairs"]) == ("stable", 1, [])
     assert loop["stable_before"] == loop["stable_after"] == {"mujoco": 1.0, "pybullet": 1.0}
+
+
+def wedge_and_ball(slope_deg: float) -> list[SceneObject]:
+    """A heavy wedge whose face slopes down at ``slope_deg`` along +x, and a ball (coarse
+    collision hull) resting on the middle of that face."""
+    run, depth = 0.2, 0.1
+    rise = run * np.tan(np.radians(slope_deg))
+    profile = [(-run / 2, 0.0), (run / 2, 0.0), (-run / 2, rise)]
+    wedge = trimesh.convex.convex_hull(np.array([(x, y, z) for x, z in profile for y in (-depth / 2, depth / 2)]))
+    normal = np.array([np.sin(np.radians(slope_deg)), 0.0, np.cos(np.radians(slope_deg))])
+    hull = trimesh.creation.icosphere(subdivisions=0, radius=0.03)
+    on_face = np.array([0.0, 0.0, rise / 2])
+    pose = np.eye(4)
+    pose[:3, 3] = on_face + normal * (hull.vertices @ -normal).max()
+    return [mesh_object("wedge", wedge, np.eye(4), density=8000.0),
+            mesh_object("ball", trimesh.creation.icosphere(subdivisions=3, radius=0.03), pose, collision=hull)]
+
+
+def test_a_settled_pose_far_from_the_photo_is_refused_and_said(tmp_path: Path) -> None:
+    out = tmp_path / "steep"
+    scene = export_scene(out, wedge_and_ball(50.0))  # steeper than friction 0.8 holds (39 deg)
+    assert settle_both(out, scene)["mujoco"] == ["ball"]
+    repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, LOOP)
+    record = repaired.correction["settle_loop"]
+    assert record["still_moving"] == ["ball"] and record["status"] == "no repair"
+    (refused,) = {r["object"]: r for r in record["refused"]}.values()
+    assert refused["settled_visible_moved_mm"] > 30.0
+    assert any("not moved to a settled pose: ball" in w for w in repaired.warnings)
+    # Left where the photo put it: the ball's pose is the exported one.
+    ball = next(o for o in repaired.objects if o.name == "ball")
+    assert np.allclose(ball.world_from_object, scene.objects[1].world_from_object)
+
+
+def test_a_ball_on_a_slope_friction_holds_gets_a_base_that_meets_the_slope(tmp_path: Path) -> None:
+    out = tmp_path / "gentle"
+    scene = export_scene(out, wedge_and_ball(25.0))
+    assert "ball" in settle_both(out, scene)["mujoco"]  # the coarse hull rolls down
+    repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, LOOP)
+    first = repairs_of(repaired)[0]
+    assert (first["object"], first["cause"], first["repair"]) == ("ball", "rolls", "extend_base")
+    assert repaired.correction["settle_loop"]["status"] == "stable"
+    assert settle_both(out, load(out)) == {"mujoco": [], "pybullet": []}
+
+
+def test_the_loop_never_ends_worse_than_its_best_check(tmp_path: Path, monkeypatch) -> None:
+    import cast_sim.validate.repair as repair
+
+    out = tmp_path / "worse"
+    scene = export_scene(out, [sloped_sphere()])
+
+    def lift_everything(state, reports, overlaps, round_):  # a repair that makes it all fall
+        state.scene = state.scene.with_objects([
+            replace(o, world_from_object=o.world_from_object + np.pad([[0.0], [0.0], [0.2]], ((0, 1), (3, 0))))
+            for o in state.scene.objects])
+        state.repairs.append(None)
+        return True
+
+    monkeypatch.setattr(repair, "_repair_round", lift_everything)
+    repaired, last = settle_loop(out, scene, FORMATS, EXPORT, replace(LOOP, rounds=3))
+    record = repaired.correction["settle_loop"]
+    assert record["reverted_to_check"] == 1 and record["repairs"] == []
+    assert np.allclose(repaired.objects[0].world_from_object, scene.objects[0].world_from_object)
+    assert np.allclose(load(out).objects[0].world_from_object, scene.objects[0].world_from_object)

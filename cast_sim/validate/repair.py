@@ -96,9 +96,10 @@ BASE_PROBES = 200
 MAX_EXTEND = 0.015
 """The most an object's hidden bottom is extended down to its support, m: a larger gap
 under the centre of mass is not a hidden base (it would show), the object needs moving."""
-SETTLED_MAX_MOVE = 0.03
-"""A settled pose that moves an object's visible surface farther than this (mean, m) is
-not accepted: the object stays where the photo put it and is reported as still moving."""
+SETTLED_MAX_MOVE = 0.02
+"""A re-seated or settled pose that moves an object's visible surface farther than this
+(mean, m; twice the judge's tolerance) is not accepted: the object stays where the photo
+put it and is reported as still moving."""
 TALL_RATIO = 1.5
 """An object this many times taller than its narrowest footprint width topples, not rolls."""
 VISIBLE_SAMPLES = 2000
@@ -475,7 +476,10 @@ def _repair_round(
                 state.shapes_changed = True
         if repair == "reseat":
             after = _reseat(o, before, settled)
-            if overlaps is not None:
+            if _visible_moved(o, before, after, camera) > SETTLED_MAX_MOVE:
+                repair = "settled"  # turned so far that re-seating moves what the photo shows
+                detail = "re-seated its visible surface would move too far"
+            elif overlaps is not None:
                 trial = dict(poses)
                 trial[d.name] = after
                 depth, _, partner = overlaps.deepest(trial, d.name)
@@ -598,8 +602,9 @@ def settle_loop(
             overlaps = _Overlaps(scene_dir, state.scene) if overlaps is not None else None
     reverted = None
     still = moving
-    if best is not None and len(moving) > len(best[0]):
-        # A repair must not leave the scene worse than a check found it: back to the best one.
+    if best is not None and best[1] != checks_run and len(moving) >= len(best[0]):
+        # Repairs that left as many objects moving as an earlier check found are no repairs:
+        # back to that check's scene (the smallest change that was as good).
         still, reverted, state.scene, reports, kept = best
         state.repairs = state.repairs[:kept]
         state.shapes_changed = True  # the files hold the later shapes: write the kept ones
