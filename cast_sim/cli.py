@@ -87,8 +87,6 @@ app = typer.Typer(
 )
 
 FORMAT_CHOICES = ("mjcf", "urdf", "usd", "sdf", "all")
-ENGINE_FORMAT = {"mujoco": "mjcf", "pybullet": "urdf", "drake": "sdf"}
-"""The format each validation engine loads."""
 
 
 INT_OPTION_LIMIT = 2**31 - 1
@@ -628,7 +626,7 @@ def _validate_options(settle: SettleArgs, formats: tuple[str, ...], format: str,
                       rerun: Path | None, rerun_collision: bool):
     """The ValidateOptions of the engines that can load the chosen formats (a note for each
     one that cannot), or None when validation is off or no engine can run."""
-    from cast_sim.validate.report import ValidateOptions
+    from cast_sim.validate.report import ENGINE_FORMAT, ValidateOptions
 
     # Built (and so checked) even when validation is off: a bad flag is refused either way.
     options = ValidateOptions(engines=_engines(settle.engine), seconds=settle.seconds, rerun=rerun,

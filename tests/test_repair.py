@@ -272,7 +272,7 @@ def test_a_ball_on_a_slope_friction_holds_gets_a_base_that_meets_the_slope(tmp_p
 
 
 def test_the_loop_never_ends_worse_than_its_best_check(tmp_path: Path, monkeypatch) -> None:
-    import cast_sim.validate.repair as repair
+    from cast_sim.validate import repair
 
     out = tmp_path / "worse"
     scene = export_scene(out, [sloped_sphere()])
@@ -285,8 +285,38 @@ def test_the_loop_never_ends_worse_than_its_best_check(tmp_path: Path, monkeypat
         return True
 
     monkeypatch.setattr(repair, "_repair_round", lift_everything)
-    repaired, last = settle_loop(out, scene, FORMATS, EXPORT, replace(LOOP, rounds=3))
+    repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, replace(LOOP, rounds=3))
     record = repaired.correction["settle_loop"]
     assert record["reverted_to_check"] == 1 and record["repairs"] == []
     assert np.allclose(repaired.objects[0].world_from_object, scene.objects[0].world_from_object)
     assert np.allclose(load(out).objects[0].world_from_object, scene.objects[0].world_from_object)
+
+
+def _floor_depth(camera: Camera, wall: float | None = None) -> np.ndarray:
+    """The depth map of an empty floor (z = 0) seen by ``camera``; ``wall``: a wall this far
+    in front of the camera hides everything instead."""
+    from cast_sim.geometry import PIXEL_CENTER, pixel_rays
+
+    v, u = np.mgrid[0:camera.height, 0:camera.width] + PIXEL_CENTER
+    rays = pixel_rays(u, v, camera.K) @ camera.world_from_camera[:3, :3].T
+    depth = -camera.world_from_camera[2, 3] / rays[..., 2]
+    return np.full_like(depth, wall) if wall is not None else np.where(depth > 0, depth, np.inf)
+
+
+def test_an_extended_base_is_refused_where_the_depth_map_saw_through_its_space() -> None:
+    from cast_sim.validate.repair import _extend_base, _shows
+
+    ball = sloped_sphere()
+    camera = Camera(width=64, height=48, fx=60.0, fy=60.0, cx=32.0, cy=24.0,
+                    world_from_camera=_looking_down())
+    seen_floor = Scene(camera=camera, objects=(ball,), depth=_floor_depth(camera))
+    behind_wall = replace(seen_floor, depth=_floor_depth(camera, wall=0.2))
+    pose = ball.world_from_object
+    # In front of a floor the camera saw everywhere (the ball itself left out of the map),
+    # the base would show; behind a wall nearer than the ball, nothing of it could be seen.
+    assert _extend_base(ball, pose, [], seen_floor) is None
+    extended = _extend_base(ball, pose, [], behind_wall)
+    assert extended is not None and len(extended[0].collision) == 2
+    part = extended[0].collision[-1].copy().apply_transform(pose)
+    assert _shows(part, seen_floor) > 0.1 and _shows(part, behind_wall) == 0.0
+    assert part.bounds[0][2] == pytest.approx(0.0, abs=1e-6)  # down to the floor

@@ -213,11 +213,10 @@ def add_preview(
 __all__ = [
     "FORMATS",
     "CoacdOptions",
-    "add_preview",
     "Decomposition",
     "ExportOptions",
     "ExportResult",
-    "write_formats",
+    "add_preview",
     "bake_appearance",
     "compute_collision",
     "compute_mass",
@@ -226,5 +225,6 @@ __all__ = [
     "density_for_label",
     "export",
     "resolve_formats",
+    "write_formats",
     "write_preview",
 ]

@@ -6,7 +6,7 @@ that moves moves, repair it with the smallest change, and settle again.
 One round is a check and, when something moved, a diagnosis and a repair:
 
 1. **Check.** Each engine settles the exported models (``scene.xml``, ``urdf/``) from the
-   current poses for ``check.seconds`` and judges every object (:func:`judge`).
+   current poses for ``options.seconds`` and judges every object (:func:`judge`).
 2. **Diagnose** each object that moved beyond the tolerance in any engine (see
    :data:`CAUSES`): it overlaps a neighbour or the floor at t = 0 (``sinks`` or ``pops``),
    rests with its centre of mass outside its contact patch (``rolls``, or ``topples`` when
@@ -43,9 +43,17 @@ from cast_sim.progress import Progress, or_silent
 from cast_sim.scene import Scene, SceneObject
 from cast_sim.validate.mujoco_settle import settle_mujoco
 from cast_sim.validate.pybullet_settle import settle_pybullet
-from cast_sim.validate.report import EngineReport, ValidateOptions, rotation_angle_deg
+from cast_sim.validate.report import (
+    ENGINE_FORMAT,
+    EngineReport,
+    ValidateOptions,
+    rotation_angle_deg,
+)
 
 log = logging.getLogger(__name__)
+
+DEFAULT_OPTIONS = SettleLoopOptions()
+"""The defaults, shared as the default argument of :func:`settle_loop`."""
 
 # ----------------------------------------------------------------------------- constants
 CAUSES = ("sinks", "pops", "rolls", "topples", "slides", "knocked")
@@ -70,8 +78,6 @@ back where the photo put it; ``settled`` accepts the settled pose (not farther t
 :data:`SETTLED_MAX_MOVE` from the photo's); ``wait`` leaves an object
 knocked by a neighbour to that neighbour's repair. A sliding object turns no differently
 when re-seated, hence straight to its settled pose."""
-ENGINE_FORMAT = {"mujoco": "mjcf", "pybullet": "urdf"}
-"""The exported file each loop engine settles."""
 _SETTLE = {"mujoco": settle_mujoco, "pybullet": settle_pybullet}
 PENETRATION_CAUSE = 5e-4
 """Two bodies overlapping deeper than this at t = 0, m, are pushed apart by the engines
@@ -94,8 +100,16 @@ BASE_OVERLAP = 5e-4
 BASE_PROBES = 200
 """Surface points of an extended base checked for overlap with the other objects."""
 MAX_EXTEND = 0.015
-"""The most an object's hidden bottom is extended down to its support, m: a larger gap
-under the centre of mass is not a hidden base (it would show), the object needs moving."""
+"""Without a depth map, the most an object's hidden bottom is extended down to its
+support, m: a larger gap would likely show."""
+MAX_EXTEND_SEEN = 0.05
+"""With a depth map, the most an object's bottom is extended (the depth map says whether
+the part would show), m."""
+SEEN_MARGIN = 0.005
+"""A point of an extended base this far in front of the measured depth would have been seen, m."""
+SEEN_SHARE = 0.02
+"""An extended base with more of its surface than this seen is refused (depth noise and the
+pixel grid leave a few stray points)."""
 SETTLED_MAX_MOVE = 0.02
 """A re-seated or settled pose that moves an object's visible surface farther than this
 (mean, m; twice the judge's tolerance) is not accepted: the object stays where the photo
@@ -338,7 +352,7 @@ def _separate(o: SceneObject, poses: dict[str, np.ndarray], overlaps: _Overlaps)
     trial = dict(poses)
     for _ in range(SEPARATION_PASSES):
         trial[o.name] = pose
-        depth, normal, partner = overlaps.deepest(trial, o.name)
+        depth, normal, _ = overlaps.deepest(trial, o.name)
         if depth <= PENETRATION_CAUSE / 2:
             break
         step = normal * (depth + SEPARATION_CLEARANCE)
@@ -348,8 +362,22 @@ def _separate(o: SceneObject, poses: dict[str, np.ndarray], overlaps: _Overlaps)
     return pose, f"pushed {np.linalg.norm(moved) * 1000:.1f} mm out of its overlap"
 
 
+def _shows(part: trimesh.Trimesh, scene: Scene) -> float:
+    """Share of ``part``'s surface (world frame) the camera would have seen: in the image and
+    more than :data:`SEEN_MARGIN` in front of the depth it measured there (where it saw the
+    table or another object through the space the part fills)."""
+    from cast_sim.reconstruct.voxels import project
+
+    cam = scene.camera
+    points = trimesh.sample.sample_surface_even(part, BASE_PROBES, seed=0)[0]
+    rows, cols, z, ok = project(points, cam.K, cam.world_from_camera, cam.width, cam.height)
+    seen = np.asarray(scene.depth, float)[rows, cols]
+    ok &= np.isfinite(seen) & (seen > 0)
+    return float(np.mean(ok & (z < seen - SEEN_MARGIN)))
+
+
 def _extend_base(
-    o: SceneObject, pose: np.ndarray, others: list[trimesh.Trimesh]
+    o: SceneObject, pose: np.ndarray, others: list[trimesh.Trimesh], scene: Scene
 ) -> tuple[SceneObject, str] | None:
     """``o`` with one more collision part: its hidden bottom extended along gravity to meet
     what is under it (the floor at z = 0 or ``others``, collision parts in the world frame),
@@ -357,7 +385,9 @@ def _extend_base(
     footprint width, inside the footprint). The part spans, at each point of the disc, from
     the object's underside down to the first surface below, so the object rests on a patch
     that holds its centre of mass. None when the centre of mass does not project inside the
-    footprint, or the gap under the disc exceeds :data:`MAX_EXTEND` (a base there would show)."""
+    footprint, when the part would show (``scene``'s depth map saw through the space it
+    fills: :func:`_shows`; without a depth map, when the gap exceeds :data:`MAX_EXTEND`), or
+    when it would start inside the support."""
     from cast_sim.geometry import Raycaster
 
     v = _world_vertices(o, pose)
@@ -381,7 +411,8 @@ def _extend_base(
         hit = Raycaster(others).first_hit(down).astype(float)
         support = np.maximum(support, np.where(np.isfinite(hit), down[:, 2] - hit, 0.0))
     gap = underside - support
-    ok &= (gap >= 0) & (gap <= MAX_EXTEND)
+    has_depth = scene.depth is not None and np.shape(scene.depth) == (scene.camera.height, scene.camera.width)
+    ok &= (gap >= 0) & (gap <= (MAX_EXTEND_SEEN if has_depth else MAX_EXTEND))
     if not ok[0] or ok.sum() < 4:
         return None
     top = np.column_stack([xy[ok], underside[ok] + BASE_OVERLAP])
@@ -391,6 +422,8 @@ def _extend_base(
     except Exception:  # noqa: BLE001 - qhull: degenerate points
         return None
     if not part.is_volume or part.volume <= 0:
+        return None
+    if has_depth and _shows(part, scene) > SEEN_SHARE:
         return None
     if others:
         # Chords between points on a convex support's top pass inside it: such a base would
@@ -467,7 +500,7 @@ def _repair_round(
             after, detail = _separate(o, poses, overlaps)
         elif repair == "extend_base":
             current = scene.with_objects(list(objects.values()))
-            extended = _extend_base(o, before, _others(current, poses, d.name))
+            extended = _extend_base(o, before, _others(current, poses, d.name), scene)
             if extended is None:
                 repair = "reseat"
                 state.step[d.name] += 1
@@ -507,6 +540,7 @@ def _repair_round(
                 poses[other] = other_after
         poses[d.name] = after
         done.add(d.name)
+        log.info("settle loop round %d: %s %s -> %s (%s)", round_, d.name, d.cause, repair, detail)
         state.repairs.append(_record(round_, o, d.cause, repair, d.engine,
                                      f"{d.detail}; {detail}", before, after, camera))
         changed = True
@@ -537,7 +571,7 @@ def settle_loop(
     scene: Scene,
     formats: Sequence[str],
     export_options: Any,
-    options: SettleLoopOptions = SettleLoopOptions(),
+    options: SettleLoopOptions = DEFAULT_OPTIONS,
     progress: Progress | None = None,
 ) -> tuple[Scene, dict[str, EngineReport]]:
     """Check the exported scene in the simulators and repair what moves (module docstring).

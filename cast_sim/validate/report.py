@@ -21,6 +21,8 @@ ENGINES = ("mujoco", "pybullet", "drake")
 """The physics engines the validator can settle a scene in (Drake is an optional extra)."""
 DEFAULT_ENGINES = ("mujoco", "pybullet")
 """The engines a validation runs when none are chosen: the ones every install has."""
+ENGINE_FORMAT = {"mujoco": "mjcf", "pybullet": "urdf", "drake": "sdf"}
+"""The exported format each engine loads."""
 
 
 @dataclass(frozen=True)
