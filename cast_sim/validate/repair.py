@@ -7,21 +7,24 @@ One round is a check and, when something moved, a diagnosis and a repair:
 
 1. **Check.** Each engine settles the exported models (``scene.xml``, ``urdf/``) from the
    current poses for ``options.seconds`` and judges every object (:func:`judge`).
-2. **Diagnose** each object that moved beyond the tolerance in any engine (see
-   :data:`CAUSES`): it overlaps a neighbour or the floor at t = 0 (``sinks`` or ``pops``),
+2. **Diagnose** each object that moved beyond the tolerance in any engine, or that starts
+   more than :data:`PENETRATION_CAUSE` inside another body (see :data:`CAUSES`): it overlaps a neighbour or the floor at t = 0 (``sinks`` or ``pops``),
    rests with its centre of mass outside its contact patch (``rolls``, or ``topples`` when
    tall), moves without turning (``slides``), or only moved because something it touches
    moved (``knocked``).
 3. **Repair** with the smallest change that can work, escalating per object over the rounds
    (:data:`LADDERS`): push an overlapping object out along the contact normal; extend the
    hidden base along gravity down to the support under the centre of mass (nothing visible
-   moves); re-seat the object in its settled orientation back where the
-   photo put it; as a last resort accept the settled pose (of it and of what it knocked).
+   moves; refused where the depth map saw through that space); re-seat the object in its
+   settled orientation back where the photo put it; as a last resort accept the settled
+   pose (of it and of what it knocked), never one that moves the visible surface farther
+   than :data:`SETTLED_MAX_MOVE`.
 
 The loop ends when both engines agree that everything stays, or when ``rounds`` checks or
-``budget_s`` seconds are used up (said in a warning). Every repair is recorded in
-``scene.json`` (``correction.settle_loop``) with its cause, what changed and how far the
-visible surface moved.
+``budget_s`` seconds are used up (said in a warning); repairs that leave as many objects
+moving as an earlier check found are undone. Every repair is recorded in ``scene.json``
+(``correction.settle_loop``) with its cause, what changed and how far the visible surface
+moved; every refused settled pose too.
 """
 
 from __future__ import annotations
@@ -70,14 +73,13 @@ LADDERS = {
     "knocked": ("wait", "reseat", "settled"),
 }
 """The repairs tried for each cause, one per round, smallest change first. ``separate``
-pushes the object out of its deepest overlap; ``extend_base`` extends its hidden bottom along
-gravity to meet its support under its centre of mass (a collision part: the visible surface
-does not move); ``reseat``
-keeps the settled orientation (the contact the engine found) and puts the centre of mass
-back where the photo put it; ``settled`` accepts the settled pose (not farther than
-:data:`SETTLED_MAX_MOVE` from the photo's); ``wait`` leaves an object
-knocked by a neighbour to that neighbour's repair. A sliding object turns no differently
-when re-seated, hence straight to its settled pose."""
+pushes the object out of its deepest overlap; ``extend_base`` extends its hidden bottom
+along gravity to meet its support under its centre of mass (a collision part: the visible
+surface does not move); ``reseat`` keeps the settled orientation (the contact the engine
+found) and puts the centre of mass back where the photo put it; ``settled`` accepts the
+settled pose; neither moves the visible surface farther than :data:`SETTLED_MAX_MOVE`.
+``wait`` leaves an object knocked by a neighbour to that neighbour's repair. A sliding
+object turns no differently when re-seated, hence straight to its settled pose."""
 _SETTLE = {"mujoco": settle_mujoco, "pybullet": settle_pybullet}
 PENETRATION_CAUSE = 5e-4
 """Two bodies overlapping deeper than this at t = 0, m, are pushed apart by the engines
@@ -87,7 +89,7 @@ SEPARATION_CLEARANCE = 2e-4
 SEPARATION_PASSES = 4
 """Separate, re-measure, separate again: the deepest contact changes as the object moves."""
 CONTACT_BAND = 1e-3
-"""Collision vertices within this height of an object's lowest point are its contact patch, m."""
+"""Collision vertices within this of the floor or of another object form the contact patch, m."""
 BASE_RADIUS_SHARE = 0.3
 """An extended base's disc under the centre of mass: this share of the narrowest footprint
 width (and never past the footprint's edge)."""
