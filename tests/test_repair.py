@@ -253,8 +253,8 @@ def test_a_settled_pose_far_from_the_photo_is_refused_and_said(tmp_path: Path) -
     record = repaired.correction["settle_loop"]
     assert record["still_moving"] == ["ball"] and record["status"] == "no repair"
     (refused,) = {r["object"]: r for r in record["refused"]}.values()
-    assert refused["settled_visible_moved_mm"] > 30.0
-    assert any("not moved to a settled pose: ball" in w for w in repaired.warnings)
+    assert refused["visible_moved_mm"] > 30.0
+    assert any("not moved that far from the photo: ball" in w for w in repaired.warnings)
     # Left where the photo put it: the ball's pose is the exported one.
     ball = next(o for o in repaired.objects if o.name == "ball")
     assert np.allclose(ball.world_from_object, scene.objects[1].world_from_object)
@@ -320,3 +320,60 @@ def test_an_extended_base_is_refused_where_the_depth_map_saw_through_its_space()
     part = extended[0].collision[-1].copy().apply_transform(pose)
     assert _shows(part, seen_floor) > 0.1 and _shows(part, behind_wall) == 0.0
     assert part.bounds[0][2] == pytest.approx(0.0, abs=1e-6)  # down to the floor
+
+
+def bowl_object(name: str) -> SceneObject:
+    """A bowl of convex parts: a floor disc (1 cm thick, 7 cm radius) and 12 wall blocks."""
+    floor = trimesh.creation.cylinder(radius=0.07, height=0.01, sections=24)
+    floor.apply_translation((0.0, 0.0, 0.005))
+    walls = []
+    for k in range(12):
+        wall = trimesh.creation.box((0.01, 0.04, 0.05))
+        angle = 2.0 * np.pi * k / 12
+        wall.apply_transform(trimesh.transformations.rotation_matrix(angle, (0, 0, 1)))
+        wall.apply_translation((0.075 * np.cos(angle), 0.075 * np.sin(angle), 0.025))
+        walls.append(wall)
+    parts = (floor, *walls)
+    mesh = trimesh.util.concatenate(parts)
+    whole = mesh.convex_hull
+    whole.density = 500.0
+    return SceneObject(
+        name=name, label="bowl", mask_id=0, mesh=mesh, world_from_object=np.eye(4),
+        initial_world_from_object=np.eye(4), collision=parts, collision_method="coacd",
+        mass=float(whole.mass), density=500.0, friction=0.8,
+        center_of_mass=np.asarray(whole.center_mass), inertia=np.asarray(whole.moment_inertia),
+    )
+
+
+def rendered_depth(camera: Camera, objects: list[SceneObject]) -> np.ndarray:
+    """The depth map the camera sees of the objects' visual meshes and the floor."""
+    from cast_sim.geometry import PIXEL_CENTER, Raycaster, pixel_rays
+
+    v, u = np.mgrid[0:camera.height, 0:camera.width] + PIXEL_CENTER
+    rays_cam = pixel_rays(u, v, camera.K).reshape(-1, 3)
+    rays = rays_cam @ camera.world_from_camera[:3, :3].T
+    origin = np.broadcast_to(camera.world_from_camera[:3, 3], rays.shape)
+    hit = Raycaster([o.world_mesh for o in objects]).first_hit(np.hstack([origin, rays]))
+    floor = np.where(rays[:, 2] < 0, -origin[:, 2] / np.minimum(rays[:, 2], -1e-12), np.inf)
+    return np.minimum(hit, floor).reshape(camera.height, camera.width)
+
+
+def test_a_fruit_in_a_bowl_gets_a_hidden_base_the_depth_map_allows_and_stays(tmp_path: Path) -> None:
+    hull = trimesh.creation.icosphere(subdivisions=0, radius=0.03)
+    rotation = Rotation.from_rotvec([0.3, 0.1, 0.0]).as_matrix()
+    pose = on_floor(hull, rotation, (0.01, 0.0))
+    pose[2, 3] += 0.01  # on the bowl's floor
+    fruit = mesh_object("fruit", trimesh.creation.icosphere(subdivisions=3, radius=0.03), pose, collision=hull)
+    bowl = bowl_object("bowl")
+    camera = Camera(width=160, height=120, fx=150.0, fy=150.0, cx=80.0, cy=60.0,
+                    world_from_camera=_looking_down())
+    out = tmp_path / "bowl"
+    scene = Scene(camera=camera, objects=(replace(bowl, mask_id=1), replace(fruit, mask_id=2)))
+    scene = replace(export(scene, out, formats=FORMATS, options=EXPORT).scene,
+                    depth=rendered_depth(camera, [bowl, fruit]).astype(np.float32))
+    assert "fruit" in settle_both(out, scene)["mujoco"]  # the coarse hull rolls on the bowl's floor
+    repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, LOOP)
+    first = repairs_of(repaired)[0]
+    assert (first["object"], first["cause"], first["repair"]) == ("fruit", "rolls", "extend_base")
+    assert repaired.correction["settle_loop"]["status"] == "stable"
+    assert settle_both(out, load(out)) == {"mujoco": [], "pybullet": []}

@@ -90,9 +90,10 @@ SEPARATION_PASSES = 4
 """Separate, re-measure, separate again: the deepest contact changes as the object moves."""
 CONTACT_BAND = 1e-3
 """Collision vertices within this of the floor or of another object form the contact patch, m."""
-BASE_RADIUS_SHARE = 0.3
-"""An extended base's disc under the centre of mass: this share of the narrowest footprint
-width (and never past the footprint's edge)."""
+BASE_RADIUS_SHARES = (0.3, 0.15, 0.08)
+"""An extended base's disc under the centre of mass, as shares of the narrowest footprint
+width (never past the footprint's edge), widest first: a narrower one is tried when a wider
+one would show or start inside the support."""
 BASE_DISC_POINTS = 16
 """Points on that disc's rim."""
 BASE_RAY_START = 0.01
@@ -113,9 +114,9 @@ SEEN_SHARE = 0.02
 """An extended base with more of its surface than this seen is refused (depth noise and the
 pixel grid leave a few stray points)."""
 SETTLED_MAX_MOVE = 0.02
-"""A re-seated or settled pose that moves an object's visible surface farther than this
-(mean, m; twice the judge's tolerance) is not accepted: the object stays where the photo
-put it and is reported as still moving."""
+"""A repair that moves an object's visible surface farther than this (mean, m; twice the
+judge's tolerance) is not made: the object stays where the photo put it and is reported as
+still moving."""
 TALL_RATIO = 1.5
 """An object this many times taller than its narrowest footprint width topples, not rolls."""
 VISIBLE_SAMPLES = 2000
@@ -383,13 +384,13 @@ def _extend_base(
 ) -> tuple[SceneObject, str] | None:
     """``o`` with one more collision part: its hidden bottom extended along gravity to meet
     what is under it (the floor at z = 0 or ``others``, collision parts in the world frame),
-    over a disc under its centre of mass (radius :data:`BASE_RADIUS_SHARE` of the narrowest
-    footprint width, inside the footprint). The part spans, at each point of the disc, from
-    the object's underside down to the first surface below, so the object rests on a patch
-    that holds its centre of mass. None when the centre of mass does not project inside the
-    footprint, when the part would show (``scene``'s depth map saw through the space it
-    fills: :func:`_shows`; without a depth map, when the gap exceeds :data:`MAX_EXTEND`), or
-    when it would start inside the support."""
+    over a disc under its centre of mass. The part spans, at each point of the disc, from the
+    object's underside down to the first surface below, so the object rests on a patch that
+    holds its centre of mass. The disc is the widest of :data:`BASE_RADIUS_SHARES` of the
+    narrowest footprint width (inside the footprint) whose part would not show (``scene``'s
+    depth map saw through the space it fills: :func:`_shows`; without a depth map, a gap
+    over :data:`MAX_EXTEND`) and would not start inside the support. None when no disc
+    passes, or the centre of mass does not project inside the footprint."""
     from cast_sim.geometry import Raycaster
 
     v = _world_vertices(o, pose)
@@ -398,45 +399,49 @@ def _extend_base(
     inside = -np.inf if footprint is None else footprint.margin(com)
     if inside <= 0:
         return None
-    radius = min(inside, BASE_RADIUS_SHARE * float(np.ptp(v[:, :2], axis=0).min()))
-    angles = np.linspace(0.0, 2.0 * np.pi, BASE_DISC_POINTS, endpoint=False)
-    xy = np.vstack([com[:2], com[:2] + radius * np.column_stack([np.cos(angles), np.sin(angles)])])
     below = v[:, 2].min() - BASE_RAY_START
     own = Raycaster([part.copy().apply_transform(pose) for part in (o.collision or (o.mesh,))])
-    up = np.column_stack([xy, np.full(len(xy), below), np.tile([0.0, 0.0, 1.0], (len(xy), 1))])
-    underside = below + own.first_hit(up).astype(float)
-    ok = np.isfinite(underside)
-    support = np.zeros(len(xy))  # the floor
-    if others:
-        down = np.column_stack([xy, underside, np.tile([0.0, 0.0, -1.0], (len(xy), 1))])
-        down[~ok, 2] = below
-        hit = Raycaster(others).first_hit(down).astype(float)
-        support = np.maximum(support, np.where(np.isfinite(hit), down[:, 2] - hit, 0.0))
-    gap = underside - support
+    under = Raycaster(others) if others else None
     has_depth = scene.depth is not None and np.shape(scene.depth) == (scene.camera.height, scene.camera.width)
-    ok &= (gap >= 0) & (gap <= (MAX_EXTEND_SEEN if has_depth else MAX_EXTEND))
-    if not ok[0] or ok.sum() < 4:
-        return None
-    top = np.column_stack([xy[ok], underside[ok] + BASE_OVERLAP])
-    bottom = np.column_stack([xy[ok], support[ok]])
-    try:
-        part = trimesh.convex.convex_hull(np.vstack([top, bottom]))
-    except Exception:  # noqa: BLE001 - qhull: degenerate points
-        return None
-    if not part.is_volume or part.volume <= 0:
-        return None
-    if has_depth and _shows(part, scene) > SEEN_SHARE:
-        return None
-    if others:
-        # Chords between points on a convex support's top pass inside it: such a base would
-        # start inside its support (and pop), so it is no repair.
-        probe = np.vstack([part.vertices, trimesh.sample.sample_surface_even(part, BASE_PROBES, seed=0)[0]])
-        if -Raycaster(others).signed_distance(probe).min() > PENETRATION_CAUSE:
-            return None
-    part.apply_transform(np.linalg.inv(pose))
-    extended = replace(o, collision=(*o.collision, part))
-    return extended, (f"extended its hidden base down to its support, a disc of {radius * 2000:.0f} mm "
-                      f"under its centre of mass (gap up to {gap[ok].max() * 1000:.1f} mm)")
+    width = float(np.ptp(v[:, :2], axis=0).min())
+    for share in BASE_RADIUS_SHARES:  # the widest base that stays hidden and clear of the support
+        radius = min(inside, share * width)
+        angles = np.linspace(0.0, 2.0 * np.pi, BASE_DISC_POINTS, endpoint=False)
+        xy = np.vstack([com[:2], com[:2] + radius * np.column_stack([np.cos(angles), np.sin(angles)])])
+        up = np.column_stack([xy, np.full(len(xy), below), np.tile([0.0, 0.0, 1.0], (len(xy), 1))])
+        underside = below + own.first_hit(up).astype(float)
+        ok = np.isfinite(underside)
+        support = np.zeros(len(xy))  # the floor
+        if under is not None:
+            down = np.column_stack([xy, underside, np.tile([0.0, 0.0, -1.0], (len(xy), 1))])
+            down[~ok, 2] = below
+            hit = under.first_hit(down).astype(float)
+            support = np.maximum(support, np.where(np.isfinite(hit), down[:, 2] - hit, 0.0))
+        gap = underside - support
+        ok &= (gap >= 0) & (gap <= (MAX_EXTEND_SEEN if has_depth else MAX_EXTEND))
+        if not ok[0] or ok.sum() < 4:
+            continue
+        top = np.column_stack([xy[ok], underside[ok] + BASE_OVERLAP])
+        bottom = np.column_stack([xy[ok], support[ok]])
+        try:
+            part = trimesh.convex.convex_hull(np.vstack([top, bottom]))
+        except Exception:  # noqa: BLE001 - qhull: degenerate points
+            continue
+        if not part.is_volume or part.volume <= 0:
+            continue
+        if has_depth and _shows(part, scene) > SEEN_SHARE:
+            continue
+        if under is not None:
+            # Chords between points on a convex support's top pass inside it: such a base
+            # would start inside its support (and pop), so it is no repair.
+            probe = np.vstack([part.vertices, trimesh.sample.sample_surface_even(part, BASE_PROBES, seed=0)[0]])
+            if -under.signed_distance(probe).min() > PENETRATION_CAUSE:
+                continue
+        part.apply_transform(np.linalg.inv(pose))
+        extended = replace(o, collision=(*o.collision, part))
+        return extended, (f"extended its hidden base down to its support, a disc of {radius * 2000:.0f} mm "
+                          f"under its centre of mass (gap up to {gap[ok].max() * 1000:.1f} mm)")
+    return None
 
 
 def _reseat(o: SceneObject, start: np.ndarray, settled: np.ndarray) -> np.ndarray:
@@ -524,13 +529,14 @@ def _repair_round(
             if repair == "reseat":
                 detail = "settled orientation, centre of mass back where the photo put it"
         if repair == "settled":
-            moved = _visible_moved(o, before, settled, camera)
-            if moved > SETTLED_MAX_MOVE:
-                state.refused.append({"round": round_, "object": d.name, "cause": d.cause,
-                                      "detail": f"{d.detail}; {detail or 'no smaller repair held'}",
-                                      "settled_visible_moved_mm": round(moved * 1000, 1)})
-                continue
             after = settled
+        moved = _visible_moved(o, before, after, camera)
+        if moved > SETTLED_MAX_MOVE:
+            state.refused.append({"round": round_, "object": d.name, "cause": d.cause, "repair": repair,
+                                  "detail": f"{d.detail}; {detail or 'no smaller repair held'}",
+                                  "visible_moved_mm": round(moved * 1000, 1)})
+            continue
+        if repair == "settled":
             detail = detail or f"accepted its settled pose in {d.engine}"
             for other in knocked_by.get(d.name, []):
                 if other in done:
@@ -659,8 +665,9 @@ def settle_loop(
     scene = replace(state.scene, correction={**state.scene.correction, "settle_loop": record})
     if still:
         why = {"budget": "the time budget ran out", "no repair": "no repair left"}.get(status, "the rounds ran out")
-        far = dict.fromkeys(f"{r['object']} ({r['settled_visible_moved_mm']:.0f} mm away)" for r in state.refused)
-        refused = f"; not moved to a settled pose: {', '.join(far)}" if far else ""
+        far = dict.fromkeys(f"{r['object']} ({r['repair']} {r['visible_moved_mm']:.0f} mm away)"
+                            for r in state.refused)
+        refused = f"; not moved that far from the photo: {', '.join(far)}" if far else ""
         scene = scene.with_warning(
             f"settle loop: {', '.join(still)} still move(s) after {checks_run} check(s) ({why}{refused})"
         )
