@@ -789,6 +789,7 @@ def correct_cmd(
     from cast_sim.scene import load
 
     _setup_logging(verbose)
+    loop = SettleLoopOptions(rounds=settle_rounds)  # checked before any work
     _scene_dir(scene_dir)
     if relations is not None and not relations.is_file():
         raise InputError(relations, "relations file not found")
@@ -811,10 +812,9 @@ def correct_cmd(
         result = export(replace(scene, validation={}), staging.path, formats=formats,
                         options=ExportOptions(preview=False))
         scene = result.scene
-        if settle_rounds:
+        if loop.rounds:
             from cast_sim.validate.repair import settle_loop
 
-            loop = SettleLoopOptions(rounds=settle_rounds)
             scene, _ = settle_loop(staging.path, scene, formats, ExportOptions(), loop, progress=progress)
         result = add_preview(scene, staging.path, formats, progress=progress)
     _summary(result.scene, scene_dir)

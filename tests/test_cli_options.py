@@ -63,6 +63,14 @@ def test_learned_backend_flags_are_refused_by_their_options(tmp_path: Path) -> N
     assert not (tmp_path / "o").exists()
 
 
+def test_correct_refuses_a_bad_settle_rounds_before_any_work(tmp_path: Path) -> None:
+    folder = tmp_path / "scene"
+    folder.mkdir()
+    r = run("correct", folder, "--settle-rounds", "-1", cwd=tmp_path)
+    assert one_error(r) == "--settle-rounds -1: expected an integer >= 0 (0 = no settle loop)"
+    assert list(folder.iterdir()) == []
+
+
 def test_friction_zero_passes_the_options(tmp_path: Path) -> None:
     """A frictionless contact is valid: the run gets as far as reading the (missing) photo."""
     r = run("export", tmp_path / "missing.png", "--friction", "0", "--out", tmp_path / "o",

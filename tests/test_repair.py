@@ -277,7 +277,7 @@ def test_the_loop_never_ends_worse_than_its_best_check(tmp_path: Path, monkeypat
     out = tmp_path / "worse"
     scene = export_scene(out, [sloped_sphere()])
 
-    def lift_everything(state, reports, overlaps, round_):  # a repair that makes it all fall
+    def lift_everything(state, reports, overlaps, round_, moving):  # a repair that makes it all fall
         state.scene = state.scene.with_objects([
             replace(o, world_from_object=o.world_from_object + np.pad([[0.0], [0.0], [0.2]], ((0, 1), (3, 0))))
             for o in state.scene.objects])

@@ -303,12 +303,13 @@ def movers(scene: Scene, reports: dict[str, EngineReport], overlaps: _Overlaps |
 
 
 def diagnose(
-    scene: Scene, reports: dict[str, EngineReport], overlaps: _Overlaps | None
+    scene: Scene, reports: dict[str, EngineReport], overlaps: _Overlaps | None,
+    names: list[str] | None = None,
 ) -> list[Diagnosis]:
-    """Why each of the :func:`movers` moves (see :data:`CAUSES`)."""
+    """Why each of the :func:`movers` (``names`` when already found) moves (see :data:`CAUSES`)."""
     poses = {o.name: o.world_from_object for o in scene.objects}
     by_name = {o.name: o for o in scene.objects}
-    names = movers(scene, reports, overlaps)
+    names = movers(scene, reports, overlaps) if names is None else names
     own: dict[str, Diagnosis] = {}
     rest: list[str] = []
     for name in names:
@@ -473,14 +474,15 @@ def _check(scene_dir: Path, scene: Scene, engines: Sequence[str], options: Valid
 
 
 def _repair_round(
-    state: _State, reports: dict[str, EngineReport], overlaps: _Overlaps | None, round_: int
+    state: _State, reports: dict[str, EngineReport], overlaps: _Overlaps | None, round_: int,
+    moving: list[str],
 ) -> bool:
-    """Diagnose and repair the movers of one check; True when something changed."""
+    """Diagnose and repair ``moving`` (the check's :func:`movers`); True when something changed."""
     scene = state.scene
     poses = {o.name: o.world_from_object for o in scene.objects}
     camera = scene.camera.world_from_camera[:3, 3]
     objects = {o.name: o for o in scene.objects}
-    diagnoses = diagnose(scene, reports, overlaps)
+    diagnoses = diagnose(scene, reports, overlaps, moving)
     knocked_by: dict[str, list[str]] = {}
     for d in diagnoses:
         if d.cause == "knocked" and d.partner is not None:
@@ -550,7 +552,7 @@ def _repair_round(
         done.add(d.name)
         log.info("settle loop round %d: %s %s -> %s (%s)", round_, d.name, d.cause, repair, detail)
         state.repairs.append(_record(round_, o, d.cause, repair, d.engine,
-                                     f"{d.detail}; {detail}", before, after, camera))
+                                     f"{d.detail}; {detail}", before, after, camera, moved))
         changed = True
     state.scene = scene.with_objects(
         [replace(objects[o.name], world_from_object=poses[o.name]) for o in scene.objects]
@@ -559,12 +561,14 @@ def _repair_round(
 
 
 def _record(round_: int, o: SceneObject, cause: str, repair: str, engine: str, detail: str,
-            before: np.ndarray, after: np.ndarray, camera: np.ndarray) -> Repair:
+            before: np.ndarray, after: np.ndarray, camera: np.ndarray,
+            moved: float | None = None) -> Repair:
+    """The record of one repair; ``moved`` (m) when the visible move is measured already."""
     return Repair(
         round=round_, name=o.name, cause=cause, repair=repair, engine=engine, detail=detail,
         translation_mm=float(np.linalg.norm(after[:3, 3] - before[:3, 3]) * 1000),
         rotation_deg=rotation_angle_deg(before[:3, :3], after[:3, :3]),
-        visible_moved_mm=_visible_moved(o, before, after, camera) * 1000,
+        visible_moved_mm=(_visible_moved(o, before, after, camera) if moved is None else moved) * 1000,
         before_world_from_object=before.copy(), after_world_from_object=after.copy(),
     )
 
@@ -634,7 +638,7 @@ def settle_loop(
         if time.perf_counter() - t0 > options.budget_s:
             status = "budget"
             break
-        if not _repair_round(state, reports, overlaps, round_):
+        if not _repair_round(state, reports, overlaps, round_, moving):
             status = "no repair"
             break
         if state.shapes_changed:
