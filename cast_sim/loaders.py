@@ -27,10 +27,6 @@ if TYPE_CHECKING:
 FLOOR_KEY = "support_plane"
 """Key of the ground plane's body id in :func:`load_pybullet`'s result (no object can be
 named so)."""
-FLOOR_FRICTION = 1.0
-"""Lateral friction of the ground plane. PyBullet multiplies the frictions of the two
-bodies in contact: on a floor of 1 each object slides with its own (the scene's)
-coefficient, as in the validation."""
 RESTITUTION = 0.0
 """Restitution of the plane and of every object: settled scenes do not bounce."""
 URDF_DIR = "urdf"
@@ -61,8 +57,9 @@ def load_pybullet(scene_dir: str | Path, client: Any) -> dict[str, int]:
     Each ``urdf/<name>.urdf`` is loaded with ``URDF_USE_INERTIA_FROM_FILE`` (the exported
     mass and inertia, not PyBullet's estimate from the hulls) with its link frame (the
     object frame) at the object's ``world_from_object``; its friction is the object's and
-    its restitution 0. The ground plane is a static ``GEOM_PLANE`` at z = 0 (no
-    pybullet_data needed) of lateral friction :data:`FLOOR_FRICTION`. Gravity is the
+    its restitution 0. The ground is ``pybullet_data``'s ``plane.urdf`` (top at z = 0, fixed,
+    lateral friction 1: each object slides with its own coefficient), the validation's own
+    (:func:`cast_sim.validate.pybullet_settle.load_floor`). Gravity is the
     scene's; the time step is left as the client has it (PyBullet's default 1/240 s is
     what the validation uses).
 
@@ -82,7 +79,7 @@ def load_pybullet(scene_dir: str | Path, client: Any) -> dict[str, int]:
         InputError: ``client`` is not a connected PyBullet client.
     """
     from cast_sim.scene import load
-    from cast_sim.validate.pybullet_settle import import_pybullet
+    from cast_sim.validate.pybullet_settle import import_pybullet, load_floor
 
     scene_dir = Path(scene_dir)
     scene = load(scene_dir)
@@ -100,13 +97,8 @@ def load_pybullet(scene_dir: str | Path, client: Any) -> dict[str, int]:
     loaded: list[int] = []
     bodies: dict[str, int] = {}
     try:
-        shape = pybullet.createCollisionShape(pybullet.GEOM_PLANE, physicsClientId=cid)
-        plane = pybullet.createMultiBody(0.0, shape, physicsClientId=cid)
+        plane = load_floor(pybullet, cid)
         loaded.append(plane)
-        pybullet.changeDynamics(
-            plane, -1, lateralFriction=FLOOR_FRICTION, restitution=RESTITUTION,
-            physicsClientId=cid,
-        )
         for o, urdf in zip(scene.objects, urdfs):
             t = o.world_from_object
             try:
@@ -143,7 +135,7 @@ def world_from_object(body: int, client: Any) -> np.ndarray:
     import numpy as np
     from scipy.spatial.transform import Rotation
 
-    from cast_sim.validate.pybullet_settle import import_pybullet
+    from cast_sim.validate.pybullet_settle import import_pybullet, load_floor
 
     pybullet = import_pybullet()
     cid = _client_id(client)

@@ -35,9 +35,14 @@ FLOOR = "floor"
 """Name the reports give to the ground plane (and to any body that is not an object)."""
 TIMESTEP = 1.0 / 240.0
 """PyBullet's default step, s."""
+FLOOR_URDF = "plane.urdf"
+"""The ground PyBullet users load (``pybullet_data``'s: a 200 m box whose top is z = 0, with
+lateral friction 1): its box-against-hull contacts are what their simulations see, and they
+differ from an infinite ``GEOM_PLANE``'s enough to tip a body that rests on one and not the
+other."""
 FLOOR_FRICTION = 1.0
 """PyBullet multiplies the two frictions of a contact: a floor of 1 makes the object's own
-friction coefficient the one that acts against the floor."""
+friction coefficient the one that acts against the floor (``plane.urdf``'s own value too)."""
 
 
 def _rigid(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
@@ -45,6 +50,20 @@ def _rigid(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     m[:3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
     m[:3, 3] = position
     return m
+
+
+def load_floor(pybullet: Any, cid: int) -> int:
+    """The static ground (:data:`FLOOR_URDF`, top at z = 0) of friction
+    :data:`FLOOR_FRICTION` and restitution 0; its body id."""
+    import pybullet_data
+
+    plane = pybullet.loadURDF(
+        str(Path(pybullet_data.getDataPath()) / FLOOR_URDF), useFixedBase=True, physicsClientId=cid
+    )
+    pybullet.changeDynamics(
+        plane, -1, lateralFriction=FLOOR_FRICTION, restitution=0.0, physicsClientId=cid
+    )
+    return plane
 
 
 def import_pybullet():
@@ -118,15 +137,11 @@ def _urdf_paths(scene_dir: Path, scene: Scene) -> list[Path]:
 def _load_world(
     pybullet: Any, cid: int, scene: Scene, urdfs: list[Path], poses: dict[str, np.ndarray]
 ) -> _World:
-    """The ground plane and every object's URDF at its pose in ``poses``, under the scene's
-    gravity."""
+    """The ground users load (:data:`FLOOR_URDF`) and every object's URDF at its pose in
+    ``poses``, under the scene's gravity."""
     pybullet.setGravity(*scene.gravity, physicsClientId=cid)
     pybullet.setTimeStep(TIMESTEP, physicsClientId=cid)
-    plane_shape = pybullet.createCollisionShape(pybullet.GEOM_PLANE, physicsClientId=cid)
-    plane = pybullet.createMultiBody(0.0, plane_shape, physicsClientId=cid)
-    pybullet.changeDynamics(
-        plane, -1, lateralFriction=FLOOR_FRICTION, restitution=0.0, physicsClientId=cid
-    )
+    plane = load_floor(pybullet, cid)
     bodies: list[int] = []
     link_from_com: list[np.ndarray] = []
     for o, urdf in zip(scene.objects, urdfs):
