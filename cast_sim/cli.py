@@ -160,6 +160,7 @@ def command(name: str | None = None):
 
 FLAG_OF_FIELD = {
     ("CoacdOptions", "threshold"): "--coacd-threshold",
+    ("CoacdOptions", "tolerance_mm"): "--collision-tolerance",
     ("ValidateOptions", "rotation_tol_deg"): "--rotation-tol",
     ("BatchOptions", "formats"): "--format",
     ("CorrectOptions", "relations_file"): "--relations",
@@ -432,6 +433,8 @@ FormatOpt = Annotated[str, _opt("--format", panel=EXPORT, help="mjcf, urdf, usd,
 JobsOpt = Annotated[int, _opt("--jobs", "-j", panel=EXPORT, help="CoACD worker processes (0 = all cores).")]
 ThresholdOpt = Annotated[float, _opt("--coacd-threshold", panel=EXPORT, help="CoACD concavity threshold.")]
 MaxHullsOpt = Annotated[int, _opt("--max-hulls", panel=EXPORT, help="At most this many convex parts per object.")]
+ToleranceOpt = Annotated[float, _opt("--collision-tolerance", panel=EXPORT, help="How far (mm) a collision part may stand outside the visual mesh; round bodies get the fewest parts within it, and every object's fit is reported.")]
+MaxHullVertsOpt = Annotated[int, _opt("--max-hull-vertices", panel=EXPORT, help="At most this many vertices per convex part (PhysX: 64).")]
 DensityOpt = Annotated[float | None, _opt("--density", panel=EXPORT, help="Density for every object, kg/m^3 (default: by label, else 500).")]
 FrictionOpt = Annotated[float, _opt("--friction", panel=EXPORT, help="Sliding friction coefficient.")]
 NoValidateOpt = Annotated[bool, _opt("--no-validate", panel=VALIDATION, flag=True, help="Skip settling in the simulators.")]
@@ -541,6 +544,8 @@ class ExportArgs:
     format: FormatOpt = "all"
     coacd_threshold: ThresholdOpt = 0.05
     max_hulls: MaxHullsOpt = 64
+    collision_tolerance: ToleranceOpt = 2.0
+    max_hull_vertices: MaxHullVertsOpt = 64
     density: DensityOpt = None
     friction: FrictionOpt = 0.8
 
@@ -660,7 +665,8 @@ def _pipeline_options(
     formats = _formats(export.format)
     export_options = ExportOptions(
         coacd=CoacdOptions(threshold=export.coacd_threshold, max_hulls=export.max_hulls,
-                           seed=recon.seed),
+                           tolerance_mm=export.collision_tolerance,
+                           max_hull_vertices=export.max_hull_vertices, seed=recon.seed),
         jobs=jobs, density=export.density, friction=export.friction,
     )
     validate = _validate_options(settle, formats, export.format, rerun, rerun_collision)
@@ -872,6 +878,8 @@ def decompose(
     jobs: JobsOpt = 0,
     coacd_threshold: ThresholdOpt = 0.05,
     max_hulls: Annotated[int, _opt("--max-hulls", panel=EXPORT, help="At most this many convex parts per mesh.")] = 64,
+    collision_tolerance: ToleranceOpt = 2.0,
+    max_hull_vertices: MaxHullVertsOpt = 64,
     seed: SeedOpt = 0,
     density: Annotated[float, _opt("--density", panel=EXPORT, help="Density of every body, kg/m^3.")] = 500.0,
     mass: Annotated[float | None, _opt("--mass", panel=EXPORT, help="Mass of every body, kg (overrides --density).")] = None,
@@ -887,7 +895,9 @@ def decompose(
     _setup_logging(verbose)
     written = decompose_files(
         meshes, out,
-        ExportOptions(coacd=CoacdOptions(threshold=coacd_threshold, max_hulls=max_hulls, seed=seed),
+        ExportOptions(coacd=CoacdOptions(threshold=coacd_threshold, max_hulls=max_hulls,
+                                         tolerance_mm=collision_tolerance,
+                                         max_hull_vertices=max_hull_vertices, seed=seed),
                       jobs=jobs, friction=friction),
         progress=StageProgress(), overwrite=overwrite, masses=MassSpec(density=density, mass=mass),
     )

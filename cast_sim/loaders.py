@@ -135,7 +135,7 @@ def world_from_object(body: int, client: Any) -> np.ndarray:
     import numpy as np
     from scipy.spatial.transform import Rotation
 
-    from cast_sim.validate.pybullet_settle import import_pybullet, load_floor
+    from cast_sim.validate.pybullet_settle import import_pybullet
 
     pybullet = import_pybullet()
     cid = _client_id(client)

@@ -483,7 +483,7 @@ _OBJECT_KEYS = {
     "name", "label", "mask_id", "mesh", "collision", "urdf", "world_from_object",
     "initial_world_from_object", "mass", "density", "friction", "completion",
     "visible_points", "color", "center_of_mass", "inertia", "collision_method",
-    "texture",
+    "collision_fit", "texture",
 }  # fmt: skip
 
 
@@ -500,7 +500,12 @@ class SceneObject:
         initial_world_from_object: The pose before correction.
         collision: Convex parts in the object frame (filled by export).
         collision_method: ``coacd``, ``convex`` (already convex, CoACD skipped),
+            ``profile`` (built from its profile about a vertical axis, CoACD skipped),
             ``hull-fallback`` (CoACD failed) or empty before export.
+        collision_fit: How closely the decomposition follows the mesh (filled by export;
+            emptied when the mesh changes): ``tolerance_mm``, ``worst_excess_mm`` (the farthest a part stands outside the
+            mesh), ``excess_share`` (of the parts' area beyond the tolerance) and
+            ``coverage`` (of the mesh's surface within the tolerance of a part).
         mass: Mass in kg (None until export computes it).
         density: Density in kg/m^3.
         friction: Sliding friction coefficient.
@@ -521,6 +526,7 @@ class SceneObject:
     initial_world_from_object: np.ndarray
     collision: tuple[trimesh.Trimesh, ...] = ()
     collision_method: str = ""
+    collision_fit: dict[str, float] = field(default_factory=dict)
     mass: float | None = None
     density: float = 500.0
     friction: float = 0.8
@@ -638,6 +644,7 @@ def _object_to_json(o: SceneObject) -> dict[str, Any]:
         "mesh": o.mesh_path(),
         "collision": o.collision_paths(),
         "collision_method": o.collision_method,
+        "collision_fit": dict(o.collision_fit),
         "urdf": f"urdf/{o.name}.urdf",
         "world_from_object": o.world_from_object.tolist(),
         "initial_world_from_object": o.initial_world_from_object.tolist(),
@@ -948,6 +955,9 @@ def _object_from_json(od: Any, where: str, root: Path) -> SceneObject:
         _field_number(c, f"{color_path}[{k}]", low=0.0, high=1.0)
     completion = _field_str(*_get(od, "completion", where, ""))
     collision_method = _field_str(*_get(od, "collision_method", where, ""))
+    fit_value, fit_path = _get(od, "collision_fit", where, {})
+    collision_fit = {str(k): _field_number(v, f"{fit_path}.{k}")
+                     for k, v in _field_dict(fit_value, fit_path).items()}
     visible_points = _field_int(*_get(od, "visible_points", where, 0), 0, MAX_COUNT)
 
     mesh_value, mesh_path = _get(od, "mesh", where)
@@ -977,6 +987,7 @@ def _object_from_json(od: Any, where: str, root: Path) -> SceneObject:
             initial_world_from_object=initial,
             collision=collision,
             collision_method=collision_method,
+            collision_fit=collision_fit,
             mass=mass,
             density=density,
             friction=friction,

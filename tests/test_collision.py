@@ -35,6 +35,17 @@ def _l_shape() -> trimesh.Trimesh:
     return a.union(b, engine="manifold")
 
 
+def _arch() -> trimesh.Trimesh:
+    """Two posts under a lintel: a hollow no ray from a vertical axis reads as one interval,
+    so its parts are CoACD's (no profile)."""
+    posts = [trimesh.creation.box((0.02, 0.03, 0.06)) for _ in range(2)]
+    posts[0].apply_translation((-0.04, 0.0, 0.03))
+    posts[1].apply_translation((0.04, 0.0, 0.03))
+    top = trimesh.creation.box((0.10, 0.03, 0.02))
+    top.apply_translation((0.0, 0.0, 0.07))
+    return posts[0].union([posts[1], top], engine="manifold")
+
+
 def _scene(mesh: trimesh.Trimesh, name: str = "thing_0", label: str = "object") -> Scene:
     cam = Camera(64, 48, 50.0, 50.0, 32.0, 24.0, synth.orbit_camera(30, 180, 0.5))
     pose = np.eye(4)
@@ -151,7 +162,7 @@ def test_cache_hit_skips_coacd(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
         return real(*args, **kwargs)
 
     monkeypatch.setattr(collision, "_run_one", counting)
-    mesh = _l_shape()
+    mesh = _arch()
     (first,) = decompose_meshes([mesh], FAST, cache_dir=tmp_path)
     assert len(calls) == 1 and not first.cached and first.method == "coacd"
     assert len(list((tmp_path / "coacd").glob("*.npz"))) == 1
@@ -187,7 +198,7 @@ def test_timeout_falls_back_to_hull(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     hang = tmp_path / "hang.py"
     hang.write_text("import time\ntime.sleep(30)\n")
     monkeypatch.setattr(collision, "_WORKER", hang)
-    out = compute_collision(_scene(_l_shape()), options)
+    out = compute_collision(_scene(_arch()), options)
     obj = out.objects[0]
     assert obj.collision_method == "hull-fallback"
     assert any("timeout" in w for w in out.warnings)
@@ -255,9 +266,9 @@ def test_on_wait_is_called_only_when_coacd_runs(tmp_path: Path) -> None:
     box = trimesh.creation.box((0.1, 0.2, 0.05))
     decompose_meshes([box], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
     assert calls == []  # convex: no worker to wait for
-    decompose_meshes([_l_shape()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
+    decompose_meshes([_arch()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
     assert calls == [1]
-    decompose_meshes([_l_shape()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
+    decompose_meshes([_arch()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
     assert calls == [1]  # a cache hit waits for nothing either
 
 

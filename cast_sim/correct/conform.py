@@ -126,7 +126,7 @@ def conform_underside(obj: SceneObject, world_from_object: np.ndarray, distance:
     parts = _reshaped_parts(obj.collision, local[1:], moving[1:])
     if obj.collision and not parts:
         return None
-    return replace(obj, mesh=mesh, collision=tuple(parts)), signed
+    return replace(obj, mesh=mesh, collision=tuple(parts), collision_fit={}), signed
 
 
 def _low_distances(worlds: list[np.ndarray], distance: Distance, up: np.ndarray, max_shift: float) -> list[np.ndarray]:

@@ -22,7 +22,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,15 +31,16 @@ import trimesh
 
 from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import ExportError
+from cast_sim.export.construct import profile_parts
 from cast_sim.export.options import CoacdOptions, ExportOptions
-from cast_sim.export.refine import MIN_PART_VOLUME, SurfaceQuery, refine_parts
+from cast_sim.export.refine import MIN_PART_VOLUME, PartFit, SurfaceQuery, part_fit, refine_parts
 from cast_sim.progress import Progress, report_count
 from cast_sim.scene import Scene
 
 log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- constants
-_CACHE_VERSION = "coacd-v6"
+_CACHE_VERSION = "coacd-v7"
 """Part of every cache key: bumped whenever the parts computed for the same mesh change."""
 DECOMPOSE_STEP = "convex decomposition"
 """The step name :func:`decompose_meshes` counts objects under (see :mod:`cast_sim.progress`)."""
@@ -56,6 +57,12 @@ FLAT_SEEDS = 8
 """Outline vertices of each flat side that the vertex cap keeps first."""
 LEVEL_TOL = 3e-4
 """Vertices within this distance (m) of an object's lowest (highest) height form its base (top)."""
+BUILT_EXCESS_SHARE = 0.02
+"""Parts built from a profile are kept when at most this share of their area stands more than
+the tolerance outside the mesh..."""
+BUILT_COVERAGE = 0.98
+"""...and they cover at least this share of its surface to the tolerance (a mug's handle is
+off its body's profile: its mug is left to CoACD)."""
 
 
 
@@ -65,10 +72,12 @@ class Decomposition:
 
     Attributes:
         parts: Convex parts in the mesh's frame.
-        method: ``coacd``, ``convex`` (nearly convex, CoACD skipped) or ``hull-fallback``.
+        method: ``coacd``, ``convex`` (nearly convex, CoACD skipped), ``profile`` (built
+            from the object's profile about a vertical axis, CoACD skipped) or ``hull-fallback``.
         cached: True when the parts came from the cache (CoACD did not run).
         seconds: Wall time spent on this mesh (0 for a cache hit).
         warning: Why CoACD was abandoned, for ``hull-fallback``.
+        fit: How closely the parts follow the mesh, to the options' tolerance.
     """
 
     parts: tuple[trimesh.Trimesh, ...]
@@ -76,6 +85,16 @@ class Decomposition:
     cached: bool = False
     seconds: float = 0.0
     warning: str | None = None
+    fit: PartFit | None = None
+
+    def fit_record(self, tolerance: float) -> dict[str, float]:
+        """What ``scene.json`` ``collision_fit`` says of these parts (empty without a fit)."""
+        if self.fit is None:
+            return {}
+        return {"tolerance_mm": round(tolerance * 1000, 3),
+                "worst_excess_mm": round(self.fit.worst_excess * 1000, 3),
+                "excess_share": round(self.fit.excess_share, 4),
+                "coverage": round(self.fit.coverage, 4)}
 
 
 def geometry_only(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -413,15 +432,18 @@ def _cache_read(path: Path) -> Decomposition | None:
             parts = tuple(
                 trimesh.Trimesh(z[f"v{k}"], z[f"f{k}"], process=False) for k in range(n)
             )
+            fit = PartFit(*(float(v) for v in z["fit"])) if "fit" in z else None
     except Exception as e:  # noqa: BLE001 - a corrupt entry is recomputed
         log.warning("ignoring unreadable CoACD cache entry %s (%s)", path, e)
         return None
-    return Decomposition(parts=parts, method=method, cached=True)
+    return Decomposition(parts=parts, method=method, cached=True, fit=fit)
 
 
 def _cache_write(path: Path, d: Decomposition) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, Any] = {"n": np.array(len(d.parts)), "method": np.array(d.method)}
+    if d.fit is not None:
+        arrays["fit"] = np.array([d.fit.worst_excess, d.fit.excess_share, d.fit.coverage])
     for k, p in enumerate(d.parts):
         arrays[f"v{k}"] = np.asarray(p.vertices, np.float64)
         arrays[f"f{k}"] = np.asarray(p.faces, np.int64)
@@ -554,8 +576,16 @@ class _Batch:
     use_cache: bool
     say: Progress
 
+    surfaces: dict[int, SurfaceQuery] = field(default_factory=dict)
+
     def cache_path(self, i: int) -> Path:
         return self.cache_root / f"{self.keys[i]}.npz"
+
+    def surface(self, i: int) -> SurfaceQuery:
+        """Mesh ``i``'s distance queries (built once, shared by its construction and fit)."""
+        if i not in self.surfaces:
+            self.surfaces[i] = SurfaceQuery(self.geoms[i], self.coacd.seed)
+        return self.surfaces[i]
 
 
 def _without_coacd(batch: _Batch, i: int) -> Decomposition | _Job:
@@ -577,13 +607,46 @@ def _without_coacd(batch: _Batch, i: int) -> Decomposition | _Job:
         )
     volume_ratio = g.volume / g.convex_hull.volume if g.is_volume else 0.0
     if volume_ratio > coacd.convex_volume_ratio:
-        d = Decomposition(parts=(hull,), method="convex", seconds=time.monotonic() - t0)
+        d = Decomposition(parts=(hull,), method="convex", seconds=time.monotonic() - t0,
+                          fit=_fit(batch, i, [hull]))
         if batch.use_cache:
             _cache_write(batch.cache_path(i), d)
         batch.say(f"{batch.names[i]}: nearly convex (volume ratio {volume_ratio:.3f}), 1 part")
         return d
+    if coacd.construct and (built := _built(batch, i)) is not None:
+        d = replace(built, seconds=time.monotonic() - t0)
+        if batch.use_cache:
+            _cache_write(batch.cache_path(i), d)
+        batch.say(f"{batch.names[i]}: {len(d.parts)} part(s) built from its profile")
+        return d
     small = simplified(g, coacd.decimate_faces)
     return _Job(i, small, _worker_params(small, coacd), volume_ratio)
+
+
+def _fit(batch: _Batch, i: int, parts: Sequence[trimesh.Trimesh]) -> PartFit | None:
+    """How closely ``parts`` follow mesh ``i`` (None when the mesh is not closed)."""
+    g = batch.geoms[i]
+    if not is_closed(g):
+        return None
+    return part_fit(list(parts), batch.surface(i), batch.coacd.tolerance, batch.coacd.seed)
+
+
+def _built(batch: _Batch, i: int) -> Decomposition | None:
+    """Mesh ``i``'s parts built from its profile (:func:`profile_parts`), when they keep to
+    the tolerance; None when it has no such profile or they miss it."""
+    g, coacd = batch.geoms[i], batch.coacd
+    if not is_closed(g):
+        return None
+    points = profile_parts(g, coacd.tolerance, coacd.max_hulls, coacd.max_hull_vertices,
+                           batch.surface(i), coacd.seed)
+    if points is None:
+        return None
+    parts = [h for p in points if (h := capped_hull(p, coacd.max_hull_vertices)) is not None]
+    fit = _fit(batch, i, parts)
+    if not parts or fit is None or fit.excess_share > BUILT_EXCESS_SHARE or fit.coverage < BUILT_COVERAGE:
+        log.debug("%s: profile parts missed the mesh (%s); CoACD instead", batch.names[i], fit)
+        return None
+    return Decomposition(parts=tuple(parts), method="profile", fit=fit)
 
 
 def _from_coacd(batch: _Batch, idx: int, status: str, payload: Any, seconds: float) -> Decomposition:
@@ -597,7 +660,8 @@ def _from_coacd(batch: _Batch, idx: int, status: str, payload: Any, seconds: flo
         if not parts:
             status, payload = "error", "CoACD returned no part with volume"
     if status == "ok":
-        d = Decomposition(parts=tuple(parts), method="coacd", seconds=seconds)
+        d = Decomposition(parts=tuple(parts), method="coacd", seconds=seconds,
+                          fit=_fit(batch, idx, parts))
         if batch.use_cache:
             _cache_write(batch.cache_path(idx), d)
         batch.say(f"{batch.names[idx]}: CoACD {len(parts)} part(s) in {seconds:.1f} s")
@@ -607,7 +671,8 @@ def _from_coacd(batch: _Batch, idx: int, status: str, payload: Any, seconds: flo
     msg = f"{batch.names[idx]}: CoACD {status} ({payload}); using the convex hull as collision"
     log.warning(msg)
     batch.say(msg)
-    return Decomposition(parts=(hull,), method="hull-fallback", seconds=seconds, warning=msg)
+    return Decomposition(parts=(hull,), method="hull-fallback", seconds=seconds, warning=msg,
+                         fit=_fit(batch, idx, [hull]))
 
 
 def _run_coacd(
@@ -718,7 +783,7 @@ def compute_collision(
     """
     todo = [o for o in scene.objects if not o.collision]
     if not todo:
-        return scene
+        return _fill_fits(scene, options.coacd)
     decs = decompose_meshes(
         [o.mesh for o in todo],
         options.coacd,
@@ -733,9 +798,24 @@ def compute_collision(
     objects = []
     for o in scene.objects:
         d = by_name.get(o.name)
-        objects.append(o if d is None else replace(o, collision=d.parts, collision_method=d.method))
-    out = scene.with_objects(objects)
+        objects.append(o if d is None else replace(o, collision=d.parts, collision_method=d.method,
+                                                   collision_fit=d.fit_record(options.coacd.tolerance)))
+    out = _fill_fits(scene.with_objects(objects), options.coacd)
     for d in decs:
         if d.warning:
             out = out.with_warning(d.warning)
     return out
+
+
+def _fill_fits(scene: Scene, coacd: CoacdOptions) -> Scene:
+    """Measure the fit of every object whose parts have none (reshaped since they were made:
+    the correction's conform moves a mesh and its parts together)."""
+    objects = []
+    for o in scene.objects:
+        g = geometry_only(o.mesh)
+        if o.collision and not o.collision_fit and is_closed(g):
+            fit = part_fit(list(o.collision), SurfaceQuery(g, coacd.seed), coacd.tolerance, coacd.seed)
+            o = replace(o, collision_fit=Decomposition(o.collision, o.collision_method, fit=fit)
+                        .fit_record(coacd.tolerance))
+        objects.append(o)
+    return scene.with_objects(objects)

@@ -37,6 +37,18 @@ class CoacdOptions:
     cap allows (0 = keep CoACD's parts as they are)."""
     max_hull_vertices: int = 64
     """At most this many vertices per convex part (PhysX refuses hulls above 64 vertices)."""
+    tolerance_mm: float = 2.0
+    """Collision tolerance, mm: how far a part's surface may stand outside the visual mesh and
+    the mesh outside the parts. A body with a profile about a vertical axis (a solid of
+    revolution, a box, a body a little out of round) is built from that profile with the
+    fewest parts that keep to it (:mod:`cast_sim.export.construct`); every object's parts are
+    measured against it (``collision_fit`` in scene.json). The default is about the surface
+    relief a completion keeps after smoothing (a single hull of a completed cone already
+    stands 1.5-2.3 mm off it in places), so that the parts follow the shape and not its
+    dents."""
+    construct: bool = True
+    """Build the parts of a body from its profile about a vertical axis instead of searching
+    for them with CoACD (when the built parts keep to ``tolerance_mm``; else CoACD runs)."""
     preprocess_mode: str = "auto"
     """CoACD manifold preprocessing: ``on``, ``off`` (much faster, for meshes that are already
     manifold) or ``auto`` (``off`` when trimesh finds the mesh watertight, else ``on``)."""
@@ -77,6 +89,8 @@ class CoacdOptions:
         checks.number(c, "refine_tolerance", self.refine_tolerance, 0, note="metres, 0 = off")
         # MuJoCo crashes on maxhullvert=3, and a 3-D hull needs 4 points anyway.
         checks.integer(c, "max_hull_vertices", self.max_hull_vertices, 4)
+        checks.number(c, "tolerance_mm", self.tolerance_mm, 0, 50, lo_open=True, note="millimetres")
+        checks.boolean(c, "construct", self.construct)
         for name in ("preprocess_resolution", "resolution", "mcts_nodes", "mcts_iterations",
                      "mcts_max_depth"):
             checks.integer(c, name, getattr(self, name), 1)
@@ -89,6 +103,11 @@ class CoacdOptions:
         checks.integer(c, "seed", self.seed)
         checks.number(c, "timeout_s", self.timeout_s, 0, lo_open=True, note="seconds")
         checks.number(c, "convex_volume_ratio", self.convex_volume_ratio, 0, 1)
+
+    @property
+    def tolerance(self) -> float:
+        """:attr:`tolerance_mm` in metres."""
+        return self.tolerance_mm / 1000.0
 
     def key(self) -> dict[str, Any]:
         """The parameters that change the parts (what the cache key is built from)."""

@@ -1,0 +1,380 @@
+"""Convex parts by construction from a body's profile about a vertical axis: instant, and
+within a tolerance.
+
+A completion of revolution (a bowl, a plate, a cup, a bottle, a cone) is known up to its
+profile: at height z its solid is the radial interval ``[r_in, r_out]`` about a vertical axis
+(``r_in`` = 0 where the axis runs through it). Its convex parts are built from that profile,
+not searched for:
+
+1. **Axis**: the common centre of the circles that the outermost surface points of each
+   height layer lie on (points beyond the body, a handle's, are left out).
+2. **Profile**: rays from the axis outwards at every (angle, height) sample give ``r_in``
+   (0 when the axis is inside the solid) and ``r_out`` (where the ray leaves that solid). The
+   profile is their median over the angles; each angle keeps how far it departs from it.
+3. **Pieces of the profile**: the (r, z) section is cut, at its deepest pocket, by a
+   horizontal or a vertical line until every piece is convex to the tolerance (the deepest
+   pocket under its hull): a bowl's section into its floor and a few pieces of its wall.
+4. **Parts**: a piece that reaches the axis turns into one convex part (a bowl's floor, a
+   bottle's body); a piece off the axis (a wall) into the fewest angular sectors whose chord
+   across its inner side stays within the tolerance of it
+   (``r (1 - cos(pi / K)) sin(alpha) <= tolerance``, ``alpha`` the inner side's slope from
+   the horizontal: a vertical wall takes the whole chord, a plate's shallow rim a fraction),
+   more when the sectors measured against the mesh stand off farther. At every angle a
+   piece's points follow that angle's own radii, so a body a little out of round (or any
+   body whose solid is one radial interval per angle and height: a box, an L-shaped block)
+   is followed too.
+
+The caller measures the parts against the mesh (:func:`cast_sim.export.refine.part_fit`) and
+decomposes it by search instead when they miss it (a handle, a hollow under an arch, a
+free-form body).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import trimesh
+
+from cast_sim.geometry import Raycaster
+
+if TYPE_CHECKING:
+    from cast_sim.export.refine import SurfaceQuery
+
+# ----------------------------------------------------------------------------- constants
+AXIS_LAYERS = 24
+"""Height layers of the axis fit."""
+AXIS_SECTORS = 32
+"""Angular sectors per layer whose outermost surface point lies on the layer's circle."""
+AXIS_ROUNDS = 3
+"""Rounds of the axis fit (each re-picks the outermost points about the new centre)."""
+AXIS_BEYOND = 1.15
+"""Points farther than this times their layer's median outer radius are no wall (a handle)."""
+AXIS_SAMPLES = 6000
+"""Surface samples of the axis fit."""
+PROFILE_ANGLES = 64
+"""Angles at which the profile is read and revolved (an arc of 360/64 deg has its chord
+within 0.12 % of the radius of it)."""
+PROFILE_STEP_SHARE = 1.0 / 48.0
+"""Height step of the profile, as a share of the object's height..."""
+PROFILE_STEP_RANGE = (5e-4, 3e-3)
+"""...within these metres, and never coarser than the tolerance."""
+PROFILE_PERCENTILE = 50.0
+"""Per height the profile's outer radius is this percentile of the rays' (and its inner one
+the complementary percentile): the median splits a body's out-of-roundness between the
+parts' excess and the surface they leave uncovered."""
+EDGE_INSET = 1e-4
+"""Rays at the base and the top run this far (m) inside; their points are put back on the
+base and top planes, so that the parts stand exactly where the object does."""
+RAY_EXIT_STEP = 1e-5
+"""A ray re-cast from where it entered the solid starts this far (m) beyond the entry."""
+MIN_HIT_SHARE = 0.5
+"""A height at which fewer rays than this share meet the solid (above a rim that is not
+level, a rounded top) ends the profile."""
+MIN_ROWS = 3
+"""Fewer complete profile heights than this is no profile."""
+AXIS_TOUCH = 1e-6
+"""A profile piece reaching within this (m) of the axis revolves whole."""
+MIN_SECTORS = 3
+"""A wall is cut into at least this many sectors (fewer do not make a convex part each)."""
+MAX_SECTORS = 48
+"""More sectors than this per wall piece is no construction."""
+SECTOR_EXCESS_SHARE = 0.01
+"""A wall's sectors are multiplied while more than this share of their area stands more than
+the tolerance outside the mesh..."""
+SECTOR_GROWTH = 1.5
+"""...by this factor each time."""
+OUTLINE_SIMPLIFY = 0.25
+"""A profile piece's outline is simplified to this share of the tolerance before it is turned."""
+MIN_TURN_ANGLES = 16
+"""A piece that reaches the axis turns to at least this many angles (a chord within 2 % of
+the radius), whatever its outline's vertex count."""
+MAX_PIECES = 24
+"""More profile pieces than this (a profile too wavy for the tolerance) is no construction."""
+
+
+def _axis_center(mesh: trimesh.Trimesh, seed: int) -> np.ndarray | None:
+    """The (x, y) the mesh's outer wall turns about; None when no layer fits a circle."""
+    points, _ = trimesh.sample.sample_surface(mesh, AXIS_SAMPLES, seed=seed)
+    points = np.vstack([points, np.asarray(mesh.vertices, float)])
+    lo, hi = float(points[:, 2].min()), float(points[:, 2].max())
+    layer = np.minimum(((points[:, 2] - lo) / max(hi - lo, 1e-9) * AXIS_LAYERS).astype(np.int64),
+                       AXIS_LAYERS - 1)
+    center = np.median(points[:, :2], axis=0)
+    fitted = None
+    for _ in range(AXIS_ROUNDS):
+        rel = points[:, :2] - center
+        rad = np.hypot(rel[:, 0], rel[:, 1])
+        sector = ((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * AXIS_SECTORS).astype(np.int64)
+        cell = layer * AXIS_SECTORS + np.minimum(sector, AXIS_SECTORS - 1)
+        order = np.lexsort((rad, cell))
+        last = np.r_[cell[order][1:] != cell[order][:-1], True]
+        wall = order[last]  # the outermost point of each (layer, sector) cell
+        median = np.zeros(AXIS_LAYERS)
+        for k in np.unique(layer[wall]):
+            median[k] = np.median(rad[wall][layer[wall] == k])
+        wall = wall[rad[wall] <= AXIS_BEYOND * median[layer[wall]]]
+        layers, inverse = np.unique(layer[wall], return_inverse=True)
+        if len(wall) < 3 * len(layers) + 2:
+            break
+        # x^2 + y^2 = 2 c . (x, y) + k_layer: linear in the centre c and one constant per layer.
+        a = np.zeros((len(wall), 2 + len(layers)))
+        a[:, :2] = 2 * points[wall, :2]
+        a[np.arange(len(wall)), 2 + inverse] = 1.0
+        sol, *_ = np.linalg.lstsq(a, (points[wall, :2] ** 2).sum(1), rcond=None)
+        center = sol[:2]
+        fitted = center
+    return fitted
+
+
+def _rays(caster: Raycaster, center: np.ndarray, angles: np.ndarray,
+          heights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(r_in, r_out)``, each (angles, heights): the first solid interval along a horizontal
+    ray from the axis; NaN where the ray meets no solid."""
+    a, z = np.meshgrid(angles, heights, indexing="ij")
+    direction = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=-1).reshape(-1, 3)
+    origin = np.column_stack([np.broadcast_to(center, (direction.shape[0], 2)), z.ravel()])
+    inside = caster.occupancy(origin) > 0.5
+    first = caster.first_hit(np.hstack([origin, direction])).astype(float)
+    first[~np.isfinite(first)] = np.nan
+    # Where the axis is outside the solid the first hit is where the ray enters it: cast on.
+    entered = np.nan_to_num(first) + RAY_EXIT_STEP
+    exit_ = caster.first_hit(np.hstack([origin + direction * entered[:, None], direction])).astype(float)
+    r_in = np.where(inside, 0.0, first)
+    r_out = np.where(inside, first, entered + exit_)
+    r_out[~np.isfinite(r_out) | ~np.isfinite(r_in)] = np.nan
+    r_in[np.isnan(r_out)] = np.nan
+    return r_in.reshape(a.shape), r_out.reshape(a.shape)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A solid's profile about its vertical axis."""
+
+    center: np.ndarray
+    """(x, y) of the axis, m."""
+    z: np.ndarray
+    """Heights, m: the first the base, the last the top of the profile."""
+    r_in: np.ndarray
+    """Inner radius per height, m (0 where the axis is inside the solid)."""
+    r_out: np.ndarray
+    """Outer radius per height, m."""
+    angles: np.ndarray
+    """The angles the rays ran at, rad."""
+    dr_in: np.ndarray
+    """(angles, heights): how far each angle's inner radius lies beyond ``r_in``, m."""
+    dr_out: np.ndarray
+    """(angles, heights): how far each angle's outer radius lies beyond ``r_out``, m."""
+
+    def warp(self, k: np.ndarray, rz: np.ndarray) -> np.ndarray:
+        """The radii of the section's points ``rz`` at the angles of index ``k`` (one row per
+        angle): each moved by its angle's departure from the profile, the inner side's where it
+        lies on the inner side, the outer side's on the outer one, in proportion between."""
+        r, z = rz[:, 0], rz[:, 1]
+        r_in = np.interp(z, self.z, self.r_in)
+        r_out = np.interp(z, self.z, self.r_out)
+        share = np.clip((r - r_in) / np.maximum(r_out - r_in, 1e-9), 0.0, 1.0)
+        d_in = np.stack([np.interp(z, self.z, self.dr_in[i]) for i in k])
+        d_out = np.stack([np.interp(z, self.z, self.dr_out[i]) for i in k])
+        moved = r + (1.0 - share) * d_in + share * d_out
+        return np.where(r <= AXIS_TOUCH, 0.0, np.maximum(moved, 0.0))
+
+    def section(self):
+        """The (r, z) section as a shapely polygon: up the outside, down the inside."""
+        from shapely.geometry import Polygon
+
+        outer = np.column_stack([self.r_out, self.z])
+        inner = np.column_stack([self.r_in, self.z])[::-1]
+        return Polygon(np.vstack([outer, inner])).buffer(0)
+
+
+def read_profile(mesh: trimesh.Trimesh, tolerance: float, seed: int = 0) -> Profile | None:
+    """The mesh's axis and profile (module docstring, steps 1 and 2); None when it has no
+    axis or no profile over :data:`MIN_ROWS` heights."""
+    center = _axis_center(mesh, seed)
+    if center is None:
+        return None
+    lo, hi = mesh.bounds
+    height = float(hi[2] - lo[2])
+    step = min(float(np.clip(height * PROFILE_STEP_SHARE, *PROFILE_STEP_RANGE)),
+               max(tolerance, PROFILE_STEP_RANGE[0]))
+    z = np.linspace(lo[2], hi[2], max(2, int(np.ceil(height / step)) + 1))
+    cast = z.copy()
+    cast[0], cast[-1] = lo[2] + EDGE_INSET, hi[2] - EDGE_INSET
+    angles = np.linspace(0.0, 2 * np.pi, PROFILE_ANGLES, endpoint=False)
+    r_in, r_out = _rays(Raycaster([mesh]), center, angles, cast)
+    hit = np.isfinite(r_out).mean(axis=0) >= MIN_HIT_SHARE
+    if not hit.any():
+        return None
+    # The longest run of heights that nearly every ray meets (a base or a top that is not
+    # level has a few heights that only some rays meet below or above it).
+    edges = np.flatnonzero(np.diff(np.r_[0, hit.astype(int), 0]))
+    starts, ends = edges[::2], edges[1::2]
+    k = int(np.argmax(ends - starts))
+    rows = slice(int(starts[k]), int(ends[k]))
+    if ends[k] - starts[k] < MIN_ROWS:
+        return None
+    r_in, r_out = r_in[:, rows], r_out[:, rows]
+    for r in (r_in, r_out):  # the few rays of a height that missed: from the angles beside
+        for row in np.flatnonzero(np.isnan(r).any(axis=0)):
+            miss = np.isnan(r[:, row])
+            r[miss, row] = np.interp(angles[miss], angles[~miss], r[~miss, row], period=2 * np.pi)
+    outer = np.percentile(r_out, PROFILE_PERCENTILE, axis=0)
+    inner = np.percentile(r_in, 100.0 - PROFILE_PERCENTILE, axis=0)
+    if not (inner < outer).all():
+        return None
+    return Profile(center=np.asarray(center, float), z=z[rows], r_in=inner, r_out=outer,
+                   angles=angles, dr_in=r_in - inner, dr_out=r_out - outer)
+
+
+def _pocket(piece) -> tuple[float, np.ndarray]:
+    """The deepest pocket of a polygon under its hull: (depth m, the polygon vertex there)."""
+    import shapely
+
+    vertices = np.asarray(piece.exterior.coords)[:-1]
+    depth = shapely.distance(shapely.points(vertices), piece.convex_hull.exterior)
+    k = int(np.argmax(depth))
+    return float(depth[k]), vertices[k]
+
+
+def _split(piece, at: np.ndarray) -> list[list]:
+    """The ways of cutting ``piece`` by a horizontal or a vertical line through ``at``."""
+    from shapely.geometry import LineString
+    from shapely.ops import split
+
+    (r0, z0, r1, z1), pad = piece.bounds, 1.0
+    lines = [LineString([(r0 - pad, at[1]), (r1 + pad, at[1])]),
+             LineString([(at[0], z0 - pad), (at[0], z1 + pad)])]
+    ways = []
+    for line in lines:
+        parts = [g for g in split(piece, line).geoms if g.area > 0.0]
+        if len(parts) > 1:
+            ways.append(parts)
+    return ways
+
+
+def profile_pieces(section, tolerance: float) -> list | None:
+    """The section cut into pieces convex to ``tolerance`` (module docstring, step 3), each cut
+    the one of the two through the deepest pocket that leaves the shallower pockets; None when
+    that takes more than :data:`MAX_PIECES`."""
+    done: list = []
+    todo = [g for g in getattr(section, "geoms", [section]) if g.area > 0.0]
+    while todo:
+        piece = todo.pop()
+        depth, at = _pocket(piece)
+        if depth <= tolerance:
+            done.append(piece)
+        else:
+            ways = _split(piece, at)
+            if not ways:
+                return None
+            todo += min(ways, key=lambda parts: (max(_pocket(g)[0] for g in parts), len(parts)))
+        if len(done) + len(todo) > MAX_PIECES:
+            return None
+    return done
+
+
+def _revolve(profile: Profile, rz: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """The points of the (r, z) polygon ``rz`` turned to the profile's angles of index ``k``,
+    each following its angle's radii (:meth:`Profile.warp`)."""
+    r = profile.warp(k, rz)
+    a = profile.angles[k][:, None]
+    c = profile.center
+    return np.stack([c[0] + r * np.cos(a), c[1] + r * np.sin(a),
+                     np.broadcast_to(rz[:, 1], r.shape)], axis=-1).reshape(-1, 3)
+
+
+def _sectors(rz: np.ndarray, tolerance: float) -> int:
+    """The fewest sectors whose chord across the piece's inner side stays within ``tolerance``
+    of it: per edge facing the axis, a chord ``r (1 - cos(pi / K))`` inside lies ``|n_r|``
+    times that far from the edge (``n_r`` the radial part of its outward normal)."""
+    closed = np.vstack([rz, rz[:1]])
+    d = np.diff(closed, axis=0)
+    length = np.hypot(d[:, 0], d[:, 1])
+    ok = length > 0
+    # Counter-clockwise ring (shapely's orient): outward normal (dz, -dr) / length.
+    n_r = np.where(ok, d[:, 1] / np.where(ok, length, 1.0), 0.0)
+    facing = n_r < 0.0
+    if not facing.any():
+        return MIN_SECTORS
+    reach = float((np.maximum(closed[:-1, 0], closed[1:, 0])[facing] * -n_r[facing]).max())
+    if reach <= tolerance:
+        return MIN_SECTORS
+    return max(MIN_SECTORS, int(np.ceil(np.pi / np.arccos(1.0 - tolerance / reach))))
+
+
+def _beyond(parts: list[np.ndarray], surface: SurfaceQuery, tolerance: float, seed: int) -> float:
+    """Share of the hulls' area of ``parts`` more than ``tolerance`` outside ``surface``."""
+    from cast_sim.export.refine import part_fit
+
+    hulls = [trimesh.convex.convex_hull(p) for p in parts]
+    return part_fit(hulls, surface, tolerance, seed, coverage=False).excess_share
+
+
+def _spread(indices: np.ndarray, count: int) -> np.ndarray:
+    """At most ``count`` of ``indices``, the first and the last among them, evenly spread."""
+    if len(indices) <= count:
+        return indices
+    return indices[np.unique(np.round(np.linspace(0, len(indices) - 1, max(count, 2))).astype(int))]
+
+
+def profile_parts(mesh: trimesh.Trimesh, tolerance: float, max_parts: int, max_vertices: int,
+                  surface: SurfaceQuery | None = None, seed: int = 0) -> list[np.ndarray] | None:
+    """The convex parts of a body built from its profile about a vertical axis (module
+    docstring).
+
+    Args:
+        mesh: A closed mesh, upright (its axis along z, as a completion's object frame is).
+        tolerance: Largest distance (m) a part may stand outside the solid: each profile
+            piece's pocket and each sector's chord.
+        max_parts: More parts than this is no construction.
+        max_vertices: Points per part are kept near this (a piece's outline is simplified to
+            a quarter of the tolerance and turned to as many angles as that allows), so that
+            capping its hull to the engines' vertex limit has little left to do.
+        surface: ``mesh``'s :class:`SurfaceQuery`: with it, a wall's sectors are multiplied
+            while more than :data:`SECTOR_EXCESS_SHARE` of their area stands beyond the
+            tolerance.
+        seed: Seed of the surface samples.
+
+    Returns:
+        Each part's points (hulls to be taken), or None when the mesh has no axis or no
+        profile, or it needs more than ``max_parts`` parts.
+    """
+    from shapely.geometry.polygon import orient
+
+    profile = read_profile(mesh, tolerance, seed)
+    if profile is None:
+        return None
+    pieces = profile_pieces(profile.section(), tolerance)
+    if pieces is None:
+        return None
+    every = np.arange(len(profile.angles))
+    parts: list[np.ndarray] = []
+    for piece in pieces:
+        outline = piece.simplify(tolerance * OUTLINE_SIMPLIFY, preserve_topology=True)
+        rz = np.asarray(orient(outline, 1.0).exterior.coords)[:-1]
+        off_axis = max(1, int((rz[:, 0] > AXIS_TOUCH).sum()))
+        if rz[:, 0].min() <= AXIS_TOUCH:
+            turns = _spread(every, max(MIN_TURN_ANGLES, max_vertices // off_axis))
+            parts.append(_revolve(profile, rz, turns))
+            continue
+        sectors = _sectors(rz, tolerance)
+        while True:
+            if sectors > MAX_SECTORS:
+                return None
+            # Sector bounds on the rays' angles, as evenly as they fall.
+            bounds = np.round(np.linspace(0, len(every), sectors + 1)).astype(int)
+            ring = [_revolve(profile, rz, _spread(every[np.arange(a, b + 1) % len(every)],
+                                                  max(2, max_vertices // off_axis)))
+                    for a, b in itertools.pairwise(bounds)]
+            # The chord is measured, not only predicted: a wall that is not a clean cone (a
+            # curved or a dented one) stands off its chord farther than the formula says.
+            if surface is None or _beyond(ring, surface, tolerance, seed) <= SECTOR_EXCESS_SHARE:
+                break
+            sectors = int(np.ceil(sectors * SECTOR_GROWTH))
+        parts += ring
+        if len(parts) > max_parts:
+            return None
+    return parts if len(parts) <= max_parts else None

@@ -1,0 +1,149 @@
+"""Collision parts built from a body's profile: within the tolerance, few, and not CoACD's."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import synth
+import trimesh
+
+from cast_sim.checks import OptionError
+from cast_sim.export import CoacdOptions, ExportOptions, collision, decompose_meshes, export
+from cast_sim.export.construct import profile_parts, read_profile
+from cast_sim.export.refine import SurfaceQuery, part_fit
+from cast_sim.scene import Camera, Scene, SceneObject, load
+
+
+def _bowl(scale: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> trimesh.Trimesh:
+    """A bowl 14 cm across and 5 cm deep with a curved wall and a flat 8 mm floor."""
+    t = np.linspace(0.0, 1.0, 12)
+    outer = np.column_stack([0.045 + 0.025 * t**0.8, 0.05 * t])
+    inner = np.column_stack([0.040 + 0.024 * t[::-1] ** 0.8, 0.008 + 0.042 * t[::-1]])
+    bowl = trimesh.creation.revolve(np.vstack([[0.0, 0.0], outer, inner, [0.0, 0.008]]), sections=96)
+    bowl.apply_scale(scale)
+    return bowl
+
+
+def _tube() -> trimesh.Trimesh:
+    tube = trimesh.creation.annulus(r_min=0.03, r_max=0.035, height=0.06, sections=96)
+    tube.apply_translation((0.0, 0.0, 0.03))
+    return tube
+
+
+def _no_coacd(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*_args, **_kwargs):
+        raise AssertionError("CoACD ran on a body with a profile")
+
+    monkeypatch.setattr(collision, "_run_one", refuse)
+
+
+@pytest.mark.parametrize("tolerance_mm", [1.0, 2.0, 4.0])
+def test_a_bowl_is_built_within_the_tolerance(tolerance_mm: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No part stands more than the tolerance outside the bowl, the parts cover it, each
+    keeps the vertex cap, and CoACD never runs."""
+    _no_coacd(monkeypatch)
+    options = CoacdOptions(tolerance_mm=tolerance_mm)
+    (d,) = decompose_meshes([_bowl()], options, use_cache=False)
+    assert d.method == "profile"
+    assert d.fit.worst_excess <= options.tolerance * 1.01
+    assert d.fit.coverage >= 0.98
+    assert all(len(p.vertices) <= options.max_hull_vertices and p.is_convex for p in d.parts)
+    assert 2 <= len(d.parts) <= options.max_hulls
+    # The fit is measured, not copied: the parts' own hull samples agree with it.
+    surface = SurfaceQuery(_bowl())
+    for part in d.parts:
+        assert surface.distance(part.sample(300)).max() <= options.tolerance * 1.05
+
+
+def test_a_looser_tolerance_takes_fewer_parts() -> None:
+    counts = [len(decompose_meshes([_bowl()], CoacdOptions(tolerance_mm=t), use_cache=False)[0].parts)
+              for t in (1.0, 2.0, 4.0)]
+    assert counts[0] > counts[1] > counts[2]
+
+
+def test_a_tube_is_cut_into_as_many_sectors_as_its_chord_needs() -> None:
+    """A vertical wall of inner radius r takes K sectors with r (1 - cos(pi / K)) <= tolerance."""
+    tolerance = 1e-3
+    points = profile_parts(_tube(), tolerance, 64, 64)
+    assert points is not None
+    need = int(np.ceil(np.pi / np.arccos(1.0 - tolerance / 0.03)))
+    assert need <= len(points) <= 2 * need
+    hulls = [trimesh.convex.convex_hull(p) for p in points]
+    fit = part_fit(hulls, SurfaceQuery(_tube()), tolerance)
+    assert fit.worst_excess <= tolerance * 1.01 and fit.coverage >= 0.99
+
+
+def test_the_profile_of_a_bowl_has_its_floor_and_its_opening() -> None:
+    profile = read_profile(_bowl(), 2e-3)
+    assert profile is not None
+    assert np.allclose(profile.center, 0.0, atol=5e-4)
+    floor = profile.z < 0.008 - 1e-3
+    assert (profile.r_in[floor] == 0.0).all()  # the axis runs through the floor
+    assert (profile.r_in[profile.z > 0.012] > 0.03).all()  # and through the opening above it
+    assert profile.z[0] == pytest.approx(0.0) and profile.z[-1] == pytest.approx(0.05)
+
+
+def test_a_bowl_out_of_round_is_followed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each angle keeps its own radii: a bowl 10 % wider one way than the other is built too."""
+    _no_coacd(monkeypatch)
+    options = CoacdOptions(tolerance_mm=2.0)
+    (d,) = decompose_meshes([_bowl((1.1, 0.95, 1.0))], options, use_cache=False)
+    assert d.method == "profile"
+    # Out of round, the chords between angles stand off a little more in places.
+    assert d.fit.excess_share <= collision.BUILT_EXCESS_SHARE and d.fit.coverage >= 0.98
+    assert d.fit.worst_excess <= 1.5 * options.tolerance
+
+
+def test_a_mug_handle_leaves_the_mug_to_coacd() -> None:
+    """The handle is off the body's profile: the built parts miss it, so CoACD decomposes the mug."""
+    mug = synth.mug()
+    assert profile_parts(mug, 2e-3, 64, 64) is not None  # a body is built...
+    (d,) = decompose_meshes([mug], CoacdOptions(threshold=0.1, resolution=500, mcts_iterations=30,
+                                                mcts_nodes=8, mcts_max_depth=2))
+    assert d.method == "coacd"  # ...but it does not cover the handle
+    assert d.fit is not None and d.fit.coverage >= 0.98
+
+
+def test_construct_off_runs_coacd() -> None:
+    (d,) = decompose_meshes([_tube()], CoacdOptions(construct=False, threshold=0.1, resolution=500,
+                                                    mcts_iterations=30, mcts_nodes=8, mcts_max_depth=2),
+                            use_cache=False)
+    assert d.method == "coacd"
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), 51.0, True])
+def test_tolerance_is_checked(value: float) -> None:
+    with pytest.raises(OptionError, match="tolerance_mm"):
+        CoacdOptions(tolerance_mm=value)
+
+
+def test_a_ball_dropped_into_the_built_bowl_stays_in_it(tmp_path: Path) -> None:
+    """The built parts keep the bowl's floor and its opening: a ball dropped into it in MuJoCo
+    comes to rest on the floor, inside the rim; scene.json reports the bowl's fit."""
+    bowl = _bowl()
+    cam = Camera(64, 48, 50.0, 50.0, 32.0, 24.0, synth.orbit_camera(40, 180, 0.6))
+    scene = Scene(camera=cam, objects=(SceneObject("bowl_0", "bowl", 1, bowl, np.eye(4), np.eye(4)),))
+    out = tmp_path / "s"
+    export(scene, out, formats=("mjcf",), options=ExportOptions(cache=False, preview=False, texture_size=0))
+    doc = json.loads((out / "scene.json").read_text())
+    (obj,) = doc["objects"]
+    assert obj["collision_method"] == "profile"
+    fit = obj["collision_fit"]
+    assert fit["tolerance_mm"] == 2.0 and fit["worst_excess_mm"] <= 2.02 and fit["coverage"] >= 0.98
+    assert load(out).objects[0].collision_fit == fit
+
+    spec = mujoco.MjSpec.from_file(str(out / "scene.xml"))
+    ball = spec.worldbody.add_body(name="ball", pos=[0.0, 0.0, 0.08])
+    ball.add_freejoint()
+    ball.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.015, 0, 0], density=800)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    for _ in range(int(1.5 / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    x, y, z = data.body("ball").xpos
+    assert np.hypot(x, y) < 0.04  # inside the rim
+    assert 0.008 + 0.015 - 2.5e-3 < z < 0.008 + 0.015 + 2.5e-3  # on the floor, within the tolerance
