@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,8 @@ from cast_sim.scene import Camera, Scene, SceneObject, load
 # Lighter than the defaults (tests only); test_export.py uses the same values, so the
 # session-wide CoACD cache (CAST_SIM_CACHE, set by conftest) decomposes the mug once.
 FAST = CoacdOptions(threshold=0.1, resolution=500, mcts_iterations=30, mcts_nodes=8, mcts_max_depth=2)
+COACD = replace(FAST, construct=False)
+"""CoACD's path (the meshes here all have a profile or a residual the construction builds)."""
 
 
 def _l_shape() -> trimesh.Trimesh:
@@ -36,8 +39,7 @@ def _l_shape() -> trimesh.Trimesh:
 
 
 def _arch() -> trimesh.Trimesh:
-    """Two posts under a lintel: a hollow no ray from a vertical axis reads as one interval,
-    so its parts are CoACD's (no profile)."""
+    """Two posts under a lintel: concave, and cheap for CoACD."""
     posts = [trimesh.creation.box((0.02, 0.03, 0.06)) for _ in range(2)]
     posts[0].apply_translation((-0.04, 0.0, 0.03))
     posts[1].apply_translation((0.04, 0.0, 0.03))
@@ -63,7 +65,7 @@ def test_box_is_one_convex_part() -> None:
 
 def test_mug_decomposes_into_several_capped_parts() -> None:
     mug = synth.mug()
-    opts = FAST
+    opts = COACD
     (d,) = decompose_meshes([mug], opts)
     assert d.method == "coacd"
     assert 3 <= len(d.parts) <= opts.max_hulls
@@ -163,16 +165,16 @@ def test_cache_hit_skips_coacd(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
 
     monkeypatch.setattr(collision, "_run_one", counting)
     mesh = _arch()
-    (first,) = decompose_meshes([mesh], FAST, cache_dir=tmp_path)
+    (first,) = decompose_meshes([mesh], COACD, cache_dir=tmp_path)
     assert len(calls) == 1 and not first.cached and first.method == "coacd"
     assert len(list((tmp_path / "coacd").glob("*.npz"))) == 1
-    (second,) = decompose_meshes([mesh], FAST, cache_dir=tmp_path)
+    (second,) = decompose_meshes([mesh], COACD, cache_dir=tmp_path)
     assert len(calls) == 1 and second.cached
     assert second.method == "coacd" and len(second.parts) == len(first.parts)
     for a, b in zip(first.parts, second.parts, strict=True):
         assert np.allclose(a.vertices, b.vertices)
     # Another parameter set is another key: CoACD runs again.
-    decompose_meshes([mesh], CoacdOptions(threshold=0.2, resolution=500), cache_dir=tmp_path)
+    decompose_meshes([mesh], CoacdOptions(threshold=0.2, resolution=500, construct=False), cache_dir=tmp_path)
     assert len(calls) == 2
 
 
@@ -182,7 +184,8 @@ def test_worker_crash_falls_back_to_hull_and_is_recorded(tmp_path: Path, monkeyp
     monkeypatch.setattr(collision, "_WORKER", crash)
     scene = _scene(synth.mug(), "mug_0", "mug")
     out = tmp_path / "out"
-    result = export(scene, out, formats=("mjcf",), options=ExportOptions(cache=False, preview=False))
+    result = export(scene, out, formats=("mjcf",),
+                    options=ExportOptions(coacd=CoacdOptions(construct=False), cache=False, preview=False))
     obj = result.scene.objects[0]
     assert obj.collision_method == "hull-fallback" and len(obj.collision) == 1
     assert len(obj.collision[0].vertices) <= 64
@@ -194,7 +197,7 @@ def test_worker_crash_falls_back_to_hull_and_is_recorded(tmp_path: Path, monkeyp
 
 def test_timeout_falls_back_to_hull(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # A worker that never answers stands in for a CoACD run that hangs.
-    options = ExportOptions(cache=False, coacd=CoacdOptions(timeout_s=0.5))
+    options = ExportOptions(cache=False, coacd=CoacdOptions(timeout_s=0.5, construct=False))
     hang = tmp_path / "hang.py"
     hang.write_text("import time\ntime.sleep(30)\n")
     monkeypatch.setattr(collision, "_WORKER", hang)
@@ -266,9 +269,9 @@ def test_on_wait_is_called_only_when_coacd_runs(tmp_path: Path) -> None:
     box = trimesh.creation.box((0.1, 0.2, 0.05))
     decompose_meshes([box], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
     assert calls == []  # convex: no worker to wait for
-    decompose_meshes([_arch()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
+    decompose_meshes([_arch()], COACD, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
     assert calls == [1]
-    decompose_meshes([_arch()], FAST, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
+    decompose_meshes([_arch()], COACD, cache_dir=tmp_path, on_wait=lambda: calls.append(1))
     assert calls == [1]  # a cache hit waits for nothing either
 
 

@@ -98,14 +98,20 @@ def test_a_bowl_out_of_round_is_followed(monkeypatch: pytest.MonkeyPatch) -> Non
     assert d.fit.worst_excess <= 1.5 * options.tolerance
 
 
-def test_a_mug_handle_leaves_the_mug_to_coacd() -> None:
-    """The handle is off the body's profile: the built parts miss it, so CoACD decomposes the mug."""
-    mug = synth.mug()
-    assert profile_parts(mug, 2e-3, 64, 64) is not None  # a body is built...
-    (d,) = decompose_meshes([mug], CoacdOptions(threshold=0.1, resolution=500, mcts_iterations=30,
-                                                mcts_nodes=8, mcts_max_depth=2))
-    assert d.method == "coacd"  # ...but it does not cover the handle
-    assert d.fit is not None and d.fit.coverage >= 0.98
+def test_a_mug_is_built_with_its_handle_and_the_hole_in_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The handle is off the body's profile: the surface the body's parts leave uncovered gets
+    parts of its own, halved until they keep to the tolerance, so the hole stays open."""
+    _no_coacd(monkeypatch)
+    options = CoacdOptions(tolerance_mm=2.0)
+    (d,) = decompose_meshes([synth.mug()], options, use_cache=False)
+    assert d.method == "profile"
+    assert d.fit.coverage >= 0.98 and d.fit.excess_share <= collision.BUILT_EXCESS_SHARE
+    # synth.mug: radius 4 cm; the handle's ring of radius 2.5 cm (tube 6 mm) is centred 1.2 cm
+    # outside the wall at mid-height: its hole is between 4.0 and 7.1 cm out.
+    hole = np.array([[0.055, 0.0, 0.045], [0.06, 0.0, 0.05]])
+    assert not any(trimesh.convex.is_convex(p) and p.contains(hole).any() for p in d.parts)
+    handle = [p for p in d.parts if p.bounds[1][0] > 0.06]
+    assert len(handle) >= 3  # the arc is cut, not one hull across its hole
 
 
 def test_construct_off_runs_coacd() -> None:

@@ -61,7 +61,7 @@ def test_files_listed_and_scene_json_reloads(exported) -> None:
     assert back.names == ["box_0", "mug_1"]
     box, mug = back.objects
     assert box.collision_method == "convex" and len(box.collision) == 1
-    assert mug.collision_method == "coacd" and len(mug.collision) > 2
+    assert mug.collision_method == "profile" and len(mug.collision) > 2  # body, handle
     for a, b in zip(exported.scene.objects, back.objects, strict=True):
         assert a.mass == pytest.approx(b.mass)
         assert np.allclose(a.inertia, b.inertia) and np.allclose(a.center_of_mass, b.center_of_mass)

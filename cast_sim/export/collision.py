@@ -31,16 +31,23 @@ import trimesh
 
 from cast_sim.decimate import decimate_watertight
 from cast_sim.errors import ExportError
-from cast_sim.export.construct import profile_parts
+from cast_sim.export.construct import profile_parts, residual_parts
 from cast_sim.export.options import CoacdOptions, ExportOptions
-from cast_sim.export.refine import MIN_PART_VOLUME, PartFit, SurfaceQuery, part_fit, refine_parts
+from cast_sim.export.refine import (
+    MIN_PART_VOLUME,
+    PartFit,
+    SurfaceQuery,
+    covered_samples,
+    part_fit,
+    refine_parts,
+)
 from cast_sim.progress import Progress, report_count
 from cast_sim.scene import Scene
 
 log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- constants
-_CACHE_VERSION = "coacd-v7"
+_CACHE_VERSION = "coacd-v8"
 """Part of every cache key: bumped whenever the parts computed for the same mesh change."""
 DECOMPOSE_STEP = "convex decomposition"
 """The step name :func:`decompose_meshes` counts objects under (see :mod:`cast_sim.progress`)."""
@@ -61,8 +68,8 @@ BUILT_EXCESS_SHARE = 0.02
 """Parts built from a profile are kept when at most this share of their area stands more than
 the tolerance outside the mesh..."""
 BUILT_COVERAGE = 0.98
-"""...and they cover at least this share of its surface to the tolerance (a mug's handle is
-off its body's profile: its mug is left to CoACD)."""
+"""...and they cover at least this share of its surface to the tolerance, with the parts of
+what the profile leaves out (a mug's handle: :func:`residual_parts`)."""
 
 
 
@@ -643,6 +650,14 @@ def _built(batch: _Batch, i: int) -> Decomposition | None:
         return None
     parts = [h for p in points if (h := capped_hull(p, coacd.max_hull_vertices)) is not None]
     fit = _fit(batch, i, parts)
+    if fit is not None and fit.coverage < BUILT_COVERAGE:
+        # What the profile leaves out (a handle) gets parts of its own.
+        surface = batch.surface(i)
+        left = surface.samples[~covered_samples(parts, surface, coacd.tolerance)]
+        extra = residual_parts(left, surface, coacd.tolerance, coacd.max_hulls - len(parts), coacd.seed)
+        if extra:
+            parts += [h for p in extra if (h := capped_hull(p, coacd.max_hull_vertices)) is not None]
+            fit = _fit(batch, i, parts)
     if not parts or fit is None or fit.excess_share > BUILT_EXCESS_SHARE or fit.coverage < BUILT_COVERAGE:
         log.debug("%s: profile parts missed the mesh (%s); CoACD instead", batch.names[i], fit)
         return None

@@ -24,9 +24,10 @@ not searched for:
    body whose solid is one radial interval per angle and height: a box, an L-shaped block)
    is followed too.
 
-The caller measures the parts against the mesh (:func:`cast_sim.export.refine.part_fit`) and
-decomposes it by search instead when they miss it (a handle, a hollow under an arch, a
-free-form body).
+What the profile leaves out (a mug's handle) gets parts of its own from the surface the
+profile's parts leave uncovered (:func:`residual_parts`). The caller measures all of them
+against the mesh (:func:`cast_sim.export.refine.part_fit`) and decomposes it by search
+instead when they miss it (a free-form body).
 """
 
 from __future__ import annotations
@@ -91,6 +92,13 @@ OUTLINE_SIMPLIFY = 0.25
 MIN_TURN_ANGLES = 16
 """A piece that reaches the axis turns to at least this many angles (a chord within 2 % of
 the radius), whatever its outline's vertex count."""
+RESIDUAL_LINK = 6e-3
+"""Surface points the profile's parts leave uncovered, closer than this (m), are one piece of
+what the profile leaves out (3 sample spacings of :class:`SurfaceQuery`)."""
+RESIDUAL_MIN_POINTS = 30
+"""A piece of fewer uncovered points (about 1 cm^2) gets no part of its own."""
+RESIDUAL_MIN_SPLIT = 16
+"""A piece of fewer points is hulled whole, whatever it stands off."""
 MAX_PIECES = 24
 """More profile pieces than this (a profile too wavy for the tolerance) is no construction."""
 
@@ -378,3 +386,39 @@ def profile_parts(mesh: trimesh.Trimesh, tolerance: float, max_parts: int, max_v
         if len(parts) > max_parts:
             return None
     return parts if len(parts) <= max_parts else None
+
+
+def residual_parts(points: np.ndarray, surface: SurfaceQuery, tolerance: float, budget: int,
+                   seed: int = 0) -> list[np.ndarray] | None:
+    """Parts for what a body's profile leaves out (a mug's handle), from the surface points it
+    does not cover: each cluster of them is hulled and halved across its longest axis until
+    its hulls keep to ``tolerance`` (the same measure as the sectors'); clusters of fewer than
+    :data:`RESIDUAL_MIN_POINTS` points are left (within the coverage the caller allows).
+
+    Returns:
+        The parts' points, or None when they would take more than ``budget`` parts.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(points) < RESIDUAL_MIN_POINTS:
+        return []
+    pairs = cKDTree(points).query_pairs(RESIDUAL_LINK, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
+    _, label = connected_components(graph, directed=False)
+    parts: list[np.ndarray] = []
+    todo = [points[label == k] for k in np.unique(label) if (label == k).sum() >= RESIDUAL_MIN_POINTS]
+    while todo:
+        piece = todo.pop()
+        if len(piece) < RESIDUAL_MIN_SPLIT or _beyond([piece], surface, tolerance, seed) <= SECTOR_EXCESS_SHARE:
+            parts.append(piece)
+        else:
+            centre = piece.mean(axis=0)
+            axis = np.linalg.svd(piece - centre, full_matrices=False)[2][0]
+            side = (piece - centre) @ axis
+            cut = float(np.median(side))
+            todo += [piece[side <= cut], piece[side > cut]]
+        if len(parts) + len(todo) > budget:
+            return None
+    return parts

@@ -282,29 +282,34 @@ class PartFit:
     """Share of the surface (its vertices and even samples) within the tolerance of a part."""
 
 
-def part_fit(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance: float,
-             seed: int = 0, coverage: bool = True) -> PartFit:
-    """How far ``parts`` stand outside ``surface`` and how much of it they cover to
-    ``tolerance`` (m): a surface point is covered when it lies inside a part grown by
-    ``tolerance`` along its facets' normals (``coverage=False``: not measured, 1)."""
-    rng = np.random.default_rng(seed)
-    worst, beyond, area = 0.0, 0.0, 0.0
+def covered_samples(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance: float) -> np.ndarray:
+    """Which of ``surface.samples`` lie within ``tolerance`` (m) of a part: inside it grown by
+    ``tolerance`` along its facets' normals."""
     samples = surface.samples
     covered = np.zeros(len(samples), bool)
     for p in parts:
         triangles = np.asarray(p.triangles, float)
         normals = np.asarray(p.face_normals, float)
-        on_hull, _ = _hull_samples(triangles, normals, rng)
-        outside = surface.distance(on_hull)
-        worst = max(worst, float(outside.max()), float(surface.distance(np.asarray(p.vertices)).max()))
-        beyond += float(p.area) * float(np.mean(outside > tolerance))
-        area += float(p.area)
-        if not coverage:
-            continue
         offsets = -np.einsum("ij,ij->i", normals, triangles[:, 0])
         lo, hi = p.bounds[0] - tolerance, p.bounds[1] + tolerance
         near = np.flatnonzero(~covered & np.all((samples >= lo) & (samples <= hi), axis=1))
         if len(near):
             covered[near] = np.all(samples[near] @ normals.T + offsets <= tolerance, axis=1)
+    return covered
+
+
+def part_fit(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance: float,
+             seed: int = 0, coverage: bool = True) -> PartFit:
+    """How far ``parts`` stand outside ``surface`` and how much of it they cover to
+    ``tolerance`` (m, :func:`covered_samples`; ``coverage=False``: not measured, 1)."""
+    rng = np.random.default_rng(seed)
+    worst, beyond, area = 0.0, 0.0, 0.0
+    for p in parts:
+        on_hull, _ = _hull_samples(np.asarray(p.triangles, float), np.asarray(p.face_normals, float), rng)
+        outside = surface.distance(on_hull)
+        worst = max(worst, float(outside.max()), float(surface.distance(np.asarray(p.vertices)).max()))
+        beyond += float(p.area) * float(np.mean(outside > tolerance))
+        area += float(p.area)
+    covered = covered_samples(parts, surface, tolerance) if coverage else np.ones(1, bool)
     return PartFit(worst_excess=max(worst, 0.0), excess_share=beyond / area if area else 0.0,
-                   coverage=float(covered.mean()) if coverage and len(covered) else 1.0)
+                   coverage=float(covered.mean()) if len(covered) else 1.0)
