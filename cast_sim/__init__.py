@@ -20,8 +20,7 @@ shows how they fit together.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from cast_sim.lazy import lazy_names
 
 __version__ = "0.1.0"
 
@@ -34,7 +33,7 @@ _HOME = {
     "load": "cast_sim.scene",
     "save": "cast_sim.scene",
     "load_pybullet": "cast_sim.loaders",
-    "ReconstructOptions": "cast_sim.reconstruct",
+    "ReconstructOptions": "cast_sim.reconstruct.options",
     "CorrectOptions": "cast_sim.correct.options",
     "ExportOptions": "cast_sim.export.options",
     "CoacdOptions": "cast_sim.export.options",
@@ -64,13 +63,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _HOME:
-        value = getattr(importlib.import_module(_HOME[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_names(__name__, _HOME)

@@ -434,6 +434,7 @@ JobsOpt = Annotated[int, _opt("--jobs", "-j", panel=EXPORT, help="CoACD worker p
 ThresholdOpt = Annotated[float, _opt("--coacd-threshold", panel=EXPORT, help="CoACD concavity threshold.")]
 MaxHullsOpt = Annotated[int, _opt("--max-hulls", panel=EXPORT, help="At most this many convex parts per object.")]
 ToleranceOpt = Annotated[float, _opt("--collision-tolerance", panel=EXPORT, help="How far (mm) a collision part may stand outside the visual mesh; round bodies get the fewest parts within it, and every object's fit is reported.")]
+NoConstructOpt = Annotated[bool, _opt("--no-construct", panel=EXPORT, flag=True, help="Decompose every mesh with CoACD, also those whose parts a profile builds.")]
 MaxHullVertsOpt = Annotated[int, _opt("--max-hull-vertices", panel=EXPORT, help="At most this many vertices per convex part (PhysX: 64).")]
 DensityOpt = Annotated[float | None, _opt("--density", panel=EXPORT, help="Density for every object, kg/m^3 (default: by label, else 500).")]
 FrictionOpt = Annotated[float, _opt("--friction", panel=EXPORT, help="Sliding friction coefficient.")]
@@ -546,6 +547,7 @@ class ExportArgs:
     max_hulls: MaxHullsOpt = 64
     collision_tolerance: ToleranceOpt = 2.0
     max_hull_vertices: MaxHullVertsOpt = 64
+    no_construct: NoConstructOpt = False
     density: DensityOpt = None
     friction: FrictionOpt = 0.8
 
@@ -666,7 +668,8 @@ def _pipeline_options(
     export_options = ExportOptions(
         coacd=CoacdOptions(threshold=export.coacd_threshold, max_hulls=export.max_hulls,
                            tolerance_mm=export.collision_tolerance,
-                           max_hull_vertices=export.max_hull_vertices, seed=recon.seed),
+                           max_hull_vertices=export.max_hull_vertices,
+                           construct=not export.no_construct, seed=recon.seed),
         jobs=jobs, density=export.density, friction=export.friction,
     )
     validate = _validate_options(settle, formats, export.format, rerun, rerun_collision)
@@ -710,9 +713,6 @@ def export(
     out = _default_out(photo, output)
     files = (photo, inputs.depth, inputs.intrinsics, inputs.masks, inputs.labels, relations)
     check_target(out, overwrite=output.overwrite, inputs=files)  # before the heavy imports
-
-    from cast_sim.api import build_scene_folder
-
     _setup_logging(output.verbose)
     opts = _pipeline_options(exporting, settle, recon, learned, jobs=jobs, relations=relations,
                              rerun=rerun, rerun_collision=not no_rerun_collision)
@@ -722,6 +722,9 @@ def export(
         check_recording_path(out, opts.validate.rerun)
     progress = StageProgress()
     with claim_output(out, overwrite=output.overwrite, inputs=files) as staging:
+        _check_photo(photo)
+        from cast_sim.api import build_scene_folder
+
         scene = _reconstruct(photo, inputs, image, opts.reconstruct, progress)
         scene = build_scene_folder(
             scene, staging.path, formats=opts.formats, correct=not no_correct,
@@ -733,6 +736,14 @@ def export(
     if not output.json_out:
         out_console.print(f"scene written to [bold]{safe(out)}[/bold] (open {safe(out / 'scene.xml')} in MuJoCo)")
     _strict_exit(scene.validation, strict)
+
+
+def _check_photo(photo: Path) -> None:
+    """The photo's first check (it exists, a photo file), after the options' and before the
+    stages load: a wrong path fails in a fraction of a second."""
+    from cast_sim.reconstruct.inputs import check_photo_file
+
+    check_photo_file(photo)
 
 
 def _reconstruct(photo: Path, inputs: SceneInputs, image: ImageArgs, options, progress):
@@ -761,13 +772,13 @@ def reconstruct_cmd(
     out = _default_out(photo, output)
     files = (photo, inputs.depth, inputs.intrinsics, inputs.masks, inputs.labels)
     check_target(out, overwrite=output.overwrite, inputs=files)  # before the heavy imports
-
-    from cast_sim.scene import save
-
     _setup_logging(output.verbose)
-    progress = StageProgress()
     options = _reconstruct_options(recon, learned)
+    progress = StageProgress()
     with claim_output(out, overwrite=output.overwrite, inputs=files) as staging:
+        _check_photo(photo)
+        from cast_sim.scene import save
+
         scene = _reconstruct(photo, inputs, image, options, progress)
         save(scene, staging.path)
     _report(scene, out, output.json_out)
@@ -880,6 +891,7 @@ def decompose(
     max_hulls: Annotated[int, _opt("--max-hulls", panel=EXPORT, help="At most this many convex parts per mesh.")] = 64,
     collision_tolerance: ToleranceOpt = 2.0,
     max_hull_vertices: MaxHullVertsOpt = 64,
+    no_construct: NoConstructOpt = False,
     seed: SeedOpt = 0,
     density: Annotated[float, _opt("--density", panel=EXPORT, help="Density of every body, kg/m^3.")] = 500.0,
     mass: Annotated[float | None, _opt("--mass", panel=EXPORT, help="Mass of every body, kg (overrides --density).")] = None,
@@ -897,7 +909,8 @@ def decompose(
         meshes, out,
         ExportOptions(coacd=CoacdOptions(threshold=coacd_threshold, max_hulls=max_hulls,
                                          tolerance_mm=collision_tolerance,
-                                         max_hull_vertices=max_hull_vertices, seed=seed),
+                                         max_hull_vertices=max_hull_vertices,
+                                         construct=not no_construct, seed=seed),
                       jobs=jobs, friction=friction),
         progress=StageProgress(), overwrite=overwrite, masses=MassSpec(density=density, mass=mass),
     )

@@ -100,7 +100,7 @@ def test_pipeline_renders_the_preview_once_with_the_settled_panel(
         calls.append(settled_world_from_object is not None)
         return real(out_dir, scene, settled_world_from_object)
 
-    monkeypatch.setattr("cast_sim.export.write_preview", counting)
+    monkeypatch.setattr("cast_sim.export.stage.write_preview", counting)
     monkeypatch.setattr("cast_sim.export.preview.write_preview", counting)
     scene = api.export_scene(
         _box_scene(with_photo=True), tmp_path / "out", correct=False,

@@ -8,10 +8,10 @@ import pytest
 
 from cast_sim.errors import InputError
 from cast_sim.reconstruct import ReconstructOptions
+from cast_sim.reconstruct.options import PRIORS, CompletionOptions
 from cast_sim.reconstruct.photo_only import PhotoOnlyOptions
 from cast_sim.reconstruct.plane import PlaneOptions
 from cast_sim.reconstruct.segment import SegmentOptions
-from cast_sim.reconstruct.shape import PRIORS, CompletionOptions
 
 CLASSES = (ReconstructOptions, PhotoOnlyOptions, PlaneOptions, SegmentOptions, CompletionOptions)
 

@@ -244,7 +244,7 @@ def _decompose_run(tmp_path: Path) -> tuple[subprocess.Popen, list[int]]:
         _torus(meshes[-1], 0.05 + 0.01 * k)
     proc = subprocess.Popen(
         [sys.executable, "-m", "cast_sim.cli", "decompose", *map(str, meshes), "--out",
-         str(tmp_path / "out"), "--jobs", "1", "--coacd-threshold", "0.01"],
+         str(tmp_path / "out"), "--jobs", "1", "--coacd-threshold", "0.01", "--no-construct"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "CAST_SIM_CACHE": str(tmp_path / "cache")},
     )

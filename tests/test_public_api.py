@@ -38,3 +38,35 @@ def test_an_unknown_name_is_an_attribute_error() -> None:
         assert "no_such_name" in str(e)
     else:
         raise AssertionError("expected AttributeError")
+
+
+def test_the_options_of_every_stage_load_no_heavy_library() -> None:
+    """The CLI builds (and checks) every stage's options before any work: they stay cheap."""
+    code = ("import sys\n"
+            "from cast_sim.reconstruct import ReconstructOptions\n"
+            "from cast_sim.correct import CorrectOptions, SettleLoopOptions\n"
+            "from cast_sim.export import CoacdOptions, ExportOptions\n"
+            "from cast_sim.validate.report import ValidateOptions\n"
+            "ReconstructOptions(); CorrectOptions(); SettleLoopOptions(); ExportOptions(); ValidateOptions()\n"
+            "print(sorted(m for m in ('torch', 'open3d', 'mujoco', 'pybullet', 'trimesh', 'coacd', 'scipy') "
+            "if m in sys.modules))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       check=False)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]"
+
+
+def test_a_missing_photo_is_refused_before_the_stages_load(tmp_path) -> None:
+    """A wrong path fails with its one line, and no heavy library was loaded for it."""
+    code = ("import atexit, sys\n"
+            "atexit.register(lambda: sys.stderr.write('LOADED ' + repr(sorted(m for m in "
+            "('torch', 'open3d', 'mujoco', 'pybullet', 'trimesh', 'coacd') if m in sys.modules)) + '\\n'))\n"
+            "from cast_sim.cli import main\n"
+            f"sys.argv = ['cast-sim', 'export', {str(tmp_path / 'missing.png')!r}, '--out', {str(tmp_path / 'o')!r}]\n"
+            "main()\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       check=False)
+    assert p.returncode == 2, p.stderr
+    assert "missing.png: photo file not found" in p.stderr
+    assert "LOADED []" in p.stderr, p.stderr
+    assert not (tmp_path / "o").exists()

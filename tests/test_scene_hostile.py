@@ -397,7 +397,7 @@ def test_slugify_caps_long_labels():
 
 
 def test_long_labels_make_unique_usable_names(tmp_path):
-    from cast_sim.reconstruct import _unique_names
+    from cast_sim.reconstruct.stage import _unique_names
 
     labels = ["a" * 5000, "a" * 5000 + "b", "a" * 4000, "é" * 300, "漢字" * 150, "mug", "mug"]
     names = _unique_names(labels)

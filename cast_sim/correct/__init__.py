@@ -10,13 +10,12 @@ pair; user relations override both.
 
 from __future__ import annotations
 
-import importlib
 import logging
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from cast_sim.correct.options import CorrectOptions, RelationOptions, SettleLoopOptions
-from cast_sim.scene import Scene
+from cast_sim.lazy import lazy_names
 
 __all__ = [
     "CorrectOptions",
@@ -48,12 +47,9 @@ _LAZY = {
 
 if TYPE_CHECKING:
     from cast_sim.progress import Progress
+    from cast_sim.scene import Scene
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __dir__ = lazy_names(__name__, _LAZY)
 
 
 log = logging.getLogger(__name__)

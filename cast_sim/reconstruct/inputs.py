@@ -203,6 +203,12 @@ def load_inputs(
     )
 
 
+def check_photo_file(photo: PathLike) -> None:
+    """The first check :func:`load_inputs` makes (the photo exists, is a regular file of a
+    known type), for a caller to make before it loads the heavy stages."""
+    _check_file(Path(photo), PHOTO_EXTENSIONS, "photo")
+
+
 # --------------------------------------------------------------------------- helpers
 
 

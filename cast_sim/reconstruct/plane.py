@@ -12,15 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cast_sim import checks
 from cast_sim.errors import ReconstructError
 from cast_sim.geometry import ransac_plane
+from cast_sim.reconstruct.options import MIN_POINTS, PlaneOptions
 
 log = logging.getLogger(__name__)
 
 # Tuned constants of the support-plane fit.
-MIN_POINTS = 10
-"""Fewest valid depth points a plane is fitted to."""
 MAX_OBJECT_POINTS = 20000
 """Object points (subsampled) that choose among the candidate planes."""
 RESTING_FRACTION = 0.9
@@ -34,44 +32,6 @@ NOISE_SIGMAS = 3.0
 """The inlier band is this many noise sigmas (clipped, see ``PlaneOptions.max_threshold_factor``)."""
 MAD_TO_SIGMA = 1.4826
 """Median absolute deviation -> standard deviation of a normal distribution."""
-
-
-@dataclass(frozen=True)
-class PlaneOptions:
-    """Options of :func:`fit_support_plane`."""
-
-    distance_threshold: float = 0.006
-    """RANSAC inlier distance, metres. The final inlier band widens to 3 sigma of the
-    measured residual noise of the fitted plane (at most ``max_threshold_factor`` times
-    this value), so noisy far-away depth still counts as plane."""
-    iterations: int = 1000
-    """RANSAC iterations per candidate plane."""
-    min_inlier_fraction: float = 0.15
-    """A plane must explain at least this fraction of the valid points considered
-    (valid depth outside ``exclude``)."""
-    seed: int = 0
-    """Seed of the subsampling and of the RANSAC hypotheses."""
-    max_points: int = 60000
-    """Points subsampled for RANSAC (inliers are recomputed on the full image)."""
-    max_planes: int = 4
-    """Candidate planes extracted one after another (table, wall, floor, ...)."""
-    max_threshold_factor: float = 4.0
-    """Cap of the noise-adaptive inlier band, as a multiple of ``distance_threshold``."""
-    parallel_deg: float = 15.0
-    """Candidates within this angle of the most upward-facing one count as parallel
-    (table top vs floor); among those the one right below the objects wins."""
-
-    def __post_init__(self) -> None:
-        owner = "PlaneOptions"
-        checks.number(owner, "distance_threshold", self.distance_threshold, 0.0, lo_open=True)
-        checks.integer(owner, "iterations", self.iterations, 1)
-        checks.number(owner, "min_inlier_fraction", self.min_inlier_fraction, 0.0, 1.0)
-        checks.integer(owner, "seed", self.seed, 0)
-        # A RANSAC sample must hold a hypothesis and the fewest points a plane is fitted to.
-        checks.integer(owner, "max_points", self.max_points, MIN_POINTS)
-        checks.integer(owner, "max_planes", self.max_planes, 1)
-        checks.number(owner, "max_threshold_factor", self.max_threshold_factor, 1.0)
-        checks.number(owner, "parallel_deg", self.parallel_deg, 0.0, 90.0)
 
 
 @dataclass(frozen=True)

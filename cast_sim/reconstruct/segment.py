@@ -37,9 +37,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from cast_sim import checks
 from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import InputError
+from cast_sim.reconstruct.options import SegmentOptions
 
 log = logging.getLogger(__name__)
 
@@ -67,55 +67,6 @@ COHERENT_PART = 0.8
 """A colour class is spatially coherent when its largest image component holds this share of it."""
 SLIVER_RATIO = 10
 """A piece at most 1/this of its neighbour's size is a sliver of it (the tip of a handle)."""
-
-
-@dataclass(frozen=True)
-class SegmentOptions:
-    """Options of the mask-free RGB-D segmentation."""
-
-    plane_clearance: float = 0.004
-    """Points below this height (m) above the support plane count as the plane."""
-    cluster_eps: float | None = None
-    """DBSCAN radius in metres; None adapts it to the point spacing (4x the median
-    distance between neighbouring pixels, clamped to [0.008, 0.03])."""
-    min_points: int = 5
-    """DBSCAN minimum number of neighbouring voxels (voxel size = cluster_eps / 2)."""
-    min_pixels: int = 150
-    """Clusters with fewer pixels are dropped with a warning."""
-    min_extent: float = 0.01
-    """Clusters smaller than this (m) in every direction are dropped with a warning."""
-    max_extent: float = 0.8
-    """Clusters larger than this (m) in some horizontal direction are background
-    (walls, furniture) and are dropped with a warning."""
-    split_by_depth: bool = True
-    """Split clusters along depth discontinuities in the image."""
-    split_by_height: bool = True
-    """Split an object standing on a wider flat one (mug on a plate, box on a book)."""
-    split_by_colour: bool = True
-    """Split clusters by colour where the colour boundary is also a geometric one."""
-    colour_distance: float = 12.0
-    """Minimum distance between two colour classes to consider a split, in units of
-    100 x rgb-chromaticity (plus 0.25 x CIE L*, so lightness counts a quarter)."""
-    crease_angle_deg: float = 30.0
-    """Normals differing by more than this across a colour boundary make it a crease."""
-    min_discontinuous_boundary: float = 0.25
-    """Fraction of a colour boundary that must be a crease or step to accept the split."""
-    seed: int = 0
-    """Seed of the k-means initialisation and of the colour subsampling."""
-
-    def __post_init__(self) -> None:
-        owner = "SegmentOptions"
-        checks.number(owner, "plane_clearance", self.plane_clearance, 0.0)
-        if self.cluster_eps is not None:
-            checks.number(owner, "cluster_eps", self.cluster_eps, 0.0, lo_open=True)
-        checks.integer(owner, "min_points", self.min_points, 1)
-        checks.integer(owner, "min_pixels", self.min_pixels, 1)
-        checks.number(owner, "min_extent", self.min_extent, 0.0)
-        checks.number(owner, "max_extent", self.max_extent, 0.0, lo_open=True)
-        checks.number(owner, "colour_distance", self.colour_distance, 0.0)
-        checks.number(owner, "crease_angle_deg", self.crease_angle_deg, 0.0, 180.0)
-        checks.number(owner, "min_discontinuous_boundary", self.min_discontinuous_boundary, 0.0, 1.0)
-        checks.integer(owner, "seed", self.seed, 0)
 
 
 @dataclass(frozen=True)

@@ -32,11 +32,11 @@ import trimesh
 from scipy import ndimage
 from skimage.morphology import convex_hull_image
 
-from cast_sim import checks
 from cast_sim.decimate import decimate_watertight
 from cast_sim.diagnostics import Diagnostics
 from cast_sim.errors import InputError, ReconstructError
 from cast_sim.geometry import backproject_pixels, ransac_plane
+from cast_sim.reconstruct.options import CompletionOptions
 from cast_sim.reconstruct.voxels import (
     Grid,
     clean,
@@ -53,11 +53,6 @@ log = logging.getLogger(__name__)
 
 # Tuned constants of the completion (lengths in voxels where they say so).
 
-PRIORS = ("tilted", "ellipsoid", "rotational", "box", "mirror", "extrude")
-"""Every shape prior :func:`complete_object` knows, the more specific first: near-ties in score
-go to the earlier one. A box is mirror-symmetric twice over, so it comes before the mirror: a
-partly hidden box also scores nearly as well as the mirror image of its visible part, which
-leaves out the hidden corner."""
 
 TIE_SCORE = 0.01
 """Priors scoring within this of the best one tie with it (the earlier in the order wins)."""
@@ -123,46 +118,6 @@ TAUBIN_STEPS = 4
 
 DOMINANT_PLANE_TRIALS = 200
 """RANSAC hypotheses per face of the tilted-box prior (on at most 3000 sampled points)."""
-
-
-@dataclass(frozen=True)
-class CompletionOptions:
-    """Options of single-view shape completion."""
-
-    voxel_size: float | None = None
-    """Voxel edge in metres; None = adaptive: the largest object extent over 48, at least 2 mm."""
-
-    priors: tuple[str, ...] = PRIORS
-    """Candidate shape priors, tried in this order (the order breaks near-ties in score)."""
-
-    max_faces: int = 4000
-    """The final mesh is simplified to at most this many faces (small meshes keep CoACD fast)."""
-
-    seed: int = 0
-    """Seed of the random subsampling used when scoring candidates."""
-
-    min_score: float = 0.85
-    """A prior is accepted only when its score (see :class:`Completion`) reaches this."""
-
-    max_contradiction: float = 0.04
-    """A prior is rejected when more than this fraction of its raw volume is observed free space."""
-
-    exclusive: bool = True
-    """Objects whose completions overlap are completed again against each other: hidden volume
-    both filled goes to the one whose visible points are nearer (the carving under each
-    object's own visible surface is kept), so the scene does not start interpenetrating."""
-
-    def __post_init__(self) -> None:
-        owner = "CompletionOptions"
-        if self.voxel_size is not None:
-            checks.number(owner, "voxel_size", self.voxel_size, 0.0, lo_open=True)
-        if isinstance(self.priors, str):
-            raise checks.OptionError(owner, "priors", self.priors, "a tuple of prior names")
-        checks.choices(owner, "priors", self.priors, PRIORS)
-        checks.integer(owner, "max_faces", self.max_faces, 4)  # the fewest faces of a closed mesh
-        checks.integer(owner, "seed", self.seed, 0)
-        checks.number(owner, "min_score", self.min_score, 0.0, 1.0)
-        checks.number(owner, "max_contradiction", self.max_contradiction, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
