@@ -558,3 +558,56 @@ def protocols(out_dir: str | Path, options: MetricOptions = MetricOptions()) -> 
             for protocol, rows in by_protocol.items()
         }
     return out
+
+
+STEP_COUNT = 1000
+"""MuJoCo steps timed per scene (2 s at the exported 2 ms step), from the exported start."""
+STEP_REPEATS = 3
+"""Each scene's steps are timed this many times; the median is kept."""
+
+
+def _one_hull_model(scene_xml: Path) -> mujoco.MjModel:
+    """The exported scene with each object's collision parts replaced by one mesh of all their
+    vertices (MuJoCo collides a mesh as its convex hull): one hull per object."""
+    spec = mujoco.MjSpec.from_file(str(scene_xml))
+    files = {m.name: m.file for m in spec.meshes}
+    for body in spec.bodies:
+        parts = [g for g in body.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH and "_collision_" in g.meshname]
+        if len(parts) < 2:
+            continue
+        # The parts are written in the object (body) frame, at the body's origin.
+        points = np.vstack([trimesh.load(scene_xml.parent / files[g.meshname], force="mesh").vertices
+                            for g in parts])
+        hull = spec.add_mesh(name=f"{body.name}_one_hull", uservert=points.ravel().tolist())
+        for g in parts[1:]:
+            spec.delete(g)
+        parts[0].meshname = hull.name
+    return spec.compile()
+
+
+def _step_ms(model: mujoco.MjModel) -> float:
+    """Median wall time of one MuJoCo step (ms) over :data:`STEP_COUNT` steps from the start."""
+    import time
+
+    times = []
+    for _ in range(STEP_REPEATS):
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        t0 = time.perf_counter()
+        for _ in range(STEP_COUNT):
+            mujoco.mj_step(model, data)
+        times.append((time.perf_counter() - t0) / STEP_COUNT * 1000.0)
+    return float(np.median(times))
+
+
+def collision_cost(out_dir: str | Path) -> dict[str, Any]:
+    """The exported collision's size, fit and MuJoCo cost: parts and fit per object (from
+    ``scene.json``), ms per step of the scene and of its one-hull-per-object version."""
+    root = Path(out_dir)
+    doc = json.loads((root / "scene.json").read_text())
+    objects = [{"name": o["name"], "method": o.get("collision_method", ""), "parts": len(o.get("collision", [])),
+                **{k: o.get("collision_fit", {}).get(k) for k in ("worst_excess_mm", "excess_share", "coverage",
+                                                                  "tolerance_mm")}}
+               for o in doc["objects"]]
+    exported = mujoco.MjModel.from_xml_path(str(root / "scene.xml"))
+    return {"objects": objects, "step_ms": _step_ms(exported), "one_hull_step_ms": _step_ms(_one_hull_model(root / "scene.xml"))}

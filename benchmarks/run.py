@@ -97,13 +97,14 @@ def _run_cast_sim(folder: Path, out: Path, track: str, correct: bool = True) -> 
 def _measure(gt: Any, out: Path, protocols: bool = False) -> dict[str, Any]:
     """Fidelity and physics of one exported folder; with ``protocols`` (cast-sim's own
     export) also the field's stability protocols and the settle loop without -> with."""
-    from benchmarks.metrics import fidelity, physics, poses_before_loop
+    from benchmarks.metrics import collision_cost, fidelity, physics, poses_before_loop
     from benchmarks.metrics import protocols as field_protocols
 
     loop = json.loads((out / "scene.json").read_text()).get("correction", {}).get("settle_loop")
     measured = {"fidelity": fidelity(gt, out), "physics": physics(out)}
     if protocols:
         measured["protocols"] = field_protocols(out)
+        measured["collision"] = collision_cost(out)
     if loop is not None:
         before = poses_before_loop(out)
         fid = fidelity(gt, out, poses=before) if before else measured["fidelity"]
@@ -467,7 +468,8 @@ def main(argv: list[str] | None = None) -> int:
             splits[name] = {"first_seed": split.first_seed, "seeds": split.seeds(n), "camera": split.camera(),
                             "describe": split.describe(), "summary": summarise(records),
                             "classes": class_rows(records), "loop": loop_rows(records),
-                            "protocols": protocol_rows(records), "records": records}
+                            "protocols": protocol_rows(records), "collision": collision_rows(records),
+                            "records": records}
         scenes_s = time.perf_counter() - t0
         if not args.no_throughput:
             from benchmarks.throughput import throughput
@@ -642,6 +644,47 @@ def loop_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join([head, *body]) + "\n"
 
 
+def collision_rows(records: list[dict[str, Any]], method: str = "cast-sim") -> list[dict[str, Any]]:
+    """Per track: collision parts per concave object (every method but the single convex
+    hull), how closely the parts follow the visual meshes, and MuJoCo's cost per step of the
+    exported scenes against the same scenes with one hull per object (medians over scenes)."""
+    from collections import Counter
+
+    rows = []
+    for track in dict.fromkeys(r["track"] for r in records):
+        runs = [r["methods"].get(method, {}).get("collision") for r in records if r["track"] == track]
+        runs = [c for c in runs if c]
+        if not runs:
+            continue
+        objects = [o for c in runs for o in c["objects"]]
+        concave = [o for o in objects if o["method"] != "convex"]
+        fitted = [o for o in objects if o.get("worst_excess_mm") is not None]
+        rows.append({
+            "track": track, "scenes": len(runs), "objects": len(objects),
+            "methods": ", ".join(f"{k} {v}" for k, v in sorted(Counter(o["method"] for o in objects).items())),
+            "concave_parts": _median([o["parts"] for o in concave]),
+            "max_parts": _max([o["parts"] for o in objects]),
+            "worst_excess_mm": _median([o["worst_excess_mm"] for o in fitted]),
+            "within": _mean([float(o["worst_excess_mm"] <= o["tolerance_mm"]) for o in fitted]),
+            "excess_share": _mean([o["excess_share"] for o in fitted]),
+            "coverage": _mean([o["coverage"] for o in fitted]),
+            "step_ms": _median([c["step_ms"] for c in runs]),
+            "one_hull_step_ms": _median([c["one_hull_step_ms"] for c in runs]),
+            "step_ratio": _median([c["step_ms"] / c["one_hull_step_ms"] for c in runs]),
+        })
+    return rows
+
+
+def collision_markdown(rows: list[dict[str, Any]]) -> str:
+    head = ("| track | objects | methods | parts per concave object (median) | most parts | worst excess mm "
+            "(median) | objects within tolerance | area beyond tolerance | coverage | MuJoCo ms/step | "
+            "one hull per object ms/step | ratio (median) |\n|" + "---|" * 12)
+    body = [f"| {r['track']} | {r['objects']} | {r['methods']} | {_cell(r, 'concave_parts')} | {_cell(r, 'max_parts')} | "
+            f"{_cell(r, 'worst_excess_mm')} | {_cell(r, 'within')} | {_cell(r, 'excess_share')} | {_cell(r, 'coverage')} | "
+            f"{_cell(r, 'step_ms')} | {_cell(r, 'one_hull_step_ms')} | {_cell(r, 'step_ratio')} |" for r in rows]
+    return "\n".join([head, *body]) + "\n"
+
+
 def protocol_rows(records: list[dict[str, Any]], method: str = "cast-sim") -> list[dict[str, Any]]:
     """Per track and engine: stable fraction and displacements under each of the field's
     protocols (benchmarks.metrics.PROTOCOLS), over the perturbed starts."""
@@ -677,6 +720,8 @@ def protocol_markdown(rows: list[dict[str, Any]]) -> str:
 
 def splits_markdown(result: dict[str, Any]) -> str:
     """The reported split's table, the other split's below it, then tuning -> test for cast-sim."""
+    from benchmarks.metrics import STEP_COUNT, STEP_REPEATS
+
     splits = result["splits"]
     order = sorted(splits, key=lambda name: name != result.get("reported_split", REPORTED))
     parts = [_split_title(name, splits[name]) + markdown(splits[name]["summary"]) for name in order]
@@ -690,6 +735,10 @@ def splits_markdown(result: dict[str, Any]) -> str:
         if splits[name].get("protocols"):
             parts.append(f"Stability by the field's protocols, cast-sim ({name} split):\n\n"
                          + protocol_markdown(splits[name]["protocols"]))
+        if splits[name].get("collision"):
+            parts.append(f"Collision parts and their cost in MuJoCo, cast-sim ({name} split; "
+                         f"{STEP_COUNT} steps from the exported start, median of {STEP_REPEATS}):\n\n"
+                         + collision_markdown(splits[name]["collision"]))
     if "tuning" in splits and "test" in splits:
         parts.append("Tuning -> test, cast-sim (relative difference; more than 15 % apart means the method "
                      "is fitted to the tuning scenes):\n\n"

@@ -249,3 +249,27 @@ def test_perturbed_starts_stay_small_and_are_seeded() -> None:
         assert t <= np.sqrt(2 * o.perturb_xy**2 + o.perturb_lift**2) + 1e-12
         assert r <= o.perturb_yaw_deg + 1e-9
         assert one[k][2, 3] >= m[2, 3]  # lifted, never pushed into the floor
+
+
+def test_collision_cost_times_the_scene_and_its_one_hull_version(tmp_path: Path) -> None:
+    """The one-hull version keeps one collision geom per object, and both models step."""
+    import mujoco
+    import synth
+
+    from benchmarks.metrics import _one_hull_model, collision_cost
+    from cast_sim.export import ExportOptions, export
+    from cast_sim.scene import Camera, Scene, SceneObject
+
+    cam = Camera(64, 48, 50.0, 50.0, 32.0, 24.0, synth.orbit_camera(40, 180, 0.6))
+    pose = np.eye(4)
+    scene = Scene(camera=cam, objects=(SceneObject("mug_0", "mug", 1, synth.mug(), pose, pose),))
+    out = tmp_path / "s"
+    export(scene, out, formats=("mjcf",), options=ExportOptions(preview=False, texture_size=0))
+    cost = collision_cost(out)
+    (o,) = cost["objects"]
+    assert o["parts"] > 2 and o["worst_excess_mm"] is not None and o["tolerance_mm"] == 2.0
+    assert cost["step_ms"] > 0 and cost["one_hull_step_ms"] > 0
+    model = _one_hull_model(out / "scene.xml")
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "mug_0")
+    colliding = [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and model.geom_contype[g]]
+    assert len(colliding) == 1

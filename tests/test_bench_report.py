@@ -164,3 +164,25 @@ def test_the_settle_loop_and_protocol_tables() -> None:
     assert [r["engine"] for r in prot] == ["mujoco", "pybullet"]
     assert prot[0]["phyrecon_stable"] == 1.0 and prot[0]["sceneeval_max_mm"] == pytest.approx(4.0)
     assert "PhyRecon" in protocol_markdown(prot)
+
+
+def test_the_collision_table() -> None:
+    from benchmarks.run import collision_markdown, collision_rows
+
+    def record(step: float, one: float, objects: list[dict]) -> dict:
+        return {"track": "rgbd", "methods": {"cast-sim": {
+            "collision": {"objects": objects, "step_ms": step, "one_hull_step_ms": one}}}}
+
+    def obj(method: str, parts: int, excess: float) -> dict:
+        return {"name": "x", "method": method, "parts": parts, "worst_excess_mm": excess,
+                "excess_share": 0.01, "coverage": 1.0, "tolerance_mm": 2.0}
+
+    rows = collision_rows([
+        record(0.2, 0.1, [obj("convex", 1, 1.0), obj("profile", 10, 1.5), obj("coacd", 30, 3.0)]),
+        record(0.3, 0.1, [obj("profile", 20, 1.9)]),
+    ])
+    (row,) = rows
+    assert row["concave_parts"] == 20 and row["max_parts"] == 30  # the convex hull is no concave object
+    assert row["within"] == pytest.approx(0.75) and row["step_ratio"] == pytest.approx(2.5)
+    assert row["methods"] == "coacd 1, convex 1, profile 2"
+    assert "| rgbd | 4 |" in collision_markdown(rows)
