@@ -47,7 +47,7 @@ from cast_sim.scene import Scene
 log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- constants
-_CACHE_VERSION = "coacd-v8"
+_CACHE_VERSION = "coacd-v9"
 """Part of every cache key: bumped whenever the parts computed for the same mesh change."""
 DECOMPOSE_STEP = "convex decomposition"
 """The step name :func:`decompose_meshes` counts objects under (see :mod:`cast_sim.progress`)."""

@@ -14,8 +14,9 @@ not searched for:
 3. **Pieces of the profile**: the (r, z) section is cut, at its deepest pocket, by a
    horizontal or a vertical line until every piece is convex to the tolerance (the deepest
    pocket under its hull): a bowl's section into its floor and a few pieces of its wall.
-4. **Parts**: a piece that reaches the axis turns into one convex part (a bowl's floor, a
-   bottle's body); a piece off the axis (a wall) into the fewest angular sectors whose chord
+4. **Parts**: a piece that reaches the axis turns into three wedges (a bowl's floor, a
+   bottle's body: three contact points under it, where one part would rest on one); a piece
+   off the axis (a wall) into the fewest angular sectors whose chord
    across its inner side stays within the tolerance of it
    (``r (1 - cos(pi / K)) sin(alpha) <= tolerance``, ``alpha`` the inner side's slope from
    the horizontal: a vertical wall takes the whole chord, a plate's shallow rim a fraction),
@@ -78,6 +79,9 @@ MIN_ROWS = 3
 """Fewer complete profile heights than this is no profile."""
 AXIS_TOUCH = 1e-6
 """A profile piece reaching within this (m) of the axis revolves whole."""
+AXIS_PIECE_SECTORS = 3
+"""Wedges a profile piece that reaches the axis (a floor, a bottle's body) is cut into: three
+parts under a base are three contact points on what it stands on."""
 MIN_SECTORS = 3
 """A wall is cut into at least this many sectors (fewer do not make a convex part each)."""
 MAX_SECTORS = 48
@@ -365,8 +369,14 @@ def profile_parts(mesh: trimesh.Trimesh, tolerance: float, max_parts: int, max_v
         rz = np.asarray(orient(outline, 1.0).exterior.coords)[:-1]
         off_axis = max(1, int((rz[:, 0] > AXIS_TOUCH).sum()))
         if rz[:, 0].min() <= AXIS_TOUCH:
-            turns = _spread(every, max(MIN_TURN_ANGLES, max_vertices // off_axis))
-            parts.append(_revolve(profile, rz, turns))
+            # A floor or a body is turned whole, but in AXIS_PIECE_SECTORS wedges: each pair
+            # of convex parts touches at one point in MuJoCo and Drake, and a flat base that
+            # is one part rests on one point.
+            bounds = np.round(np.linspace(0, len(every), AXIS_PIECE_SECTORS + 1)).astype(int)
+            for a, b in itertools.pairwise(bounds):
+                wedge = every[np.arange(a, b + 1) % len(every)]
+                parts.append(_revolve(profile, rz, _spread(wedge, max(MIN_TURN_ANGLES // AXIS_PIECE_SECTORS + 1,
+                                                                      max_vertices // off_axis))))
             continue
         sectors = _sectors(rz, tolerance)
         while True:

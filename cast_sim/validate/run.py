@@ -315,7 +315,7 @@ def _preview_settled(
 def _refresh_preview(scene_dir: Path, scene: Scene, mujoco_report: EngineReport) -> bool:
     """Render ``preview.png`` with the settled panel; False (logged) when it could not be."""
     try:
-        from cast_sim.export import write_preview
+        from cast_sim.export.preview import write_preview
     except (ImportError, AttributeError) as e:
         log.info(
             "preview not refreshed with the settled poses: cast_sim.export.write_preview unavailable (%s)",
