@@ -153,3 +153,14 @@ def test_a_ball_dropped_into_the_built_bowl_stays_in_it(tmp_path: Path) -> None:
     x, y, z = data.body("ball").xpos
     assert np.hypot(x, y) < 0.04  # inside the rim
     assert 0.008 + 0.015 - 2.5e-3 < z < 0.008 + 0.015 + 2.5e-3  # on the floor, within the tolerance
+
+
+def test_a_built_base_stands_on_three_parts() -> None:
+    """MuJoCo and Drake touch two convex parts at one point: the floor is three wedges, so
+    what a bowl stands on (or holds) meets it at three points, spread round the axis."""
+    (d,) = decompose_meshes([_bowl()], CoacdOptions(tolerance_mm=2.0), use_cache=False)
+    base = [p for p in d.parts if p.bounds[0][2] < 1e-6]
+    assert len(base) == 3
+    centres = np.array([p.centroid[:2] for p in base])
+    angles = np.sort(np.degrees(np.arctan2(centres[:, 1], centres[:, 0])) % 360)
+    assert np.allclose(np.diff(np.r_[angles, angles[0] + 360]), 120, atol=15)
