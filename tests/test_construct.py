@@ -164,3 +164,28 @@ def test_a_built_base_stands_on_three_parts() -> None:
     centres = np.array([p.centroid[:2] for p in base])
     angles = np.sort(np.degrees(np.arctan2(centres[:, 1], centres[:, 0])) % 360)
     assert np.allclose(np.diff(np.r_[angles, angles[0] + 360]), 120, atol=15)
+
+
+def test_only_completions_of_revolution_are_built_in_a_scene() -> None:
+    """The completion knows the shape: a box or a free-form completion stays CoACD's (and a
+    mesh with no completion on record is tried, its built parts measured)."""
+    from cast_sim.export.collision import builds_from_profile
+
+    def obj(completion: str) -> SceneObject:
+        return SceneObject("x", "object", 1, _tube(), np.eye(4), np.eye(4), completion=completion)
+
+    assert builds_from_profile(obj("carve+rotational")) and builds_from_profile(obj(""))
+    assert not builds_from_profile(obj("carve+box")) and not builds_from_profile(obj("carve"))
+    calls = []
+    real = collision._without_coacd
+
+    def spy(batch, i):
+        calls.append(batch.built[i])
+        return real(batch, i)
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(collision, "_without_coacd", spy)
+        decompose_meshes([_tube(), _tube()], CoacdOptions(tolerance_mm=2.0, threshold=0.1, resolution=500,
+                                                          mcts_iterations=30, mcts_nodes=8, mcts_max_depth=2),
+                         use_cache=False, profiles=[True, False])
+    assert calls == [True, False]

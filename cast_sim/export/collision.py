@@ -1,12 +1,15 @@
-"""Collision geometry: CoACD convex decomposition in worker processes, cached, capped.
+"""Collision geometry: parts built from a profile, or CoACD in worker processes; cached, capped.
 
-Each mesh is decomposed in its own short-lived worker process (a plain Python
-script that imports only numpy and coacd, see ``_coacd_worker.py``): CoACD has
-known crashes in long loops, and a worker that crashes or exceeds the timeout is
-killed without taking the others down. Results are cached on disk keyed by the mesh geometry and the parameters.
-Nearly convex meshes skip CoACD. Every part is capped to ``max_hull_vertices``
-vertices (PhysX's limit is 64) and each object to ``max_hulls`` parts; below that cap, the
-parts that stand off the object's surface are split (``refine.py``).
+A body with a profile about a vertical axis has its parts built from it
+(``construct.py``: instant, within the tolerance); nearly convex meshes are their hull.
+Everything else is decomposed by CoACD, each mesh in its own short-lived worker process (a
+plain Python script that imports only numpy and coacd, see ``_coacd_worker.py``): CoACD has
+known crashes in long loops, and a worker that crashes or exceeds the timeout is killed
+without taking the others down. Results are cached on disk keyed by the mesh geometry and
+the parameters. Every part is capped to ``max_hull_vertices`` vertices (PhysX's limit is 64)
+and each object to ``max_hulls`` parts; below that cap, CoACD's parts that stand off the
+object's surface are split (``refine.py``). Every object's parts are measured against its
+mesh (``collision_fit``).
 """
 
 from __future__ import annotations
@@ -64,6 +67,8 @@ FLAT_SEEDS = 8
 """Outline vertices of each flat side that the vertex cap keeps first."""
 LEVEL_TOL = 3e-4
 """Vertices within this distance (m) of an object's lowest (highest) height form its base (top)."""
+PROFILE_COMPLETION = "rotational"
+"""The completion (``carve+rotational``) whose objects' parts are built from their profile."""
 BUILT_EXCESS_SHARE = 0.02
 """Parts built from a profile are kept when at most this share of their area stands more than
 the tolerance outside the mesh..."""
@@ -94,14 +99,13 @@ class Decomposition:
     warning: str | None = None
     fit: PartFit | None = None
 
-    def fit_record(self, tolerance: float) -> dict[str, float]:
-        """What ``scene.json`` ``collision_fit`` says of these parts (empty without a fit)."""
-        if self.fit is None:
-            return {}
-        return {"tolerance_mm": round(tolerance * 1000, 3),
-                "worst_excess_mm": round(self.fit.worst_excess * 1000, 3),
-                "excess_share": round(self.fit.excess_share, 4),
-                "coverage": round(self.fit.coverage, 4)}
+
+def fit_record(fit: PartFit | None, tolerance: float) -> dict[str, float]:
+    """What ``scene.json`` ``collision_fit`` says of a fit (empty without one)."""
+    if fit is None:
+        return {}
+    return {"tolerance_mm": round(tolerance * 1000, 3), "worst_excess_mm": round(fit.worst_excess * 1000, 3),
+            "excess_share": round(fit.excess_share, 4), "coverage": round(fit.coverage, 4)}
 
 
 def geometry_only(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -583,6 +587,8 @@ class _Batch:
     use_cache: bool
     say: Progress
 
+    built: list[bool] = field(default_factory=list)
+    """Per mesh, whether its parts may be built from a profile."""
     surfaces: dict[int, SurfaceQuery] = field(default_factory=dict)
 
     def cache_path(self, i: int) -> Path:
@@ -620,7 +626,7 @@ def _without_coacd(batch: _Batch, i: int) -> Decomposition | _Job:
             _cache_write(batch.cache_path(i), d)
         batch.say(f"{batch.names[i]}: nearly convex (volume ratio {volume_ratio:.3f}), 1 part")
         return d
-    if coacd.construct and (built := _built(batch, i)) is not None:
+    if batch.built[i] and (built := _built(batch, i)) is not None:
         d = replace(built, seconds=time.monotonic() - t0)
         if batch.use_cache:
             _cache_write(batch.cache_path(i), d)
@@ -729,8 +735,10 @@ def decompose_meshes(
     names: Sequence[str] | None = None,
     progress: Progress | None = None,
     on_wait: Callable[[], None] | None = None,
+    profiles: Sequence[bool] | None = None,
 ) -> list[Decomposition]:
-    """Convex parts of every mesh: cache, else convex skip, else CoACD in workers, else hull.
+    """Convex parts of every mesh: cache, else convex skip, else built from a profile, else
+    CoACD in workers, else hull.
 
     Args:
         meshes: Meshes to decompose (any frame; parts come back in the same frame).
@@ -743,6 +751,8 @@ def decompose_meshes(
         on_wait: Called once, just before this thread starts waiting on CoACD workers
             (not at all when every mesh is cached or convex): a caller's chance to use the
             idle time.
+        profiles: Per mesh, whether its parts may be built from a profile (with
+            ``coacd.construct``); None = every mesh's may.
 
     Returns:
         One :class:`Decomposition` per mesh, in order. Failures become ``hull-fallback``
@@ -752,7 +762,9 @@ def decompose_meshes(
     cache_root = (Path(cache_dir) if cache_dir is not None else ExportOptions().resolved_cache_dir()) / "coacd"
     n_workers = jobs if jobs > 0 else max(1, os.cpu_count() or 1)
     geoms = [geometry_only(m) for m in meshes]
-    batch = _Batch(coacd=coacd, geoms=geoms, keys=[_cache_key(g, coacd) for g in geoms],
+    built = [coacd.construct and (profiles is None or bool(profiles[i])) for i in range(len(meshes))]
+    keys = [_cache_key(g, replace(coacd, construct=b)) for g, b in zip(geoms, built, strict=True)]
+    batch = _Batch(coacd=coacd, geoms=geoms, keys=keys, built=built,
                    names=names, cache_root=cache_root, use_cache=use_cache,
                    say=progress or (lambda _msg: None))
 
@@ -778,6 +790,13 @@ def decompose_meshes(
         report_count(progress, DECOMPOSE_STEP, len(results) - len(todo), len(results))
         _run_coacd(batch, todo, n_parallel, max(1, n_workers // n_parallel), on_wait, on_done)
     return [r for r in results if r is not None]
+
+
+def builds_from_profile(o) -> bool:
+    """Whether an object's parts may be built from its profile: its completion is of
+    revolution (the completion knows the shape; a box or a free-form body stays CoACD's), or
+    it has no completion on record (a mesh from elsewhere: the built parts are measured)."""
+    return not o.completion or o.completion.endswith(PROFILE_COMPLETION)
 
 
 def compute_collision(
@@ -808,13 +827,14 @@ def compute_collision(
         names=[o.name for o in todo],
         progress=progress,
         on_wait=on_wait,
+        profiles=[builds_from_profile(o) for o in todo],
     )
     by_name = {o.name: d for o, d in zip(todo, decs, strict=True)}
     objects = []
     for o in scene.objects:
         d = by_name.get(o.name)
         objects.append(o if d is None else replace(o, collision=d.parts, collision_method=d.method,
-                                                   collision_fit=d.fit_record(options.coacd.tolerance)))
+                                                   collision_fit=fit_record(d.fit, options.coacd.tolerance)))
     out = _fill_fits(scene.with_objects(objects), options.coacd)
     for d in decs:
         if d.warning:
@@ -830,7 +850,6 @@ def _fill_fits(scene: Scene, coacd: CoacdOptions) -> Scene:
         g = geometry_only(o.mesh)
         if o.collision and not o.collision_fit and is_closed(g):
             fit = part_fit(list(o.collision), SurfaceQuery(g, coacd.seed), coacd.tolerance, coacd.seed)
-            o = replace(o, collision_fit=Decomposition(o.collision, o.collision_method, fit=fit)
-                        .fit_record(coacd.tolerance))
+            o = replace(o, collision_fit=fit_record(fit, coacd.tolerance))
         objects.append(o)
     return scene.with_objects(objects)
