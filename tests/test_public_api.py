@@ -21,14 +21,20 @@ def test_every_public_name_is_its_modules_own() -> None:
     assert set(cast_sim.__all__) == {"__version__", *cast_sim._HOME}
 
 
-def test_importing_the_package_loads_no_heavy_library() -> None:
-    code = ("import sys, cast_sim; "
-            "print(sorted(m for m in ('torch', 'open3d', 'mujoco', 'pybullet', 'trimesh', 'coacd') "
-            "if m in sys.modules))")
+HEAVY = ("torch", "open3d", "mujoco", "pybullet", "trimesh", "coacd", "scipy")
+
+
+def _heavy_loaded(code: str) -> str:
+    """What of :data:`HEAVY` a fresh interpreter has loaded after ``code`` (printed as a list)."""
+    code += f"\nimport sys\nprint(sorted(m for m in {HEAVY!r} if m in sys.modules))"
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                        check=False)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.strip() == "[]"
+    return p.stdout.strip()
+
+
+def test_importing_the_package_loads_no_heavy_library() -> None:
+    assert _heavy_loaded("import cast_sim") == "[]"
 
 
 def test_an_unknown_name_is_an_attribute_error() -> None:
@@ -42,18 +48,13 @@ def test_an_unknown_name_is_an_attribute_error() -> None:
 
 def test_the_options_of_every_stage_load_no_heavy_library() -> None:
     """The CLI builds (and checks) every stage's options before any work: they stay cheap."""
-    code = ("import sys\n"
-            "from cast_sim.reconstruct import ReconstructOptions\n"
-            "from cast_sim.correct import CorrectOptions, SettleLoopOptions\n"
-            "from cast_sim.export import CoacdOptions, ExportOptions\n"
-            "from cast_sim.validate.report import ValidateOptions\n"
-            "ReconstructOptions(); CorrectOptions(); SettleLoopOptions(); ExportOptions(); ValidateOptions()\n"
-            "print(sorted(m for m in ('torch', 'open3d', 'mujoco', 'pybullet', 'trimesh', 'coacd', 'scipy') "
-            "if m in sys.modules))")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       check=False)
-    assert p.returncode == 0, p.stderr
-    assert p.stdout.strip() == "[]"
+    assert _heavy_loaded(
+        "from cast_sim.reconstruct import ReconstructOptions\n"
+        "from cast_sim.correct import CorrectOptions, SettleLoopOptions\n"
+        "from cast_sim.export import CoacdOptions, ExportOptions\n"
+        "from cast_sim.validate.report import ValidateOptions\n"
+        "ReconstructOptions(); CorrectOptions(); SettleLoopOptions(); ExportOptions(); ValidateOptions()"
+    ) == "[]"
 
 
 def test_a_missing_photo_is_refused_before_the_stages_load(tmp_path) -> None:

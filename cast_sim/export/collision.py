@@ -45,7 +45,7 @@ from cast_sim.export.refine import (
     refine_parts,
 )
 from cast_sim.progress import Progress, report_count
-from cast_sim.scene import Scene
+from cast_sim.scene import Scene, SceneObject
 
 log = logging.getLogger(__name__)
 
@@ -792,7 +792,7 @@ def decompose_meshes(
     return [r for r in results if r is not None]
 
 
-def builds_from_profile(o) -> bool:
+def builds_from_profile(o: SceneObject) -> bool:
     """Whether an object's parts may be built from its profile: its completion is of
     revolution (the completion knows the shape; a box or a free-form body stays CoACD's), or
     it has no completion on record (a mesh from elsewhere: the built parts are measured)."""
@@ -847,8 +847,7 @@ def _fill_fits(scene: Scene, coacd: CoacdOptions) -> Scene:
     the correction's conform moves a mesh and its parts together)."""
     objects = []
     for o in scene.objects:
-        g = geometry_only(o.mesh)
-        if o.collision and not o.collision_fit and is_closed(g):
+        if o.collision and not o.collision_fit and is_closed(g := geometry_only(o.mesh)):
             fit = part_fit(list(o.collision), SurfaceQuery(g, coacd.seed), coacd.tolerance, coacd.seed)
             o = replace(o, collision_fit=fit_record(fit, coacd.tolerance))
         objects.append(o)

@@ -35,15 +35,12 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
 
+from cast_sim.export.refine import SurfaceQuery, part_fit
 from cast_sim.geometry import Raycaster
-
-if TYPE_CHECKING:
-    from cast_sim.export.refine import SurfaceQuery
 
 # ----------------------------------------------------------------------------- constants
 AXIS_LAYERS = 24
@@ -319,8 +316,6 @@ def _sectors(rz: np.ndarray, tolerance: float) -> int:
 
 def _beyond(parts: list[np.ndarray], surface: SurfaceQuery, tolerance: float, seed: int) -> float:
     """Share of the hulls' area of ``parts`` more than ``tolerance`` outside ``surface``."""
-    from cast_sim.export.refine import part_fit
-
     hulls = [trimesh.convex.convex_hull(p) for p in parts]
     return part_fit(hulls, surface, tolerance, seed, coverage=False).excess_share
 

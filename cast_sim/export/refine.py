@@ -306,9 +306,9 @@ def part_fit(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance: flo
     worst, beyond, area = 0.0, 0.0, 0.0
     for p in parts:
         on_hull, _ = _hull_samples(np.asarray(p.triangles, float), np.asarray(p.face_normals, float), rng)
-        outside = surface.distance(on_hull)
-        worst = max(worst, float(outside.max()), float(surface.distance(np.asarray(p.vertices)).max()))
-        beyond += float(p.area) * float(np.mean(outside > tolerance))
+        outside = surface.distance(np.vstack([on_hull, np.asarray(p.vertices, float)]))
+        worst = max(worst, float(outside.max()))
+        beyond += float(p.area) * float(np.mean(outside[:len(on_hull)] > tolerance))
         area += float(p.area)
     covered = covered_samples(parts, surface, tolerance) if coverage else np.ones(1, bool)
     return PartFit(worst_excess=max(worst, 0.0), excess_share=beyond / area if area else 0.0,
