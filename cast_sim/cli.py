@@ -442,7 +442,7 @@ NoValidateOpt = Annotated[bool, _opt("--no-validate", panel=VALIDATION, flag=Tru
 EngineOpt = Annotated[str, _opt("--engine", panel=VALIDATION, help="Validation engines, a comma list of mujoco, pybullet, drake.")]
 SecondsOpt = Annotated[float, _opt("--seconds", panel=VALIDATION, help="Settle time, s.")]
 SettleRoundsOpt = Annotated[int, _opt("--settle-rounds", panel=VALIDATION, help="Settle loop: most checks in MuJoCo and PyBullet after the export, repairing what moves between them (0: no loop).")]
-SettleBudgetOpt = Annotated[float, _opt("--settle-budget", panel=VALIDATION, help="Settle loop: seconds after which no further round starts.")]
+SettleBudgetOpt = Annotated[float, _opt("--settle-budget", panel=VALIDATION, help="Settle loop: CPU seconds after which no further round starts.")]
 RerunOpt = Annotated[Path | None, _opt("--rerun", panel=VALIDATION, help="Write the settle runs as a Rerun .rrd (a bare name or a path inside --out goes into the scene folder).")]
 NoRerunCollisionOpt = Annotated[bool, _opt("--no-rerun-collision", panel=VALIDATION, flag=True, help="Leave the convex collision parts out of the Rerun recording.")]
 StrictOpt = Annotated[bool, _opt("--strict", panel=VALIDATION, flag=True, help="Exit 1 when any object is unstable.")]

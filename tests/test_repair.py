@@ -187,6 +187,26 @@ def test_a_budget_that_runs_out_is_said(tmp_path: Path) -> None:
     assert any("ball still move" in w and "rounds ran out" in w for w in repaired.warnings)
 
 
+def test_a_cpu_budget_that_runs_out_stops_the_loop_after_its_first_check(tmp_path: Path) -> None:
+    out = tmp_path / "cpu"
+    scene = export_scene(out, [sloped_sphere()])
+    repaired, _ = settle_loop(out, scene, FORMATS, EXPORT, replace(LOOP, budget_s=1e-6))
+    record = repaired.correction["settle_loop"]
+    assert record["status"] == "budget" and record["checks"] == 1 and record["repairs"] == []
+    assert record["cpu_seconds"] > 1e-6
+    assert any("ball still move" in w and "time budget ran out" in w for w in repaired.warnings)
+
+
+def test_a_base_extension_never_passes_the_part_cap(tmp_path: Path) -> None:
+    out = tmp_path / "cap"
+    capped = replace(EXPORT, coacd=replace(EXPORT.coacd, max_hulls=1))
+    scene = export_scene(out, [sloped_sphere()])
+    repaired, _ = settle_loop(out, scene, FORMATS, capped, LOOP)
+    assert all(r["repair"] != "extend_base" for r in repairs_of(repaired))
+    assert repairs_of(repaired)[0]["repair"] in ("reseat", "settled")  # the next rung
+    assert all(len(o.collision) <= 1 for o in load(out).objects)
+
+
 def test_every_cause_has_a_ladder_and_options_check_themselves() -> None:
     assert set(LADDERS) == set(CAUSES)
     with pytest.raises(OptionError, match="rounds"):

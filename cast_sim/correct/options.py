@@ -77,7 +77,8 @@ class SettleLoopOptions:
     Attributes:
         rounds: Most settle checks (the first diagnoses; each later one follows a repair).
             0 turns the loop off.
-        budget_s: Wall-clock seconds after which no further round starts.
+        budget_s: CPU seconds of this process after which no further round starts (CPU
+            time, not wall time: a busy machine does not cut the loop short).
         engines: The engines that check, a subset of :data:`LOOP_ENGINES` (one whose
             format is not exported is skipped).
         seconds: Simulated time of each check, s.

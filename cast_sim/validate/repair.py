@@ -21,7 +21,8 @@ One round is a check and, when something moved, a diagnosis and a repair:
    than :data:`SETTLED_MAX_MOVE`.
 
 The loop ends when both engines agree that everything stays, or when ``rounds`` checks or
-``budget_s`` seconds are used up (said in a warning); repairs that leave as many objects
+``budget_s`` CPU seconds of this process are used up (said in a warning; CPU time, not wall
+time, so that what else runs on the machine does not change the scene); repairs that leave as many objects
 moving as an earlier check found are undone. Every repair is recorded in ``scene.json``
 (``correction.settle_loop``) with its cause, what changed and how far the visible surface
 moved; every refused settled pose too.
@@ -460,6 +461,9 @@ class _State:
     """What the loop carries from round to round."""
 
     scene: Scene
+    max_parts: int
+    """The cap on collision parts per object (``CoacdOptions.max_hulls``): a base extension
+    that would pass it is no repair."""
     step: dict[str, int] = field(default_factory=dict)
     """How far along its cause's ladder each object is."""
     repairs: list[Repair] = field(default_factory=list)
@@ -509,7 +513,8 @@ def _repair_round(
             after, detail = _separate(o, poses, overlaps)
         elif repair == "extend_base":
             current = scene.with_objects(list(objects.values()))
-            extended = _extend_base(o, before, _others(current, poses, d.name), scene)
+            extended = (None if len(o.collision) >= state.max_parts
+                        else _extend_base(o, before, _others(current, poses, d.name), scene))
             if extended is None:
                 repair = "reseat"
                 state.step[d.name] += 1
@@ -613,7 +618,8 @@ def settle_loop(
     if options.rounds == 0 or not engines or not scene.objects:
         return scene, {}
     t0 = time.perf_counter()
-    state = _State(scene)
+    cpu0 = time.process_time()
+    state = _State(scene, max_parts=export_options.coacd.max_hulls)
     overlaps = _Overlaps(scene_dir, scene) if "mujoco" in engines else None
     first: dict[str, float] = {}
     reports: dict[str, EngineReport] = {}
@@ -635,7 +641,7 @@ def settle_loop(
         say(f"settle loop, round {round_}: {len(moving)} to repair ({', '.join(moving)})")
         if round_ == options.rounds:
             break
-        if time.perf_counter() - t0 > options.budget_s:
+        if time.process_time() - cpu0 > options.budget_s:
             status = "budget"
             break
         if not _repair_round(state, reports, overlaps, round_, moving):
@@ -659,6 +665,7 @@ def settle_loop(
         "checks": checks_run,
         "reverted_to_check": reverted,
         "seconds": round(time.perf_counter() - t0, 3),
+        "cpu_seconds": round(time.process_time() - cpu0, 3),
         "engines": list(engines),
         "stable_before": {e: round(f, 4) for e, f in first.items()},
         "stable_after": {e: round(r.stable_fraction, 4) for e, r in reports.items()},
