@@ -13,7 +13,7 @@ import trimesh
 
 from cast_sim.checks import OptionError
 from cast_sim.export import CoacdOptions, ExportOptions, collision, decompose_meshes, export
-from cast_sim.export.construct import profile_parts, read_profile
+from cast_sim.export.construct import CHORD_SHARE, profile_parts, read_profile
 from cast_sim.export.refine import SurfaceQuery, part_fit
 from cast_sim.scene import Camera, Scene, SceneObject, load
 
@@ -65,16 +65,23 @@ def test_a_looser_tolerance_takes_fewer_parts() -> None:
     assert counts[0] > counts[1] > counts[2]
 
 
-def test_a_tube_is_cut_into_as_many_sectors_as_its_chord_needs() -> None:
-    """A vertical wall of inner radius r takes K sectors with r (1 - cos(pi / K)) <= tolerance."""
+def test_a_tube_is_cut_into_as_many_sectors_as_its_centred_chord_needs() -> None:
+    """A vertical wall of inner radius r takes about the fewest K sectors with
+    r tan^2(pi / 2K) <= CHORD_SHARE tolerance: each chord is centred on the bore, so the parts
+    stand out of it and leave it uncovered by as much, each within the tolerance (and take
+    fewer sectors than a chord through the bore, r (1 - cos(pi / K)) <= tolerance)."""
     tolerance = 1e-3
     points = profile_parts(_tube(), tolerance, 64, 64)
     assert points is not None
-    need = int(np.ceil(np.pi / np.arccos(1.0 - tolerance / 0.03)))
-    assert need <= len(points) <= 2 * need
+    need = int(np.ceil(np.pi / (2.0 * np.arctan(np.sqrt(CHORD_SHARE * tolerance / 0.03)))))
+    through_the_bore = int(np.ceil(np.pi / np.arccos(1.0 - tolerance / 0.03)))
+    assert need <= len(points) <= need + 1 < through_the_bore
     hulls = [trimesh.convex.convex_hull(p) for p in points]
-    fit = part_fit(hulls, SurfaceQuery(_tube()), tolerance)
-    assert fit.worst_excess <= tolerance * 1.01 and fit.coverage >= 0.99
+    surface = SurfaceQuery(_tube())
+    fit = part_fit(hulls, surface, tolerance)
+    assert fit.worst_excess <= CHORD_SHARE * tolerance * 1.05 and fit.coverage >= 0.99
+    # The bore at a sector's end is uncovered by half the sagitta, no more.
+    assert part_fit(hulls, surface, CHORD_SHARE * tolerance * 1.05).coverage == 1.0
 
 
 def test_the_profile_of_a_bowl_has_its_floor_and_its_opening() -> None:
@@ -189,3 +196,72 @@ def test_only_completions_of_revolution_are_built_in_a_scene() -> None:
                                                           mcts_iterations=30, mcts_nodes=8, mcts_max_depth=2),
                          use_cache=False, profiles=[True, False])
     assert calls == [True, False]
+
+
+def _slit_tube() -> trimesh.Trimesh:
+    """The tube with a 3 mm slit round its wall at mid-height, bridged by three thin posts
+    (a completion's seen and unseen halves that barely join): watertight, one body."""
+    tube = _tube()
+    slit = trimesh.creation.annulus(r_min=0.025, r_max=0.04, height=0.003, sections=96)
+    slit.apply_translation((0.0, 0.0, 0.03))
+    cut = tube.difference(slit, engine="manifold")
+    posts = []
+    for a in np.radians([0.0, 120.0, 240.0]):
+        post = trimesh.creation.box((0.005, 0.004, 0.004))
+        post.apply_translation((0.0325 * np.cos(a), 0.0325 * np.sin(a), 0.03))
+        posts.append(post)
+    return cut.union(trimesh.util.concatenate(posts), engine="manifold")
+
+
+def test_a_slit_in_a_wall_is_bridged_by_the_profile() -> None:
+    """Most rays at the slit's height pass through the wall: the profile still runs from the
+    base to the top (the slit bridged from the heights beside it), not over one half."""
+    tube = _slit_tube()
+    assert tube.is_watertight and tube.body_count == 1
+    profile = read_profile(tube, 1e-3)
+    assert profile is not None
+    assert profile.z[0] == pytest.approx(0.0) and profile.z[-1] == pytest.approx(0.06)
+    assert np.allclose(profile.r_in, 0.03, atol=5e-4) and np.allclose(profile.r_out, 0.035, atol=5e-4)
+    points = profile_parts(tube, 1e-3, 64, 64, SurfaceQuery(tube))
+    assert points is not None
+    assert min(p[:, 2].min() for p in points) < 1e-4 and max(p[:, 2].max() for p in points) > 0.06 - 1e-4
+
+
+def test_a_sliver_that_a_cut_leaves_along_another_piece_is_dropped() -> None:
+    """A wall whose bore narrows by a step deeper than the tolerance is cut across the step;
+    a sliver a cut leaves along a piece (within half the tolerance of it) is no ring of its
+    own, and the pieces kept still reach every point of the section to the tolerance."""
+    from shapely.geometry import Polygon, box
+
+    from cast_sim.export.construct import _redundant, profile_pieces
+
+    wall = Polygon([(0.0307, 0.010), (0.0379, 0.010), (0.0379, 0.108), (0.0328, 0.108), (0.0328, 0.047),
+                    (0.0307, 0.047)])
+    tolerance = 2e-3
+    pieces = profile_pieces(wall, tolerance)
+    assert pieces is not None and len(pieces) == 2
+    assert all(not _redundant(p, [q for q in pieces if q is not p], tolerance) for p in pieces)
+    assert wall.difference(pieces[0].union(pieces[1]).buffer(tolerance / 2)).area == 0.0
+    sliver, upper = box(0.0328, 0.05, 0.0329, 0.1), box(0.0329, 0.047, 0.0379, 0.108)
+    assert _redundant(sliver, [upper], tolerance) and not _redundant(upper, [sliver], tolerance)
+
+
+def test_a_box_with_a_shallow_dent_is_its_hull_and_a_tray_is_not(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One part where the hull keeps within the tolerance of the mesh (a 1 mm dent in a
+    book's cover), whatever the volume ratio says; a tray's 2 cm pocket is no such dent."""
+    _no_coacd(monkeypatch)
+
+    def pocketed(depth: float) -> trimesh.Trimesh:
+        box = trimesh.creation.box((0.06, 0.04, 0.03))
+        box.apply_translation((0.0, 0.0, 0.015))
+        pocket = trimesh.creation.box((0.056, 0.036, 2 * depth))
+        pocket.apply_translation((0.0, 0.0, 0.03))
+        return box.difference(pocket, engine="manifold")
+
+    options = CoacdOptions(tolerance_mm=2.0, convex_volume_ratio=0.99)
+    dent = pocketed(0.001)
+    assert dent.volume / dent.convex_hull.volume < options.convex_volume_ratio
+    (d,) = decompose_meshes([dent], options, use_cache=False, profiles=[False])
+    assert d.method == "convex" and len(d.parts) == 1 and d.fit.worst_excess <= 1.1e-3
+    with pytest.raises(AssertionError, match="CoACD ran"):
+        decompose_meshes([pocketed(0.02)], options, use_cache=False, profiles=[False])

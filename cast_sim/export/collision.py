@@ -50,7 +50,7 @@ from cast_sim.scene import Scene, SceneObject
 log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- constants
-_CACHE_VERSION = "coacd-v9"
+_CACHE_VERSION = "coacd-v10"
 """Part of every cache key: bumped whenever the parts computed for the same mesh change."""
 DECOMPOSE_STEP = "convex decomposition"
 """The step name :func:`decompose_meshes` counts objects under (see :mod:`cast_sim.progress`)."""
@@ -70,8 +70,9 @@ LEVEL_TOL = 3e-4
 PROFILE_COMPLETION = "rotational"
 """The completion (``carve+rotational``) whose objects' parts are built from their profile."""
 BUILT_EXCESS_SHARE = 0.02
-"""Parts built from a profile are kept when at most this share of their area stands more than
-the tolerance outside the mesh..."""
+"""A mesh's hull is its one part when at most this share of the hull's area stands more than
+the tolerance outside the mesh (a book whose pages dip a little); parts built from a profile
+are kept when at most this share of their area does..."""
 BUILT_COVERAGE = 0.98
 """...and they cover at least this share of its surface to the tolerance, with the parts of
 what the profile leaves out (a mug's handle: :func:`residual_parts`)."""
@@ -619,12 +620,14 @@ def _without_coacd(batch: _Batch, i: int) -> Decomposition | _Job:
             "of non-zero volume)"
         )
     volume_ratio = g.volume / g.convex_hull.volume if g.is_volume else 0.0
-    if volume_ratio > coacd.convex_volume_ratio:
-        d = Decomposition(parts=(hull,), method="convex", seconds=time.monotonic() - t0,
-                          fit=_fit(batch, i, [hull]))
+    fit = _fit(batch, i, [hull])
+    if volume_ratio > coacd.convex_volume_ratio or (fit is not None and fit.excess_share <= BUILT_EXCESS_SHARE):
+        d = Decomposition(parts=(hull,), method="convex", seconds=time.monotonic() - t0, fit=fit)
         if batch.use_cache:
             _cache_write(batch.cache_path(i), d)
-        batch.say(f"{batch.names[i]}: nearly convex (volume ratio {volume_ratio:.3f}), 1 part")
+        why = (f"volume ratio {volume_ratio:.3f}" if volume_ratio > coacd.convex_volume_ratio
+               else f"its hull within {coacd.tolerance_mm:g} mm of it")
+        batch.say(f"{batch.names[i]}: nearly convex ({why}), 1 part")
         return d
     if batch.built[i] and (built := _built(batch, i)) is not None:
         d = replace(built, seconds=time.monotonic() - t0)

@@ -10,17 +10,22 @@ not searched for:
    height layer lie on (points beyond the body, a handle's, are left out).
 2. **Profile**: rays from the axis outwards at every (angle, height) sample give ``r_in``
    (0 when the axis is inside the solid) and ``r_out`` (where the ray leaves that solid). The
-   profile is their median over the angles; each angle keeps how far it departs from it.
+   profile is their median over the angles; each angle keeps how far it departs from it. It
+   runs from the lowest to the highest height most rays meet; a height between them that
+   most rays pass through (a slit where a completion's halves barely join) is bridged.
 3. **Pieces of the profile**: the (r, z) section is cut, at its deepest pocket, by a
-   horizontal or a vertical line until every piece is convex to the tolerance (the deepest
-   pocket under its hull): a bowl's section into its floor and a few pieces of its wall.
+   horizontal or a vertical line (the one whose pieces make fewer parts) until every piece is
+   convex to the tolerance (the deepest pocket under its hull): a bowl's section into its
+   floor and a few pieces of its wall. A sliver a cut leaves along another piece is dropped.
 4. **Parts**: a piece that reaches the axis turns into three wedges (a bowl's floor, a
    bottle's body: three contact points under it, where one part would rest on one); a piece
-   off the axis (a wall) into the fewest angular sectors whose chord
-   across its inner side stays within the tolerance of it
-   (``r (1 - cos(pi / K)) sin(alpha) <= tolerance``, ``alpha`` the inner side's slope from
-   the horizontal: a vertical wall takes the whole chord, a plate's shallow rim a fraction),
-   more when the sectors measured against the mesh stand off farther. At every angle a
+   off the axis (a wall) into the fewest angular sectors whose chord across its inner side,
+   centred on it (its ends inside the wall, its middle outside), keeps within
+   :data:`CHORD_SHARE` of the tolerance on either side
+   (``r tan^2(pi / 2K) |n_r| <= CHORD_SHARE tolerance``, ``n_r`` the radial part of the
+   inner side's normal: a vertical wall takes the whole chord, a plate's shallow rim a
+   fraction), more while the sectors measured against the mesh stand off farther and more
+   sectors bring that down. At every angle a
    piece's points follow that angle's own radii, so a body a little out of round (or any
    body whose solid is one radial interval per angle and height: a box, an L-shaped block)
    is followed too.
@@ -70,8 +75,9 @@ base and top planes, so that the parts stand exactly where the object does."""
 RAY_EXIT_STEP = 1e-5
 """A ray re-cast from where it entered the solid starts this far (m) beyond the entry."""
 MIN_HIT_SHARE = 0.5
-"""A height at which fewer rays than this share meet the solid (above a rim that is not
-level, a rounded top) ends the profile."""
+"""A height at which fewer rays than this share meet the solid is beyond the profile's ends
+(above a rim that is not level, a rounded top) or, between heights that they meet, a slit
+in the wall that the profile bridges."""
 MIN_ROWS = 3
 """Fewer complete profile heights than this is no profile."""
 AXIS_TOUCH = 1e-6
@@ -79,6 +85,17 @@ AXIS_TOUCH = 1e-6
 AXIS_PIECE_SECTORS = 3
 """Wedges a profile piece that reaches the axis (a floor, a bottle's body) is cut into: three
 parts under a base are three contact points on what it stands on."""
+REDUNDANT_SHARE = 0.5
+"""A profile piece that lies within this share of the tolerance of the other pieces is
+dropped..."""
+REDUNDANT_AREA = 1e-3
+"""...to this share of its area."""
+CHORD_SHARE = 0.75
+"""A wall's sectors are as few as keep the sagitta of their chord across its inner side
+within twice this share of the tolerance: the chord is centred on the inner side (its ends
+inside the wall, its middle outside), so the parts stand outside the surface by, and leave
+it uncovered by, at most this share of the tolerance each; the rest is the outline's
+simplification's and the angles' in between."""
 MIN_SECTORS = 3
 """A wall is cut into at least this many sectors (fewer do not make a convex part each)."""
 MAX_SECTORS = 48
@@ -86,8 +103,10 @@ MAX_SECTORS = 48
 SECTOR_EXCESS_SHARE = 0.01
 """A wall's sectors are multiplied while more than this share of their area stands more than
 the tolerance outside the mesh..."""
-SECTOR_GROWTH = 1.5
-"""...by this factor each time."""
+SECTOR_GROWTH = 1.25
+"""...by this factor each time..."""
+SECTOR_PROGRESS = 0.8
+"""...while each time that share falls below this share of the last one's."""
 OUTLINE_SIMPLIFY = 0.25
 """A profile piece's outline is simplified to this share of the tolerance before it is turned."""
 MIN_TURN_ANGLES = 16
@@ -215,21 +234,24 @@ def read_profile(mesh: trimesh.Trimesh, tolerance: float, seed: int = 0) -> Prof
     angles = np.linspace(0.0, 2 * np.pi, PROFILE_ANGLES, endpoint=False)
     r_in, r_out = _rays(Raycaster([mesh]), center, angles, cast)
     hit = np.isfinite(r_out).mean(axis=0) >= MIN_HIT_SHARE
-    if not hit.any():
+    if hit.sum() < MIN_ROWS:
         return None
-    # The longest run of heights that nearly every ray meets (a base or a top that is not
-    # level has a few heights that only some rays meet below or above it).
-    edges = np.flatnonzero(np.diff(np.r_[0, hit.astype(int), 0]))
-    starts, ends = edges[::2], edges[1::2]
-    k = int(np.argmax(ends - starts))
-    rows = slice(int(starts[k]), int(ends[k]))
-    if ends[k] - starts[k] < MIN_ROWS:
-        return None
+    # From the lowest to the highest height that nearly every ray meets (a base or a top
+    # that is not level has a few heights that only some rays meet below or above it). A
+    # height between them that most rays pass through is a slit in the wall (where a
+    # completion's seen and unseen halves join): the profile bridges it from the heights
+    # beside, and the fit of the parts judges the bridge.
+    found = np.flatnonzero(hit)
+    rows = slice(int(found[0]), int(found[-1]) + 1)
     r_in, r_out = r_in[:, rows], r_out[:, rows]
-    for r in (r_in, r_out):  # the few rays of a height that missed: from the angles beside
-        for row in np.flatnonzero(np.isnan(r).any(axis=0)):
+    met, heights = hit[rows], z[rows]
+    for r in (r_in, r_out):
+        r[:, ~met] = np.nan
+        for row in np.flatnonzero(met & np.isnan(r).any(axis=0)):  # the few rays that missed
             miss = np.isnan(r[:, row])
             r[miss, row] = np.interp(angles[miss], angles[~miss], r[~miss, row], period=2 * np.pi)
+        for i in range(len(angles)):  # the slits: from the heights below and above
+            r[i, ~met] = np.interp(heights[~met], heights[met], r[i, met])
     outer = np.percentile(r_out, PROFILE_PERCENTILE, axis=0)
     inner = np.percentile(r_in, 100.0 - PROFILE_PERCENTILE, axis=0)
     if not (inner < outer).all():
@@ -264,10 +286,28 @@ def _split(piece, at: np.ndarray) -> list[list]:
     return ways
 
 
+def _estimate(piece, tolerance: float) -> int:
+    """How many parts a profile piece turns into (step 4 of the module docstring)."""
+    rz = np.asarray(piece.exterior.coords)[:-1]
+    return AXIS_PIECE_SECTORS if rz[:, 0].min() <= AXIS_TOUCH else _sectors(rz, tolerance)
+
+
+def _redundant(piece, others: list, tolerance: float) -> bool:
+    """Whether all of ``piece`` lies within half the tolerance of ``others`` (a sliver a cut
+    left along another piece: the surface it carries is theirs to cover)."""
+    from shapely.ops import unary_union
+
+    if not others:
+        return False
+    near = unary_union(others).buffer(REDUNDANT_SHARE * tolerance)
+    return piece.difference(near).area <= REDUNDANT_AREA * piece.area
+
+
 def profile_pieces(section, tolerance: float) -> list | None:
-    """The section cut into pieces convex to ``tolerance`` (module docstring, step 3), each cut
-    the one of the two through the deepest pocket that leaves the shallower pockets; None when
-    that takes more than :data:`MAX_PIECES`."""
+    """The section cut into pieces convex to ``tolerance`` (module docstring, step 3): each
+    cut the one of the two through the deepest pocket whose pieces turn into fewer parts
+    (then: that leaves the shallower pockets); pieces left within half the tolerance of the
+    others are dropped. None when that takes more than :data:`MAX_PIECES`."""
     done: list = []
     todo = [g for g in getattr(section, "geoms", [section]) if g.area > 0.0]
     while todo:
@@ -279,10 +319,16 @@ def profile_pieces(section, tolerance: float) -> list | None:
             ways = _split(piece, at)
             if not ways:
                 return None
-            todo += min(ways, key=lambda parts: (max(_pocket(g)[0] for g in parts), len(parts)))
+            todo += min(ways, key=lambda parts: (sum(_estimate(g, tolerance) for g in parts),
+                                                 max(_pocket(g)[0] for g in parts), len(parts)))
         if len(done) + len(todo) > MAX_PIECES:
             return None
-    return done
+    kept = list(done)
+    for piece in sorted(done, key=lambda g: g.area):  # the smallest first
+        rest = [g for g in kept if g is not piece]
+        if _redundant(piece, rest, tolerance):
+            kept = rest
+    return kept
 
 
 def _revolve(profile: Profile, rz: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -295,10 +341,10 @@ def _revolve(profile: Profile, rz: np.ndarray, k: np.ndarray) -> np.ndarray:
                      np.broadcast_to(rz[:, 1], r.shape)], axis=-1).reshape(-1, 3)
 
 
-def _sectors(rz: np.ndarray, tolerance: float) -> int:
-    """The fewest sectors whose chord across the piece's inner side stays within ``tolerance``
-    of it: per edge facing the axis, a chord ``r (1 - cos(pi / K))`` inside lies ``|n_r|``
-    times that far from the edge (``n_r`` the radial part of its outward normal)."""
+def _inner_reach(rz: np.ndarray) -> float:
+    """How far a chord's sagitta across the piece's inner side stands off it, per unit of the
+    radial sagitta: per edge facing the axis, ``r |n_r|`` (``n_r`` the radial part of its
+    outward normal; a vertical wall takes the whole chord, a plate's shallow rim a fraction)."""
     closed = np.vstack([rz, rz[:1]])
     d = np.diff(closed, axis=0)
     length = np.hypot(d[:, 0], d[:, 1])
@@ -307,11 +353,35 @@ def _sectors(rz: np.ndarray, tolerance: float) -> int:
     n_r = np.where(ok, d[:, 1] / np.where(ok, length, 1.0), 0.0)
     facing = n_r < 0.0
     if not facing.any():
+        return 0.0
+    return float((np.maximum(closed[:-1, 0], closed[1:, 0])[facing] * -n_r[facing]).max())
+
+
+def _sectors(rz: np.ndarray, tolerance: float, angles: int = PROFILE_ANGLES) -> int:
+    """The fewest sectors (each spanning whole steps of ``angles`` rays) whose centred chord
+    across the piece's inner side keeps within ``CHORD_SHARE tolerance`` of it on both sides:
+    the chord across a sector of half-angle ``t``, centred (:func:`_centred`), stands
+    ``r tan^2(t / 2)`` off the arc of radius ``r``."""
+    reach = _inner_reach(rz)
+    allowance = CHORD_SHARE * tolerance
+    if reach <= allowance:
         return MIN_SECTORS
-    reach = float((np.maximum(closed[:-1, 0], closed[1:, 0])[facing] * -n_r[facing]).max())
-    if reach <= tolerance:
-        return MIN_SECTORS
-    return max(MIN_SECTORS, int(np.ceil(np.pi / np.arccos(1.0 - tolerance / reach))))
+    widest = 4.0 * np.arctan(np.sqrt(allowance / reach))  # the widest sector's angle
+    steps = max(1, int(np.floor(widest / (2.0 * np.pi / angles))))
+    return max(MIN_SECTORS, int(np.ceil(angles / steps)))
+
+
+def _centred(profile: Profile, rz: np.ndarray, angle: float) -> np.ndarray:
+    """``rz`` with the points of its inner side moved out so that the chord across ``angle``
+    (rad, the widest sector's) runs as far inside the wall at its ends as outside it in its
+    middle, ``r tan^2(angle / 4)`` (never past the middle of the wall). Points on the outer
+    side stay."""
+    r, z = rz[:, 0], rz[:, 1]
+    r_in = np.interp(z, profile.z, profile.r_in)
+    r_out = np.interp(z, profile.z, profile.r_out)
+    inner = 1.0 - np.clip((r - r_in) / np.maximum(r_out - r_in, 1e-9), 0.0, 1.0)
+    shift = np.minimum(r * np.tan(0.25 * angle) ** 2, 0.5 * (r_out - r_in))
+    return np.column_stack([r + inner * shift, z])
 
 
 def _beyond(parts: list[np.ndarray], surface: SurfaceQuery, tolerance: float, seed: int) -> float:
@@ -374,19 +444,32 @@ def profile_parts(mesh: trimesh.Trimesh, tolerance: float, max_parts: int, max_v
                                                                       max_vertices // off_axis))))
             continue
         sectors = _sectors(rz, tolerance)
+        ring, share = None, np.inf
         while True:
             if sectors > MAX_SECTORS:
-                return None
+                if ring is None:
+                    return None
+                break
             # Sector bounds on the rays' angles, as evenly as they fall.
             bounds = np.round(np.linspace(0, len(every), sectors + 1)).astype(int)
-            ring = [_revolve(profile, rz, _spread(every[np.arange(a, b + 1) % len(every)],
-                                                  max(2, max_vertices // off_axis)))
-                    for a, b in itertools.pairwise(bounds)]
-            # The chord is measured, not only predicted: a wall that is not a clean cone (a
-            # curved or a dented one) stands off its chord farther than the formula says.
-            if surface is None or _beyond(ring, surface, tolerance, seed) <= SECTOR_EXCESS_SHARE:
+            centred = _centred(profile, rz, float(np.diff(bounds).max()) * 2.0 * np.pi / len(every))
+            trial = [_revolve(profile, centred, _spread(every[np.arange(a, b + 1) % len(every)],
+                                                        max(2, max_vertices // off_axis)))
+                     for a, b in itertools.pairwise(bounds)]
+            if surface is None:
+                ring = trial
                 break
-            sectors = int(np.ceil(sectors * SECTOR_GROWTH))
+            # The chord is measured, not only predicted: a wall that is not a clean cone (a
+            # curved or a dented one) stands off its chord farther than the formula says. What
+            # more sectors do not bring down is the profile's own departure from the mesh (a
+            # slit it bridges): the fit of all the parts judges that.
+            beyond = _beyond(trial, surface, tolerance, seed)
+            if ring is not None and beyond > SECTOR_PROGRESS * share:
+                break
+            ring, share = trial, beyond
+            if beyond <= SECTOR_EXCESS_SHARE:
+                break
+            sectors = max(sectors + 1, int(np.ceil(sectors * SECTOR_GROWTH)))
         parts += ring
         if len(parts) > max_parts:
             return None

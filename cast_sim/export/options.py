@@ -78,8 +78,9 @@ class CoacdOptions:
     hull is used instead (with a warning). A concave completion takes seconds of CPU; the
     margin is for a machine shared with other work, where wall time runs far beyond CPU time."""
     convex_volume_ratio: float = 0.95
-    """Skip CoACD when mesh volume / convex hull volume is above this, in [0, 1]: the object is
-    nearly convex and its (capped) hull is the collision shape."""
+    """Skip CoACD when mesh volume / convex hull volume is above this, in [0, 1], or when the
+    hull keeps within ``tolerance_mm`` of the mesh (but for a sliver of its area): the object
+    is nearly convex and its (capped) hull is the collision shape."""
 
     def __post_init__(self) -> None:
         c = "CoacdOptions"
