@@ -16,7 +16,8 @@ One round is a check and, when something moved, a diagnosis and a repair:
    (:data:`LADDERS`): push an overlapping object out along the contact normal; extend the
    hidden base along gravity down to the support under the centre of mass (nothing visible
    moves; refused where the depth map saw through that space); re-seat the object in its
-   settled orientation back where the photo put it; as a last resort accept the settled
+   settled orientation back where the photo put it (pushed out of what it would then start
+   inside); as a last resort accept the settled
    pose (of it and of what it knocked), never one that moves the visible surface farther
    than :data:`SETTLED_MAX_MOVE`.
 
@@ -531,9 +532,18 @@ def _repair_round(
                 trial[d.name] = after
                 depth, _, partner = overlaps.deepest(trial, d.name)
                 if depth > PENETRATION_CAUSE:
-                    repair, after = "settled", settled
-                    detail = f"re-seated it would start {depth * 1000:.1f} mm inside {partner}"
-            if repair == "reseat":
+                    # Re-seated inside what holds it: pushed out along the overlap's normal.
+                    pushed, pushed_detail = _separate(o, trial, overlaps)
+                    trial[d.name] = pushed
+                    left, _, _ = overlaps.deepest(trial, d.name)
+                    if left > PENETRATION_CAUSE or _visible_moved(o, before, pushed, camera) > SETTLED_MAX_MOVE:
+                        repair, after = "settled", settled
+                        detail = f"re-seated it would start {depth * 1000:.1f} mm inside {partner}"
+                    else:
+                        after = pushed
+                        detail = (f"settled orientation, centre of mass back where the photo put it, "
+                                  f"{pushed_detail} with {partner}")
+            if repair == "reseat" and not detail:
                 detail = "settled orientation, centre of mass back where the photo put it"
         if repair == "settled":
             after = settled
