@@ -397,3 +397,19 @@ def test_a_fruit_in_a_bowl_gets_a_hidden_base_the_depth_map_allows_and_stays(tmp
     assert (first["object"], first["cause"], first["repair"]) == ("fruit", "rolls", "extend_base")
     assert repaired.correction["settle_loop"]["status"] == "stable"
     assert settle_both(out, load(out)) == {"mujoco": [], "pybullet": []}
+
+
+def test_a_reseat_that_would_start_inside_the_slope_is_pushed_out_of_it(tmp_path: Path) -> None:
+    """Without a base extension (the part cap), a ball that rolls down a 14 deg slope is
+    re-seated: its settled orientation back over where it started, at its settled (lower)
+    height, which lies inside the slope; it is pushed out along the overlap's normal instead
+    of taking the settled pose at once, and the loop ends stable."""
+    out = tmp_path / "reseat"
+    capped = replace(EXPORT, coacd=replace(EXPORT.coacd, max_hulls=1))
+    scene = export_scene(out, wedge_and_ball(14.0))
+    repaired, _ = settle_loop(out, scene, FORMATS, capped, LOOP)
+    first = repairs_of(repaired)[0]
+    assert (first["object"], first["cause"], first["repair"]) == ("ball", "rolls", "reseat")
+    assert "out of its overlap with wedge" in first["detail"]
+    assert repaired.correction["settle_loop"]["status"] == "stable"
+    assert settle_both(out, load(out)) == {"mujoco": [], "pybullet": []}
