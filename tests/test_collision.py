@@ -19,7 +19,8 @@ from cast_sim.export import (
     decompose_meshes,
     export,
 )
-from cast_sim.export.collision import cap_parts, capped_hull
+from cast_sim.export.collision import BUILT_EXCESS_SHARE, cap_parts, capped_hull
+from cast_sim.export.refine import SurfaceQuery, part_fit
 from cast_sim.scene import Camera, Scene, SceneObject, load
 
 # Lighter than the defaults (tests only); test_export.py uses the same values, so the
@@ -340,7 +341,7 @@ def test_refining_a_bowls_parts_brings_its_floor_down() -> None:
     0.6 mm, while the parts still fill the bowl's solid and keep the vertex cap."""
     surface, raw = _bowl_parts()
     assert _floor_excess(surface, raw) > 0.0015
-    options = CoacdOptions(max_hulls=56)
+    options = CoacdOptions(max_hulls=56, merge_to_tolerance=False)
     parts = cap_parts(raw, options, surface)
     assert len(parts) == 56
     assert _floor_excess(surface, parts) < 0.0006
@@ -349,8 +350,40 @@ def test_refining_a_bowls_parts_brings_its_floor_down() -> None:
     assert _covered(surface, parts) > 0.998 * _covered(surface, raw)
     again = cap_parts(raw, options, surface)
     assert all(np.array_equal(a.vertices, b.vertices) for a, b in zip(parts, again, strict=True))
-    off = cap_parts(raw, CoacdOptions(max_hulls=56, refine_tolerance=0.0), surface)
+    off = cap_parts(raw, CoacdOptions(max_hulls=56, refine_tolerance=0.0, merge_to_tolerance=False), surface)
     assert len(off) == 45
+
+
+def test_merging_to_the_tolerance_joins_parts_of_one_side_and_keeps_the_fit() -> None:
+    """The refined bowl's parts joined while their joint hulls keep to the 2 mm tolerance:
+    fewer parts, the floor within the tolerance, no more than a sliver of the parts' area
+    beyond it, the bowl's solid still filled; the same parts every time."""
+    surface, raw = _bowl_parts()
+    options = CoacdOptions(max_hulls=64)
+    unmerged = cap_parts(raw, replace(options, merge_to_tolerance=False), surface)
+    parts = cap_parts(raw, options, surface)
+    assert len(parts) <= 0.75 * len(unmerged)
+    assert _floor_excess(surface, parts) < options.tolerance
+    fit = part_fit(parts, SurfaceQuery(surface, 0), options.tolerance, 0)
+    assert fit.excess_share < BUILT_EXCESS_SHARE
+    assert fit.coverage > 0.99
+    assert _covered(surface, parts) > 0.998 * _covered(surface, unmerged)
+    assert max(len(p.vertices) for p in parts) <= options.max_hull_vertices
+    again = cap_parts(raw, options, surface)
+    assert all(np.array_equal(a.vertices, b.vertices) for a, b in zip(parts, again, strict=True))
+
+
+def test_merging_to_the_tolerance_makes_a_sliced_box_one_part() -> None:
+    """A box cut into four slabs is one part again: their joint hulls add nothing outside it
+    (an L's two boxes stay two: see the test above)."""
+    box = trimesh.creation.box((0.08, 0.06, 0.04))
+    slabs = []
+    for k in range(4):
+        slab = trimesh.creation.box((0.02, 0.06, 0.04))
+        slab.apply_translation((-0.03 + 0.02 * k, 0.0, 0.0))
+        slabs.append(slab)
+    assert len(cap_parts(slabs, CoacdOptions(max_hulls=8, refine_tolerance=0.0), box)) == 1
+    assert len(cap_parts(slabs, CoacdOptions(max_hulls=8, refine_tolerance=0.0, merge_to_tolerance=False), box)) == 4
 
 
 def test_refining_leaves_parts_that_follow_the_surface() -> None:

@@ -8,7 +8,8 @@ known crashes in long loops, and a worker that crashes or exceeds the timeout is
 without taking the others down. Results are cached on disk keyed by the mesh geometry and
 the parameters. Every part is capped to ``max_hull_vertices`` vertices (PhysX's limit is 64)
 and each object to ``max_hulls`` parts; below that cap, CoACD's parts that stand off the
-object's surface are split (``refine.py``). Every object's parts are measured against its
+object's surface are split, then neighbours whose joint hull keeps to the tolerance are
+joined (``refine.py``). Every object's parts are measured against its
 mesh (``collision_fit``).
 """
 
@@ -41,6 +42,7 @@ from cast_sim.export.refine import (
     PartFit,
     SurfaceQuery,
     covered_samples,
+    merge_within,
     part_fit,
     refine_parts,
 )
@@ -50,7 +52,7 @@ from cast_sim.scene import Scene, SceneObject
 log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- constants
-_CACHE_VERSION = "coacd-v10"
+_CACHE_VERSION = "coacd-v11"
 """Part of every cache key: bumped whenever the parts computed for the same mesh change."""
 DECOMPOSE_STEP = "convex decomposition"
 """The step name :func:`decompose_meshes` counts objects under (see :mod:`cast_sim.progress`)."""
@@ -361,23 +363,35 @@ def _planes(points: np.ndarray) -> np.ndarray:
 def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions,
               surface: trimesh.Trimesh | None = None) -> list[trimesh.Trimesh]:
     """Apply both caps: re-hull each part to the vertex cap, then merge down to ``max_hulls``
-    or, below it and given the object's closed ``surface``, refine the parts that stand off
-    the surface (:func:`cast_sim.export.refine.refine_parts`) up to ``max_hulls``.
-
-    Merging is greedy over all pairs: each step joins the two parts whose joint hull reaches
-    least far outside them (to 0.1 mm; then the least added volume), so neighbours along a
-    flat side go first and the cuts across a concavity (a mug's opening, a bowl's hollow) are
-    kept longest. Depth first, because that is how far the collision surface stands off the
-    object: merging by added volume alone put 3-5 mm bumps on a bowl's floor (thin but wide
-    parts cost more volume than a short, deep bridge), and a fruit in it rocked. Given the
-    object's closed ``surface``, the depth is measured against it (see :func:`_bulge`).
-    """
+    (:func:`_merge_to_cap`) or, below it and given the object's closed ``surface``, refine the
+    parts that stand off the surface (:func:`cast_sim.export.refine.refine_parts`) up to
+    ``max_hulls``; then, given a closed ``surface``, join the neighbours whose joint hull keeps
+    to the tolerance (:func:`cast_sim.export.refine.merge_within`)."""
     capped = [h for p in parts if (h := capped_hull(p.vertices, coacd.max_hull_vertices)) is not None]
-    if len(capped) <= coacd.max_hulls:
-        if surface is None or coacd.refine_tolerance <= 0.0 or not is_closed(surface):
-            return capped
+    closed = surface is not None and is_closed(surface)
+    if len(capped) > coacd.max_hulls:
+        capped = _merge_to_cap(capped, coacd, surface)
+    elif closed and coacd.refine_tolerance > 0.0:
         refined = refine_parts(capped, surface, coacd.refine_tolerance, coacd.max_hulls, coacd.seed)
-        return [h for v in refined if (h := capped_hull(v, coacd.max_hull_vertices)) is not None]
+        capped = [h for v in refined if (h := capped_hull(v, coacd.max_hull_vertices)) is not None]
+    if closed and coacd.merge_to_tolerance and len(capped) > 1:
+        capped = merge_within(capped, SurfaceQuery(surface, coacd.seed), coacd.tolerance,
+                              lambda points: capped_hull(points, coacd.max_hull_vertices), coacd.seed)
+    return capped
+
+
+def _merge_to_cap(capped: list[trimesh.Trimesh], coacd: CoacdOptions,
+                  surface: trimesh.Trimesh | None) -> list[trimesh.Trimesh]:
+    """``capped`` merged down to ``max_hulls`` parts.
+
+    Greedy over all pairs: each step joins the two parts whose joint hull reaches least far
+    outside them (to 0.1 mm; then the least added volume), so neighbours along a flat side go
+    first and the cuts across a concavity (a mug's opening, a bowl's hollow) are kept longest.
+    Depth first, because that is how far the collision surface stands off the object: merging
+    by added volume alone put 3-5 mm bumps on a bowl's floor (thin but wide parts cost more
+    volume than a short, deep bridge), and a fruit in it rocked. Given the object's closed
+    ``surface``, the depth is measured against it (see :func:`_bulge`).
+    """
     outside = surface_distance(surface) if surface is not None else None
     hulls = list(capped)
     points = [np.asarray(h.vertices, float) for h in capped]

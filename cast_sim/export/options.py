@@ -37,6 +37,11 @@ class CoacdOptions:
     cap allows (0 = keep CoACD's parts as they are)."""
     max_hull_vertices: int = 64
     """At most this many vertices per convex part (PhysX refuses hulls above 64 vertices)."""
+    merge_to_tolerance: bool = True
+    """After the caps, join neighbouring parts while their joint hull keeps to
+    ``tolerance_mm`` (see :func:`cast_sim.export.refine.merge_within`): CoACD cuts a flat or
+    gently curved side into many parts its concavity metric does not need, and every part
+    costs the engine on every step."""
     tolerance_mm: float = 2.0
     """Collision tolerance, mm: how far a part's surface may stand outside the visual mesh and
     the mesh outside the parts. A body with a profile about a vertical axis (a solid of
@@ -92,6 +97,7 @@ class CoacdOptions:
         checks.integer(c, "max_hull_vertices", self.max_hull_vertices, 4)
         checks.number(c, "tolerance_mm", self.tolerance_mm, 0, 50, lo_open=True, note="millimetres")
         checks.boolean(c, "construct", self.construct)
+        checks.boolean(c, "merge_to_tolerance", self.merge_to_tolerance)
         for name in ("preprocess_resolution", "resolution", "mcts_nodes", "mcts_iterations",
                      "mcts_max_depth"):
             checks.integer(c, name, getattr(self, name), 1)

@@ -1,4 +1,5 @@
-"""Refining convex parts where they stand off the object's surface, up to the part cap.
+"""Refining convex parts where they stand off the object's surface, up to the part cap, and
+joining the parts that no tolerance needs apart.
 
 CoACD's threshold bounds a part's concavity relative to the object's size, so the hull of
 a bowl's floor cut together with the foot of its wall spans the hollow, above the floor by
@@ -18,11 +19,18 @@ on that side. The planes tried are the surface at the foot of the worst stand-of
 a floor free of the wall rising around it; the rim of wall left above spans the hollow as
 far as before, so it is scored two halvings ahead: a ring's halves span the hollow too,
 its quarters do not) and the halvings across the part's principal axes (one ahead).
+
+The same relative metric cuts a flat or gently curved side into parts that keep well within
+the collision tolerance together; every part costs the engine on every step. Two parts are
+joined when the bridge of their joint hull (its facets with corners on both: the facets with
+every corner on one part are that part's own) keeps to the tolerance but for a sliver of
+the joint's area (:func:`merge_within`).
 """
 
 from __future__ import annotations
 
 import heapq
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -44,6 +52,10 @@ MIN_GAIN = 0.1
 """A split must cut the part's integrated stand-off by at least this fraction."""
 MIN_SCORE = 2.5e-8
 """Parts whose integrated stand-off is below this (m^3; 0.5 mm over 50 mm^2) are not split."""
+MERGE_SLACK = 0.005
+"""Two parts are joined when their joint hull adds at most this share of its area beyond the
+tolerance (the joint of two parts of a flat side adds none; one across a hollow adds its
+whole bridge)."""
 LOOKAHEAD_HALVINGS = 1
 """How many of a part's halvings (the best at once) are scored a halving ahead: looking ahead
 costs most, and the others rarely win."""
@@ -87,6 +99,15 @@ class SurfaceQuery:
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (m, positive outside)."""
         return self._raycaster.signed_distance(points).astype(float)
+
+    def beyond(self, points: np.ndarray, tolerance: float) -> np.ndarray:
+        """Which points lie more than ``tolerance`` (m) outside: the sign (a ray cast) only
+        for the points farther than that from the surface."""
+        points = np.asarray(points, float)
+        far = self._raycaster.distance(points) > tolerance
+        if far.any():
+            far[far] = self._raycaster.signed_distance(points[far]) > tolerance
+        return far
 
     def section(self, origin: np.ndarray, normal: np.ndarray) -> np.ndarray:
         """Points where the surface crosses the plane (the ends of its section's segments)."""
@@ -313,3 +334,80 @@ def part_fit(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance: flo
     covered = covered_samples(parts, surface, tolerance) if coverage else np.ones(1, bool)
     return PartFit(worst_excess=max(worst, 0.0), excess_share=beyond / area if area else 0.0,
                    coverage=float(covered.mean()) if len(covered) else 1.0)
+
+
+def _bridge(joint, first: int, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """The joint hull's (scipy's) bridge: samples on the facets with corners from both parts
+    (points ``[:first]`` and the rest; a facet with its corners on one part lies on that
+    part's own surface), and their area (m^2)."""
+    from_first = joint.simplices < first
+    bridge = from_first.any(axis=1) & ~from_first.all(axis=1)
+    if not bridge.any():
+        return np.zeros((0, 3)), 0.0
+    triangles = joint.points[joint.simplices[bridge]]
+    area = 0.5 * float(np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0],
+                                               triangles[:, 2] - triangles[:, 0]), axis=1).sum())
+    samples, _ = _hull_samples(triangles, joint.equations[bridge, :3], rng)
+    return samples, area
+
+
+def merge_within(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance: float,
+                 join: Callable[[np.ndarray], trimesh.Trimesh | None], seed: int = 0) -> list[trimesh.Trimesh]:
+    """Join neighbouring parts while the bridge of their joint hull puts at most
+    :data:`MERGE_SLACK` of the joint's area beyond ``tolerance`` outside ``surface`` (the
+    fewest parts to the tolerance).
+
+    Greedy: each step joins the pair (parts whose boxes come within the tolerance) whose
+    bridge stands least beyond the tolerance, then adds least volume. ``join`` makes the
+    part from the two parts' points (the caller's vertex cap).
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    rng = np.random.default_rng(seed)
+    points = [np.asarray(p.vertices, float) for p in parts]
+    hulls: list[trimesh.Trimesh] = list(parts)
+    lo = [p.min(axis=0) - tolerance for p in points]
+    hi = [p.max(axis=0) + tolerance for p in points]
+    volume = [float(p.volume) for p in parts]
+    alive = set(range(len(points)))
+    cost: dict[tuple[int, int], tuple[float, float]] = {}
+
+    def consider(pairs: list[tuple[int, int]]) -> None:
+        found, samples = [], []
+        for i, j in pairs:
+            if np.any(lo[i] > hi[j]) or np.any(lo[j] > hi[i]):
+                continue
+            try:
+                joint = ConvexHull(np.vstack([points[i], points[j]]))
+            except (QhullError, ValueError):
+                continue
+            on_bridge, area = _bridge(joint, len(points[i]), rng)
+            found.append((i, j, area, float(joint.area), float(joint.volume) - volume[i] - volume[j]))
+            samples.append(on_bridge)
+        if not found:
+            return
+        # One distance query for every pair's bridge.
+        beyond = surface.beyond(np.vstack(samples), tolerance)
+        ends = np.cumsum([len(x) for x in samples])
+        for (i, j, area, joint_area, added), part in zip(found, np.split(beyond, ends[:-1]), strict=True):
+            stands = area * float(part.mean()) if len(part) else 0.0
+            if stands <= MERGE_SLACK * joint_area:
+                cost[(i, j)] = (stands, added)
+
+    consider([(i, j) for i in range(len(points)) for j in range(i + 1, len(points))])
+    while cost:
+        i, j = min(cost, key=cost.__getitem__)
+        cost = {pair: c for pair, c in cost.items() if i not in pair and j not in pair}
+        made = join(np.vstack([points[i], points[j]]))
+        if made is None:
+            continue
+        alive -= {i, j}
+        hulls.append(made)
+        points.append(np.asarray(made.vertices, float))
+        lo.append(points[-1].min(axis=0) - tolerance)
+        hi.append(points[-1].max(axis=0) + tolerance)
+        volume.append(float(made.volume))
+        new = len(points) - 1
+        consider([(k, new) for k in sorted(alive)])
+        alive.add(new)
+    return [hulls[k] for k in sorted(alive)]
