@@ -373,17 +373,30 @@ def test_merging_to_the_tolerance_joins_parts_of_one_side_and_keeps_the_fit() ->
     assert all(np.array_equal(a.vertices, b.vertices) for a, b in zip(parts, again, strict=True))
 
 
-def test_merging_to_the_tolerance_makes_a_sliced_box_one_part() -> None:
-    """A box cut into four slabs is one part again: their joint hulls add nothing outside it
-    (an L's two boxes stay two: see the test above)."""
+def test_merging_to_the_tolerance_makes_a_sliced_box_one_part_but_keeps_three_under_it() -> None:
+    """A box cut into four layers is one part again: their joint hulls add nothing outside
+    it (an L's two boxes stay two: see the test above). Cut into four upright slabs, it keeps
+    three parts on its base, so that it rests on three points and not one."""
     box = trimesh.creation.box((0.08, 0.06, 0.04))
-    slabs = []
-    for k in range(4):
-        slab = trimesh.creation.box((0.02, 0.06, 0.04))
-        slab.apply_translation((-0.03 + 0.02 * k, 0.0, 0.0))
-        slabs.append(slab)
-    assert len(cap_parts(slabs, CoacdOptions(max_hulls=8, refine_tolerance=0.0), box)) == 1
-    assert len(cap_parts(slabs, CoacdOptions(max_hulls=8, refine_tolerance=0.0, merge_to_tolerance=False), box)) == 4
+    options = CoacdOptions(max_hulls=8, refine_tolerance=0.0)
+
+    def cut(axis: int) -> list[trimesh.Trimesh]:
+        size = np.array(box.extents)
+        size[axis] /= 4
+        pieces = []
+        for k in range(4):
+            piece = trimesh.creation.box(size)
+            offset = np.zeros(3)
+            offset[axis] = -1.5 * size[axis] + k * size[axis]
+            piece.apply_translation(offset)
+            pieces.append(piece)
+        return pieces
+
+    layers, slabs = cut(2), cut(0)
+    (one,) = cap_parts(layers, options, box)
+    assert np.allclose(one.bounds, box.bounds, atol=1e-9)
+    assert len(cap_parts(slabs, options, box)) == 3
+    assert len(cap_parts(slabs, replace(options, merge_to_tolerance=False), box)) == 4
 
 
 def test_refining_leaves_parts_that_follow_the_surface() -> None:

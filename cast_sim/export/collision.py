@@ -375,8 +375,10 @@ def cap_parts(parts: Sequence[trimesh.Trimesh], coacd: CoacdOptions,
         refined = refine_parts(capped, surface, coacd.refine_tolerance, coacd.max_hulls, coacd.seed)
         capped = [h for v in refined if (h := capped_hull(v, coacd.max_hull_vertices)) is not None]
     if closed and coacd.merge_to_tolerance and len(capped) > 1:
+        lowest = float(surface.vertices[:, 2].min())
         capped = merge_within(capped, SurfaceQuery(surface, coacd.seed), coacd.tolerance,
-                              lambda points: capped_hull(points, coacd.max_hull_vertices), coacd.seed)
+                              lambda points: capped_hull(points, coacd.max_hull_vertices), coacd.seed,
+                              on_base=lambda points: points[:, 2].min() <= lowest + LEVEL_TOL)
     return capped
 
 

@@ -56,6 +56,9 @@ MERGE_SLACK = 0.005
 """Two parts are joined when their joint hull adds at most this share of its area beyond the
 tolerance (the joint of two parts of a flat side adds none; one across a hollow adds its
 whole bridge)."""
+MIN_BASE_PARTS = 3
+"""Parts standing on the object's base are not joined below this many: MuJoCo and Drake
+touch two convex parts at one point, so a base that is one part rests on one point."""
 LOOKAHEAD_HALVINGS = 1
 """How many of a part's halvings (the best at once) are scored a halving ahead: looking ahead
 costs most, and the others rarely win."""
@@ -352,10 +355,12 @@ def _bridge(joint, first: int, rng: np.random.Generator) -> tuple[np.ndarray, fl
 
 
 def merge_within(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance: float,
-                 join: Callable[[np.ndarray], trimesh.Trimesh | None], seed: int = 0) -> list[trimesh.Trimesh]:
+                 join: Callable[[np.ndarray], trimesh.Trimesh | None], seed: int = 0,
+                 on_base: Callable[[np.ndarray], bool] | None = None) -> list[trimesh.Trimesh]:
     """Join neighbouring parts while the bridge of their joint hull puts at most
     :data:`MERGE_SLACK` of the joint's area beyond ``tolerance`` outside ``surface`` (the
-    fewest parts to the tolerance).
+    fewest parts to the tolerance), and while at least :data:`MIN_BASE_PARTS` parts stand on
+    the base (``on_base`` of a part's points says whether it does).
 
     Greedy: each step joins the pair (parts whose boxes come within the tolerance) whose
     bridge stands least beyond the tolerance, then adds least volume. ``join`` makes the
@@ -370,6 +375,7 @@ def merge_within(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance:
     hi = [p.max(axis=0) + tolerance for p in points]
     volume = [float(p.volume) for p in parts]
     alive = set(range(len(points)))
+    base = [on_base is not None and bool(on_base(p)) for p in points]
     cost: dict[tuple[int, int], tuple[float, float]] = {}
 
     def consider(pairs: list[tuple[int, int]]) -> None:
@@ -397,12 +403,16 @@ def merge_within(parts: list[trimesh.Trimesh], surface: SurfaceQuery, tolerance:
     consider([(i, j) for i in range(len(points)) for j in range(i + 1, len(points))])
     while cost:
         i, j = min(cost, key=cost.__getitem__)
+        if base[i] and base[j] and sum(base[k] for k in alive) <= MIN_BASE_PARTS:
+            del cost[(i, j)]
+            continue
         cost = {pair: c for pair, c in cost.items() if i not in pair and j not in pair}
         made = join(np.vstack([points[i], points[j]]))
         if made is None:
             continue
         alive -= {i, j}
         hulls.append(made)
+        base.append(base[i] or base[j])
         points.append(np.asarray(made.vertices, float))
         lo.append(points[-1].min(axis=0) - tolerance)
         hi.append(points[-1].max(axis=0) + tolerance)
