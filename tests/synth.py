@@ -96,9 +96,9 @@ def render(
     return Rendered(rgb=rgb, depth=depth, masks=masks, K=K, world_from_camera=world_from_camera)
 
 
-def mug(radius: float = 0.04, height: float = 0.09, wall: float = 0.006,
-        base: float = 0.008) -> trimesh.Trimesh:
-    """A watertight mug with a handle, bottom at z = 0 (built with manifold booleans)."""
+def mug_parts(radius: float = 0.04, height: float = 0.09, wall: float = 0.006,
+              base: float = 0.008) -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
+    """A mug's cup and its handle (the handle ends at the cup's wall), bottom at z = 0."""
     outer = trimesh.creation.cylinder(radius=radius, height=height, sections=48)
     outer.apply_translation((0, 0, height / 2))
     inner = trimesh.creation.cylinder(radius=radius - wall, height=height, sections=48)
@@ -108,5 +108,11 @@ def mug(radius: float = 0.04, height: float = 0.09, wall: float = 0.006,
                                     major_sections=32, minor_sections=12)
     handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, (1, 0, 0)))
     handle.apply_translation((radius + 0.012, 0, height / 2))
-    handle = handle.difference(outer, engine="manifold")
+    return cup, handle.difference(outer, engine="manifold")
+
+
+def mug(radius: float = 0.04, height: float = 0.09, wall: float = 0.006,
+        base: float = 0.008) -> trimesh.Trimesh:
+    """A watertight mug with a handle, bottom at z = 0 (built with manifold booleans)."""
+    cup, handle = mug_parts(radius, height, wall, base)
     return cup.union(handle, engine="manifold")

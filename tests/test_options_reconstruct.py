@@ -46,7 +46,7 @@ INVALID = [
     (SegmentOptions, "min_pixels", 0, "SegmentOptions.min_pixels"),
     (SegmentOptions, "min_extent", math.nan, "SegmentOptions.min_extent"),
     (SegmentOptions, "max_extent", 0.0, "SegmentOptions.max_extent"),
-    (SegmentOptions, "colour_distance", -1.0, "SegmentOptions.colour_distance"),
+    (SegmentOptions, "shade_chroma", -1.0, "SegmentOptions.shade_chroma"),
     (SegmentOptions, "crease_angle_deg", 200.0, "SegmentOptions.crease_angle_deg"),
     (SegmentOptions, "min_discontinuous_boundary", 1.1, "SegmentOptions.min_discontinuous_boundary"),
     (SegmentOptions, "seed", True, "SegmentOptions.seed"),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import synth
@@ -139,6 +141,45 @@ def test_touching_boxes_of_different_colours_are_two_objects() -> None:
     assert min(best_ious(seg.masks, r.masks, [[1], [2]])) > 0.8
     off = segment_rgbd(world_points(r, 0.0005), r.rgb, options=SegmentOptions(split_by_colour=False))
     assert len(np.unique(off.masks)) - 1 == 1  # it is the colour that separated them
+
+
+@pytest.mark.parametrize("azimuth", [20.0, 110.0, 200.0, 290.0])
+def test_a_box_on_a_box_of_another_paint_is_two_objects(azimuth: float) -> None:
+    # The lower box's footprint is 1.2x the upper's: too little of its top shows for the
+    # height split, so it is the paint boundary (a concave crease, a step where the upper
+    # box overhangs) that parts them.
+    lower = box((0.08, 0.07, 0.06), (0.0, 0.0), yaw_deg=10)
+    upper = box((0.072, 0.065, 0.05), (0.003, 0.0), z0=0.06, yaw_deg=40)
+    seg, r = run([lower, upper], [(200, 60, 50), (60, 90, 180)], noise=0.0005, azimuth=azimuth)
+    assert len(np.unique(seg.masks)) - 1 == 2, seg.warnings
+    assert min(best_ious(seg.masks, r.masks, [[1], [2]])) > 0.85
+    off = segment_rgbd(world_points(r, 0.0005), r.rgb, options=replace(DEFAULTS, split_by_colour=False))
+    assert len(np.unique(off.masks)) - 1 == 1
+
+
+def test_fruit_in_a_bowl_of_another_paint_is_two_objects() -> None:
+    fruit = trimesh.creation.icosphere(subdivisions=3, radius=0.03)
+    fruit.apply_translation((0.0, 0.0, 0.007 + 0.03))  # on the bowl's inner floor
+    seg, r = run([bowl((0.0, 0.0)), fruit], [(90, 160, 80), (200, 50, 40)], noise=0.0005, elevation=55.0)
+    assert len(np.unique(seg.masks)) - 1 == 2, seg.warnings
+    assert min(best_ious(seg.masks, r.masks, [[1], [2]])) > 0.8
+
+
+@pytest.mark.parametrize("azimuth", [120.0, 200.0])
+def test_a_handle_of_another_paint_stays_with_its_mug(azimuth: float) -> None:
+    # The handle meets the cup at a concave crease, but it rests on nothing: it is a part.
+    cup, handle = synth.mug_parts()
+    seg, r = run([cup, handle], [(200, 60, 50), (60, 90, 180)], noise=0.0005, azimuth=azimuth)
+    assert len(np.unique(seg.masks)) - 1 == 1, seg.warnings
+    assert best_ious(seg.masks, r.masks, [[1, 2]])[0] > 0.85
+
+
+def test_the_faces_of_a_box_in_light_and_shadow_are_one_paint() -> None:
+    # Lit and shadowed faces differ in lightness, and meet at convex creases.
+    seg, r = run([box((0.09, 0.07, 0.08), (0.0, 0.0), yaw_deg=30)], [(150, 150, 160)], noise=0.0005,
+                 elevation=30.0)
+    assert len(np.unique(seg.masks)) - 1 == 1, seg.warnings
+    assert best_ious(seg.masks, r.masks, [[1]])[0] > 0.9
 
 
 def test_tiny_speck_is_dropped_with_a_warning() -> None:

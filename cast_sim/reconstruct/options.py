@@ -78,14 +78,16 @@ class SegmentOptions:
     split_by_height: bool = True
     """Split an object standing on a wider flat one (mug on a plate, box on a book)."""
     split_by_colour: bool = True
-    """Split clusters by colour where the colour boundary is also a geometric one."""
-    colour_distance: float = 12.0
-    """Minimum distance between two colour classes to consider a split, in units of
-    100 x rgb-chromaticity (plus 0.25 x CIE L*, so lightness counts a quarter)."""
+    """Split clusters into their paints where a paint boundary is also a geometric one."""
+    shade_chroma: float = 2.0
+    """Colour classes whose chromaticities (100 x rgb chromaticity) are nearer than this
+    are shades of one paint (lit and shadowed faces differ in lightness, hardly in
+    chromaticity; two paints differ by 5 or more)."""
     crease_angle_deg: float = 30.0
-    """Normals differing by more than this across a colour boundary make it a crease."""
+    """Normals differing by more than this across a paint boundary make it a crease."""
     min_discontinuous_boundary: float = 0.25
-    """Fraction of a colour boundary that must be a crease or step to accept the split."""
+    """Fraction of a paint boundary that must be a step or a concave crease to part the
+    two sides."""
     seed: int = 0
     """Seed of the k-means initialisation and of the colour subsampling."""
 
@@ -98,7 +100,7 @@ class SegmentOptions:
         checks.integer(owner, "min_pixels", self.min_pixels, 1)
         checks.number(owner, "min_extent", self.min_extent, 0.0)
         checks.number(owner, "max_extent", self.max_extent, 0.0, lo_open=True)
-        checks.number(owner, "colour_distance", self.colour_distance, 0.0)
+        checks.number(owner, "shade_chroma", self.shade_chroma, 0.0)
         checks.number(owner, "crease_angle_deg", self.crease_angle_deg, 0.0, 180.0)
         checks.number(owner, "min_discontinuous_boundary", self.min_discontinuous_boundary, 0.0, 1.0)
         checks.integer(owner, "seed", self.seed, 0)

@@ -15,10 +15,13 @@ world-frame point map (z up, the support plane at z = 0):
    - height layers: a horizontal surface at height ``h`` that extends well beyond
      the footprint of what rises above ``h`` is a support (plate, book) with an
      object standing on it;
-   - colour: a two-class k-means in shading-invariant colour space, accepted only
-     when both classes are compact image regions that stand on the same ground
-     and their common boundary is geometrically discontinuous (a crease or a
-     step), so a two-tone object with a smooth surface is not cut;
+   - paint: colour classes (k-means, as many as the BIC prefers, shades of one
+     chromaticity joined) cut the cluster into regions continuous in depth; regions
+     of one paint, or meeting across a smooth boundary or a convex crease (a two-tone
+     body, the faces of one box), are one object, and the rest meet at a step or a
+     concave crease (a box on a box, fruit in a bowl, a can in a tray). Each object
+     stands on the cluster's ground or rests on another's top; one that does neither
+     (a handle, a band) rejoins its neighbour;
 
 4. clean the label image (one connected component per id where possible, small
    holes filled) and drop clusters too small to simulate, with a warning.
@@ -32,7 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy import ndimage
-from scipy.cluster.vq import kmeans2
+from scipy.cluster.vq import ClusterError, kmeans2
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
@@ -62,7 +65,14 @@ area of what stands on it (a mug handle's top or a bowl's inner floor do not).""
 SUPPORT_SURROUNDS = 0.25
 """At least this share of what stands on a support lies within the hull of its visible top."""
 COLOUR_SAMPLES = 4000
-"""Pixels (subsampled) the two-class colour k-means is fitted on."""
+"""Pixels (subsampled) the colour k-means is fitted on."""
+MAX_COLOURS = 5
+"""At most this many colour classes are fitted to one cluster (how many, the BIC says)."""
+RESTING_LOW = 10
+"""A colour region's lowest this-percent of points are where it rests on what holds it."""
+RESTING_SHARE = 0.5
+"""A region rests on another when this share of its lowest points stands over the other's
+footprint."""
 COHERENT_PART = 0.8
 """A colour class is spatially coherent when its largest image component holds this share of it."""
 SLIVER_RATIO = 10
@@ -211,7 +221,8 @@ def _pixel_normals(pts: np.ndarray, eps: float) -> np.ndarray:
     """Normals from central differences (2 px) of the smoothed point map.
 
     The cross product of the image-axis tangents has a consistent orientation for
-    every visible surface (towards the camera), so signed dot products compare them.
+    every visible surface (away from the camera, into the surface), so signed dot
+    products compare them.
     """
     s = 2
     sm = _nan_box_mean(pts, 5)
@@ -340,8 +351,10 @@ def _assign_rest(ctx: _Context, idx: np.ndarray, parts: list[np.ndarray]) -> lis
     return [np.concatenate([p, rest[rest_owner == k]]) for k, p in enumerate(parts)]
 
 
-def _pixel_graph_components(ctx: _Context, idx: np.ndarray) -> tuple[int, np.ndarray]:
-    """Components of the cluster's 4-neighbour pixel graph, cut where depth jumps."""
+def _pixel_graph_components(ctx: _Context, idx: np.ndarray,
+                             classes: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+    """Components of the cluster's 4-neighbour pixel graph, cut where depth jumps (and,
+    given ``classes`` per pixel of ``idx``, where the class changes)."""
     h, w = ctx.shape
     pos = np.full(h * w, -1, np.int64)
     pos[idx] = np.arange(idx.size)
@@ -355,6 +368,8 @@ def _pixel_graph_components(ctx: _Context, idx: np.ndarray) -> tuple[int, np.nda
         keep = pb >= 0
         a, b, pb = a[keep], b[keep], pb[keep]
         close = np.linalg.norm(ctx.points[a] - ctx.points[b], axis=1) <= ctx.eps
+        if classes is not None:
+            close &= classes[pos[a]] == classes[pb]
         rows.append(pos[a][close])
         cols.append(pb[close])
     r = np.concatenate(rows)
@@ -479,61 +494,156 @@ def _gaussian_loglik(x: np.ndarray) -> float:
 
 
 def _split_colour(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
-    """Two-class colour split, accepted only where it is also a geometric boundary."""
+    """Split a cluster into its colour regions where their boundaries are geometric ones.
+
+    The colours are classes of a k-means (how many, the BIC says); each class's image
+    regions that are continuous in depth are candidate objects. Regions of one class, or
+    whose common boundary is smooth (a two-tone body, a label), are one object; the rest
+    meet at a crease or a step. Each object must stand on the cluster's ground or rest on
+    the top of another (a box on a box, fruit in a bowl, a can in a tray); one that does
+    neither (a handle, a band) rejoins the object it borders most.
+    """
+    opts = ctx.options
+    classes = _colour_classes(ctx, idx)
+    if classes is None:
+        return None
+    n, comp = _pixel_graph_components(ctx, idx, classes)
+    sizes = np.bincount(comp, minlength=n)
+    regions = [k for k in range(n) if sizes[k] >= opts.min_pixels]
+    if len(regions) < 2:
+        return None
+    pieces = [idx[comp == k] for k in regions]
+    group = list(range(len(pieces)))
+
+    def find(i: int) -> int:
+        while group[i] != i:
+            group[i] = group[group[i]]
+            i = group[i]
+        return i
+
+    region_class = [int(np.bincount(classes[comp == k]).argmax()) for k in regions]
+    for i in range(len(pieces)):
+        for j in range(i + 1, len(pieces)):
+            shared, disc = _boundary(ctx, pieces[i], pieces[j])
+            if region_class[i] == region_class[j] or (
+                    shared and disc < opts.min_discontinuous_boundary):
+                group[find(i)] = find(j)
+    objects = _grouped(pieces, [find(i) for i in range(len(pieces))])
+    if len(objects) < 2:
+        return None
+    objects = _rejoin_unsupported(ctx, idx, objects)
+    if objects is None or len(objects) < 2:
+        return None
+    if min(p.size for p in objects) < opts.min_pixels or min(
+            np.max(_extent(ctx.points[p])) for p in objects) < opts.min_extent:
+        return None
+    return _assign_rest(ctx, idx, objects)
+
+
+def _colour_classes(ctx: _Context, idx: np.ndarray) -> np.ndarray | None:
+    """Paint class per pixel of ``idx`` (k-means classes, k by BIC, those of one
+    chromaticity joined, speckle at shading edges smoothed), or None for one paint."""
     opts = ctx.options
     feats = ctx.colour[idx]
     rng = np.random.default_rng(opts.seed)
     sample = feats[rng.choice(idx.size, size=min(idx.size, COLOUR_SAMPLES), replace=False)]
-    centres, lab = kmeans2(sample, 2, minit="++", seed=opts.seed)
-    if np.bincount(lab, minlength=2).min() < 10:
-        return None
-    if np.linalg.norm(centres[0] - centres[1]) < opts.colour_distance:
-        return None
     d = sample.shape[1]
-    bic1 = -2 * _gaussian_loglik(sample) + (d + d * (d + 1) / 2) * np.log(len(sample))
-    ll2 = sum(
-        _gaussian_loglik(sample[lab == k]) + (lab == k).sum() * np.log((lab == k).mean())
-        for k in range(2)
-    )
-    bic2 = -2 * ll2 + (2 * (d + d * (d + 1) / 2) + 1) * np.log(len(sample))
-    if bic2 >= bic1:
+    per_class = d + d * (d + 1) / 2
+    best_bic = -2 * _gaussian_loglik(sample) + per_class * np.log(len(sample))
+    best = None
+    distinct = len(np.unique(sample, axis=0))
+    for k in range(2, min(MAX_COLOURS, distinct) + 1):
+        try:
+            centres, lab = kmeans2(sample, k, minit="++", seed=opts.seed, missing="raise")
+        except ClusterError:  # a class emptied: the colours hold fewer than k
+            break
+        counts = np.bincount(lab, minlength=k)
+        if counts.min() < 10:
+            break
+        ll = sum(_gaussian_loglik(sample[lab == c]) + counts[c] * np.log(counts[c] / len(sample))
+                 for c in range(k))
+        bic = -2 * ll + (k * per_class + k - 1) * np.log(len(sample))
+        if bic >= best_bic:
+            break
+        best_bic, best = bic, centres
+    if best is None:
         return None
-
-    h, w = ctx.shape
-    cls = np.argmin(np.linalg.norm(feats[:, None, :] - centres[None], axis=2), axis=1)
-    mask = _mask_of(ctx, idx).astype(np.float32)
-    votes = np.zeros(h * w, np.float32)
-    votes[idx[cls == 1]] = 1.0
+    # Classes of one chromaticity are shades of one paint (lit and shadowed faces).
+    paint = list(range(len(best)))
+    for a in range(len(best)):
+        for b in range(a + 1, len(best)):
+            if np.linalg.norm(best[a, :2] - best[b, :2]) < opts.shade_chroma:
+                old, new = paint[b], paint[a]
+                paint = [new if p == old else p for p in paint]
+    if len(set(paint)) < 2:
+        return None
+    _, paint_of = np.unique(paint, return_inverse=True)
+    nearest = paint_of[np.argmin(np.linalg.norm(feats[:, None, :] - best[None], axis=2), axis=1)]
     # Majority over a 5x5 window inside the cluster removes speckle at shading edges.
-    num = cv2.boxFilter(votes.reshape(h, w), -1, (5, 5), normalize=False)
-    den = cv2.boxFilter(mask, -1, (5, 5), normalize=False)
-    cls = (num.ravel()[idx] / np.maximum(den.ravel()[idx], 1)) > 0.5
-    parts = [idx[~cls], idx[cls]]
-    if min(p.size for p in parts) < max(opts.min_pixels, 0.1 * idx.size):
-        return None
+    h, w = ctx.shape
+    votes = []
+    for c in range(int(paint_of.max()) + 1):
+        v = np.zeros(h * w, np.float32)
+        v[idx[nearest == c]] = 1.0
+        votes.append(cv2.boxFilter(v.reshape(h, w), -1, (5, 5), normalize=False).ravel()[idx])
+    return np.argmax(np.stack(votes, axis=1), axis=1)
 
+
+def _grouped(pieces: list[np.ndarray], roots: list[int]) -> list[np.ndarray]:
+    return [np.concatenate([p for p, r in zip(pieces, roots, strict=True) if r == root])
+            for root in sorted(set(roots))]
+
+
+def _rejoin_unsupported(ctx: _Context, idx: np.ndarray, objects: list[np.ndarray]) -> list[np.ndarray] | None:
+    """Objects that stand on the cluster's ground or rest on another's top; each other one
+    joins the object it borders most (None when it borders none)."""
     z_floor = np.percentile(ctx.points[idx, 2], 2)
     height = np.percentile(ctx.points[idx, 2], 98) - z_floor
-    cores = []
-    for part in parts:
-        region = _mask_of(ctx, part).astype(np.uint8)
-        n, comp = cv2.connectedComponents(region, connectivity=8)
-        sizes = np.bincount(comp.ravel(), minlength=n)[1:]
-        if sizes.size == 0 or sizes.max() < COHERENT_PART * part.size:
-            return None  # not spatially coherent
-        core = np.flatnonzero((comp == 1 + int(np.argmax(sizes))).ravel())
-        # Objects side by side both stand on the cluster's ground; a coloured band or
-        # a handle does not (stacks are the height splitter's business).
-        if np.percentile(ctx.points[core, 2], 2) > z_floor + max(0.01, 0.15 * height):
-            return None
-        cores.append(core)
-    if _discontinuous_fraction(ctx, cores[0], cores[1]) < opts.min_discontinuous_boundary:
-        return None
-    return _assign_rest(ctx, idx, cores)
+    objects = list(objects)
+    changed = True
+    while changed and len(objects) > 1:
+        changed = False
+        for i, part in enumerate(objects):
+            if np.percentile(ctx.points[part, 2], 2) <= z_floor + max(0.01, 0.15 * height):
+                continue
+            others = [o for j, o in enumerate(objects) if j != i]
+            if any(_rests_on(ctx, part, o) for o in others):
+                continue
+            shared = [_boundary(ctx, part, o)[0] for o in others]
+            if max(shared) == 0:
+                return None
+            target = others[int(np.argmax(shared))]
+            objects = [o for o in others if o is not target] + [np.concatenate([target, part])]
+            changed = True
+            break
+    return objects
 
 
-def _discontinuous_fraction(ctx: _Context, a: np.ndarray, b: np.ndarray) -> float:
-    """Fraction of the image boundary between regions a and b that is a crease or a step."""
+def _rests_on(ctx: _Context, upper: np.ndarray, lower: np.ndarray) -> bool:
+    """Whether ``upper``'s lowest points stand over ``lower``'s footprint (the outline of
+    its points seen from above, grown by the cluster radius), with ``lower`` reaching
+    below them: a box on a box, fruit in a bowl. A handle stands out beside its cup."""
+    p = ctx.points[upper]
+    low = p[p[:, 2] <= np.percentile(p[:, 2], RESTING_LOW)]
+    q = ctx.points[lower]
+    if np.percentile(q[:, 2], RESTING_LOW) >= np.median(low[:, 2]):
+        return False
+    try:
+        footprint = ConvexHull(q[:, :2])
+    except QhullError:
+        return False
+    return bool(_in_hull(footprint, low[:, :2], margin=ctx.eps).mean() >= RESTING_SHARE)
+
+
+def _boundary(ctx: _Context, a: np.ndarray, b: np.ndarray) -> tuple[int, float]:
+    """The image boundary between regions a and b: its length in pixels (0 when they do
+    not meet) and the fraction of it that is a step or a concave crease.
+
+    A convex crease (each side's surface behind the other's plane: two faces of one box)
+    joins the faces of one solid; a concave one (each in front of the other's: a box
+    standing on another, a can against a tray's wall) or a step (one in front of the
+    other's plane on both sides: an object before another) parts two.
+    """
     h, w = ctx.shape
     k = (7, 7)
     pts = ctx.points.reshape(h, w, 3)
@@ -557,17 +667,20 @@ def _discontinuous_fraction(ctx: _Context, a: np.ndarray, b: np.ndarray) -> floa
     )
     border &= (local[0][3] >= 5) & (local[1][3] >= 5) & (local[0][4] >= 5) & (local[1][4] >= 5)
     if border.sum() < 5:
-        return 0.0
+        return 0, 0.0
     na = local[0][1][border]
     nb = local[1][1][border]
     na /= np.linalg.norm(na, axis=1, keepdims=True)
     nb /= np.linalg.norm(nb, axis=1, keepdims=True)
     cos = np.clip((na * nb).sum(axis=1), -1, 1)
     delta = local[1][2][border] - local[0][2][border]
-    offset = np.maximum(np.abs((na * delta).sum(axis=1)), np.abs((nb * delta).sum(axis=1)))
+    along_a, along_b = (na * delta).sum(axis=1), (nb * delta).sum(axis=1)
+    offset = np.maximum(np.abs(along_a), np.abs(along_b))
     step = max(0.0025, ctx.spacing)
-    disc = (cos < np.cos(np.radians(ctx.options.crease_angle_deg))) | (offset > step)
-    return float(disc.mean())
+    # The normals point into the surfaces (away from the camera).
+    convex = (along_a > 0) & (along_b < 0)
+    disc = ~convex & ((cos < np.cos(np.radians(ctx.options.crease_angle_deg))) | (offset > step))
+    return int(border.sum()), float(disc.mean())
 
 
 # ------------------------------------------------------------------------------ cleanup
@@ -685,3 +798,5 @@ def _filter_and_order(ctx: _Context, labels: np.ndarray, diag: Diagnostics) -> n
     for new_id, (_, _, m) in enumerate(sorted(kept, key=lambda t: (t[0], t[1])), start=1):
         masks[m] = new_id
     return masks
+
+
