@@ -68,6 +68,9 @@ COLOUR_SAMPLES = 4000
 """Pixels (subsampled) the colour k-means is fitted on."""
 MAX_COLOURS = 5
 """At most this many colour classes are fitted to one cluster (how many, the BIC says)."""
+SAME_LEVEL = 0.5
+"""Two pieces of one paint that do not meet are one object when their height ranges overlap
+by this share of the shorter."""
 RESTING_LOW = 10
 """A colour region's lowest this-percent of points are where it rests on what holds it."""
 RESTING_SHARE = 0.5
@@ -497,9 +500,10 @@ def _split_colour(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
     """Split a cluster into its colour regions where their boundaries are geometric ones.
 
     The colours are classes of a k-means (how many, the BIC says); each class's image
-    regions that are continuous in depth are candidate objects. Regions of one class, or
-    whose common boundary is smooth (a two-tone body, a label), are one object; the rest
-    meet at a crease or a step. Each object must stand on the cluster's ground or rest on
+    regions that are continuous in depth are candidate objects. Regions whose common
+    boundary is smooth or a convex crease (a two-tone body, a label, the faces of a box)
+    are one object, and so are regions of one paint at one level (seen around what stands
+    before them); the rest meet at a step or a concave crease. Each object must stand on the cluster's ground or rest on
     the top of another (a box on a box, fruit in a bowl, a can in a tray); one that does
     neither (a handle, a band) rejoins the object it borders most.
     """
@@ -509,8 +513,9 @@ def _split_colour(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
         return None
     n, comp = _pixel_graph_components(ctx, idx, classes)
     sizes = np.bincount(comp, minlength=n)
-    regions = [k for k in range(n) if sizes[k] >= opts.min_pixels]
-    if len(regions) < 2:
+    # Fragments (a strip of a box's top beside what stands on it) take part, specks do not.
+    regions = [k for k in range(n) if sizes[k] >= max(opts.min_pixels // 10, 5)]
+    if sum(sizes[k] >= opts.min_pixels for k in regions) < 2:
         return None
     pieces = [idx[comp == k] for k in regions]
     group = list(range(len(pieces)))
@@ -522,20 +527,22 @@ def _split_colour(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
         return i
 
     region_class = [int(np.bincount(classes[comp == k]).argmax()) for k in regions]
+    heights = [np.percentile(ctx.points[p, 2], [2, 98]) for p in pieces]
+    touching = _touching_pairs(ctx, pieces)
     for i in range(len(pieces)):
         for j in range(i + 1, len(pieces)):
-            shared, disc = _boundary(ctx, pieces[i], pieces[j])
-            if region_class[i] == region_class[j] or (
-                    shared and disc < opts.min_discontinuous_boundary):
+            if (i, j) in touching:
+                shared, disc = _boundary(ctx, pieces[i], pieces[j])
+                if shared and disc < opts.min_discontinuous_boundary:
+                    group[find(i)] = find(j)
+            if region_class[i] == region_class[j] and _level(heights[i], heights[j]):
                 group[find(i)] = find(j)
-    objects = _grouped(pieces, [find(i) for i in range(len(pieces))])
+    objects = [o for o in _grouped(pieces, [find(i) for i in range(len(pieces))])
+               if o.size >= opts.min_pixels and np.max(_extent(ctx.points[o])) >= opts.min_extent]
     if len(objects) < 2:
         return None
     objects = _rejoin_unsupported(ctx, idx, objects)
     if objects is None or len(objects) < 2:
-        return None
-    if min(p.size for p in objects) < opts.min_pixels or min(
-            np.max(_extent(ctx.points[p])) for p in objects) < opts.min_extent:
         return None
     return _assign_rest(ctx, idx, objects)
 
@@ -587,6 +594,31 @@ def _colour_classes(ctx: _Context, idx: np.ndarray) -> np.ndarray | None:
         v[idx[nearest == c]] = 1.0
         votes.append(cv2.boxFilter(v.reshape(h, w), -1, (5, 5), normalize=False).ravel()[idx])
     return np.argmax(np.stack(votes, axis=1), axis=1)
+
+
+def _touching_pairs(ctx: _Context, pieces: list[np.ndarray]) -> set[tuple[int, int]]:
+    """Pairs (i < j) of pieces that are 8-neighbours somewhere in the image."""
+    h, w = ctx.shape
+    owner = np.full((h + 2, w + 2), -1, np.int64)
+    for i, p in enumerate(pieces):
+        v, u = np.divmod(p, w)
+        owner[v + 1, u + 1] = i
+    pairs: set[tuple[int, int]] = set()
+    centre = owner[1:-1, 1:-1]
+    for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        other = owner[1 + dv:h + 1 + dv, 1 + du:w + 1 + du]
+        both = (centre >= 0) & (other >= 0) & (centre != other)
+        a, b = centre[both], other[both]
+        pairs.update(zip(np.minimum(a, b).tolist(), np.maximum(a, b).tolist(), strict=True))
+    return pairs
+
+
+def _level(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two height ranges (low, high) overlap by at least half the shorter: pieces of
+    one paint at one level are one thing seen around what stands before it; a box of the
+    paint of the book under its neighbour is not."""
+    overlap = min(a[1], b[1]) - max(a[0], b[0])
+    return bool(overlap >= SAME_LEVEL * min(a[1] - a[0], b[1] - b[0]))
 
 
 def _grouped(pieces: list[np.ndarray], roots: list[int]) -> list[np.ndarray]:
@@ -646,12 +678,18 @@ def _boundary(ctx: _Context, a: np.ndarray, b: np.ndarray) -> tuple[int, float]:
     """
     h, w = ctx.shape
     k = (7, 7)
-    pts = ctx.points.reshape(h, w, 3)
-    nrm = ctx.normals.reshape(h, w, 3)
+    # Only the window around the two regions (and the filters' reach) matters.
+    v, u = np.divmod(np.concatenate([a, b]), w)
+    rows = slice(max(int(v.min()) - 8, 0), min(int(v.max()) + 9, h))
+    cols = slice(max(int(u.min()) - 8, 0), min(int(u.max()) + 9, w))
+    pts = ctx.points.reshape(h, w, 3)[rows, cols]
+    nrm = ctx.normals.reshape(h, w, 3)[rows, cols]
     nrm_ok = np.isfinite(nrm).all(axis=2)
     local = []
     for part in (a, b):
-        m = _mask_of(ctx, part)
+        m = np.zeros(pts.shape[:2], bool)
+        pv, pu = np.divmod(part, w)
+        m[pv - rows.start, pu - cols.start] = True
         mn = (m & nrm_ok).astype(np.float32)
         ns = cv2.boxFilter(np.where(mn[..., None] > 0, nrm, 0).astype(np.float32), -1, k,
                            normalize=False)
