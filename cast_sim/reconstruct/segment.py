@@ -17,11 +17,11 @@ world-frame point map (z up, the support plane at z = 0):
      object standing on it;
    - paint: colour classes (k-means, as many as the BIC prefers, shades of one
      chromaticity joined) cut the cluster into regions continuous in depth; regions
-     of one paint, or meeting across a smooth boundary or a convex crease (a two-tone
-     body, the faces of one box), are one object, and the rest meet at a step or a
-     concave crease (a box on a box, fruit in a bowl, a can in a tray). Each object
-     stands on the cluster's ground or rests on another's top; one that does neither
-     (a handle, a band) rejoins its neighbour;
+     meeting across a smooth boundary or a convex crease (a two-tone body, the faces
+     of one box), or of one paint at one level, are one object, and the rest meet at
+     a step or a concave crease (a box on a box, fruit in a bowl, a can in a tray).
+     Each object stands on the cluster's ground or over another's footprint; one that
+     does neither (a handle, a band) rejoins its neighbour;
 
 4. clean the label image (one connected component per id where possible, small
    holes filled) and drop clusters too small to simulate, with a warning.
@@ -76,8 +76,6 @@ RESTING_LOW = 10
 RESTING_SHARE = 0.5
 """A region rests on another when this share of its lowest points stands over the other's
 footprint."""
-COHERENT_PART = 0.8
-"""A colour class is spatially coherent when its largest image component holds this share of it."""
 SLIVER_RATIO = 10
 """A piece at most 1/this of its neighbour's size is a sliver of it (the tip of a handle)."""
 
@@ -503,9 +501,10 @@ def _split_colour(ctx: _Context, idx: np.ndarray) -> list[np.ndarray] | None:
     regions that are continuous in depth are candidate objects. Regions whose common
     boundary is smooth or a convex crease (a two-tone body, a label, the faces of a box)
     are one object, and so are regions of one paint at one level (seen around what stands
-    before them); the rest meet at a step or a concave crease. Each object must stand on the cluster's ground or rest on
-    the top of another (a box on a box, fruit in a bowl, a can in a tray); one that does
-    neither (a handle, a band) rejoins the object it borders most.
+    before them); the rest meet at a step or a concave crease. Each object must stand on
+    the cluster's ground or over another's footprint (a box on a box, fruit in a bowl, a
+    can in a tray); one that does neither (a handle, a band) rejoins the object it borders
+    most.
     """
     opts = ctx.options
     classes = _colour_classes(ctx, idx)
@@ -627,8 +626,9 @@ def _grouped(pieces: list[np.ndarray], roots: list[int]) -> list[np.ndarray]:
 
 
 def _rejoin_unsupported(ctx: _Context, idx: np.ndarray, objects: list[np.ndarray]) -> list[np.ndarray] | None:
-    """Objects that stand on the cluster's ground or rest on another's top; each other one
-    joins the object it borders most (None when it borders none)."""
+    """Objects that stand on the cluster's ground or over another's footprint
+    (:func:`_rests_on`); each other one joins the object it borders most (None when it
+    borders none)."""
     z_floor = np.percentile(ctx.points[idx, 2], 2)
     height = np.percentile(ctx.points[idx, 2], 98) - z_floor
     objects = list(objects)
@@ -836,5 +836,3 @@ def _filter_and_order(ctx: _Context, labels: np.ndarray, diag: Diagnostics) -> n
     for new_id, (_, _, m) in enumerate(sorted(kept, key=lambda t: (t[0], t[1])), start=1):
         masks[m] = new_id
     return masks
-
-
