@@ -17,14 +17,13 @@ One round is a check and, when something moved, a diagnosis and a repair:
    hidden base along gravity down to the support under the centre of mass (nothing visible
    moves; refused where the depth map saw through that space); re-seat the object in its
    settled orientation back where the photo put it (pushed out of what it would then start
-   inside); as a last resort accept the settled
-   pose (of it and of what it knocked), never one that moves the visible surface farther
-   than :data:`SETTLED_MAX_MOVE`.
+   inside); as a last resort accept the settled pose (of it and of what it knocked), never
+   one that moves the visible surface farther than :data:`SETTLED_MAX_MOVE`.
 
 The loop ends when both engines agree that everything stays, or when ``rounds`` checks or
 ``budget_s`` CPU seconds of this process are used up (said in a warning; CPU time, not wall
-time, so that what else runs on the machine does not change the scene); repairs that leave as many objects
-moving as an earlier check found are undone. Every repair is recorded in ``scene.json``
+time, so that what else runs on the machine does not change the scene); repairs that leave
+as many objects moving as an earlier check found are undone. Every repair is recorded in ``scene.json``
 (``correction.settle_loop``) with its cause, what changed and how far the visible surface
 moved; every refused settled pose too.
 """
